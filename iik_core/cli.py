@@ -1,0 +1,261 @@
+"""The ``iik`` command: train, solve, models (and commands that other packages register).
+
+Further subcommands come from the ``iik.commands`` entry-point group: each entry is a
+``register(subparsers)`` function that adds a parser with a ``handler`` default. That is how
+``iik serve`` joins without the core importing any web code.
+
+Errors are one line on standard error and a non-zero exit code, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import time
+from importlib.metadata import entry_points
+from pathlib import Path
+
+from .bvh import BVHError
+from .limits import RangeFileError
+from .model_file import EXTENSION, ModelFileError, load_model, model_path, read_metadata, save_model
+from .posture_map import UPMParams
+
+MODEL_PART = re.compile(r"^[a-z0-9_-]{1,64}$")
+
+
+class UsageError(Exception):
+    """A problem with what the user asked for; printed as one line."""
+
+
+def default_models_dir() -> Path:
+    return Path(os.environ.get("IIK_MODELS_DIR") or "models")
+
+
+def add_models_dir(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--models-dir", type=Path, default=None,
+        help="models directory (default: $IIK_MODELS_DIR, else ./models)",
+    )
+
+
+def models_dir_of(args: argparse.Namespace) -> Path:
+    return args.models_dir if args.models_dir is not None else default_models_dir()
+
+
+def parse_model_id(text: str) -> tuple[str, str]:
+    parts = text.split("/")
+    if len(parts) != 2 or not all(MODEL_PART.match(p) for p in parts):
+        raise UsageError(f"model id {text!r} must be SKELETON/LIMB, each part matching [a-z0-9_-]{{1,64}}")
+    return parts[0], parts[1]
+
+
+def open_model(models_dir: Path, model_id: str):
+    skeleton, limb = parse_model_id(model_id)
+    path = model_path(models_dir, skeleton, limb)
+    if not path.is_file():
+        known = ", ".join(sorted(m for m, _ in find_models(models_dir))) or "none"
+        raise UsageError(f"no model {model_id} in {models_dir} (available: {known})")
+    return load_model(path)
+
+
+def find_models(models_dir: Path) -> list[tuple[str, Path]]:
+    """``(model id, path)`` for every ``DIR/SKELETON/LIMB.iikm`` with valid id parts."""
+    found = []
+    for path in sorted(Path(models_dir).glob(f"*/*{EXTENSION}")):
+        skeleton, limb = path.parent.name, path.name[: -len(EXTENSION)]
+        if MODEL_PART.match(skeleton) and MODEL_PART.match(limb):
+            found.append((f"{skeleton}/{limb}", path))
+    return found
+
+
+# --- train --------------------------------------------------------------------------------------
+
+def _add_train(sub) -> None:
+    p = sub.add_parser("train", help="train a posture map from BVH files and write a model")
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE.bvh")
+    p.add_argument("--skeleton", required=True)
+    p.add_argument("--limb", required=True)
+    p.add_argument("--chain", required=True, help="comma-separated joint names, first to last")
+    p.add_argument("--end-effector", required=True, help="the last chain joint's child joint, or end-site")
+    p.add_argument("--dof-ranges", type=Path, default=None, help="JSON file overriding the learned DOF ranges")
+    add_models_dir(p)
+    defaults = UPMParams()
+    g = p.add_argument_group("UPM options (defaults: the paper's)")
+    g.add_argument("--radius", type=float, default=defaults.radius, help="maximum neuron radius R, degrees")
+    g.add_argument("--learning-rate", type=float, default=defaults.learning_rate)
+    g.add_argument("--learning-rate-step", type=float, default=defaults.learning_rate_step)
+    g.add_argument("--neighbourhood", type=int, default=defaults.neighbourhood)
+    g.add_argument("--neighbourhood-step", type=int, default=defaults.neighbourhood_step)
+    g.add_argument("--max-neurons", type=int, default=defaults.max_neurons)
+    g.add_argument("--neighbour-decay", type=float, default=defaults.neighbour_decay)
+    g.add_argument("--links-per-birth", type=int, default=defaults.links_per_birth)
+    g.add_argument("--seed", type=int, default=defaults.seed)
+    p.set_defaults(handler=_train)
+
+
+def _train(args) -> int:
+    from .model import load_training_data, train_model
+
+    skeleton, limb = parse_model_id(f"{args.skeleton}/{args.limb}")
+    chain = [name.strip() for name in args.chain.split(",") if name.strip()]
+    params = UPMParams(
+        radius=args.radius, learning_rate=args.learning_rate, learning_rate_step=args.learning_rate_step,
+        neighbourhood=args.neighbourhood, neighbourhood_step=args.neighbourhood_step,
+        max_neurons=args.max_neurons, neighbour_decay=args.neighbour_decay,
+        links_per_birth=args.links_per_birth, seed=args.seed,
+    )
+    start = time.perf_counter()
+    data = load_training_data(args.files, chain, args.end_effector)
+    model = train_model(skeleton, limb, data, params, range_override=args.dof_ranges)
+    path = save_model(model, model_path(models_dir_of(args), skeleton, limb))
+    seconds = time.perf_counter() - start
+    audit = model.audit
+    validity = "all within R of a training posture" if audit["valid"] else (
+        f"{audit['neurons_beyond_radius']} farther than R from every training posture")
+    print(
+        f"{model.model_id}: {data.postures.shape[0]} frames from {len(args.files)} file(s), "
+        f"{model.posture_map.n_neurons} neurons ({validity}), {model.limb.dof} DOF, "
+        f"{seconds:.2f} s -> {path}"
+    )
+    return 0
+
+
+# --- solve --------------------------------------------------------------------------------------
+
+def _add_solve(sub) -> None:
+    p = sub.add_parser("solve", help="answer a limb-space target with a posture (JSON)")
+    p.add_argument("model", metavar="S/L")
+    p.add_argument("target", nargs="*", type=float, metavar="X Y Z")
+    p.add_argument("--stdin", action="store_true", help="read one JSON [x, y, z] per line")
+    p.add_argument("--refine", action="store_true", help="pull the posture exactly onto the target")
+    p.add_argument("--candidates", type=int, default=None, metavar="K", help="up to K distinct postures")
+    p.add_argument("--max-distance", type=float, default=None, help="candidates: end-effector radius")
+    p.add_argument("--tolerance", type=float, default=None)
+    p.add_argument("--max-iterations", type=int, default=None)
+    add_models_dir(p)
+    p.set_defaults(handler=_solve)
+
+
+def _solve(args) -> int:
+    from .serialize import solution_to_dict
+    from .solver import Solver
+
+    if args.stdin == bool(args.target):
+        raise UsageError("give either a target X Y Z or --stdin")
+    if args.target and len(args.target) != 3:
+        raise UsageError(f"a target needs 3 coordinates, got {len(args.target)}")
+    if args.stdin and args.candidates is not None:
+        raise UsageError("--candidates answers one target; it does not combine with --stdin")
+    if args.candidates is not None and args.candidates < 1:
+        raise UsageError("--candidates must be at least 1")
+    model = open_model(models_dir_of(args), args.model)
+    solver = Solver(model)
+
+    def answer(target) -> dict:
+        if args.candidates is not None:
+            found = solver.candidates(target, args.candidates, args.max_distance)
+            return {"candidates": [solution_to_dict(model.limb, s) for s in found]}
+        solution = solver.solve(target, args.refine, args.tolerance, args.max_iterations)
+        return solution_to_dict(model.limb, solution)
+
+    if not args.stdin:
+        print(json.dumps(answer(args.target)))
+        return 0
+    return _solve_lines(answer)
+
+
+def _solve_lines(answer) -> int:
+    """One answer per input line, in order; a bad line gets an error object, the rest go on."""
+    failures = 0
+    for number, line in enumerate(sys.stdin, start=1):
+        if not line.strip():
+            continue
+        try:
+            target = json.loads(line)
+            if not (isinstance(target, list) and len(target) == 3
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in target)):
+                raise ValueError("expected a JSON array of 3 numbers")
+            out = answer(target)
+        except ValueError as err:
+            failures += 1
+            message = f"line {number}: {str(err).splitlines()[0][:200]}"
+            print(f"iik solve: {message}", file=sys.stderr)
+            out = {"error": {"line": number, "message": message}}
+        print(json.dumps(out), flush=True)
+    return 1 if failures else 0
+
+
+# --- models -------------------------------------------------------------------------------------
+
+def _add_models(sub) -> None:
+    p = sub.add_parser("models", help="list the models in the models directory")
+    p.add_argument("--json", action="store_true", help="print a JSON document")
+    add_models_dir(p)
+    p.set_defaults(handler=_models)
+
+
+def _models(args) -> int:
+    models_dir = models_dir_of(args)
+    rows, problems = [], []
+    for model_id, path in find_models(models_dir):
+        try:
+            meta = read_metadata(path)
+        except (ModelFileError, OSError, ValueError) as err:
+            problems.append(f"{path}: {err}")
+            continue
+        rows.append({
+            "id": model_id, "joints": meta["joints"], "end_effector": meta["end_effector"],
+            "dof": sum(len(c) for c in meta["channels"]), "neurons": meta["audit"]["neurons"],
+            "limb_length": meta["limb_length"], "path": str(path),
+        })
+    for problem in problems:
+        print(f"iik models: skipped {problem}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"models": rows}))
+    elif not rows:
+        print(f"no models in {models_dir}")
+    else:
+        print(f"{'model':<24} {'dof':>4} {'neurons':>8} {'limb length':>12}  joints -> end effector")
+        for r in rows:
+            print(f"{r['id']:<24} {r['dof']:>4} {r['neurons']:>8} {r['limb_length']:>12.4g}  "
+                  f"{', '.join(r['joints'])} -> {r['end_effector']}")
+    return 0
+
+
+# --- entry point --------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="iik", description="Natural-posture inverse kinematics from motion capture.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_train(sub)
+    _add_solve(sub)
+    _add_models(sub)
+    for entry in entry_points(group="iik.commands"):
+        try:
+            register = entry.load()
+        except ImportError as err:
+            print(f"iik: command {entry.name!r} is unavailable ({err})", file=sys.stderr)
+            continue
+        register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except (UsageError, BVHError, ModelFileError, RangeFileError) as err:
+        print(f"iik {args.command}: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:
+        print(f"iik {args.command}: {str(err).splitlines()[0] if str(err) else type(err).__name__}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"iik {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

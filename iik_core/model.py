@@ -1,0 +1,136 @@
+"""A trained limb model: the limb, its posture map, DOF table, FK table and reach grid.
+
+:func:`train_model` is the whole training pipeline (BVH files → model); :mod:`.model_file`
+stores a model on disk.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .bvh import BVHError, read_bvh
+from .limits import DofRanges
+from .posture_map import PostureMap, UPMParams, audit, train_upm
+from .rotations import matrix_to_quaternion_wxyz
+from .skeleton import Limb
+from .workspace import Workspace
+
+
+@dataclass(frozen=True)
+class FKTable:
+    """Every neuron's limb-space joint positions (end effector last) and local joint quaternions."""
+
+    positions: np.ndarray  # (n_neurons, n_joints + 1, 3)
+    quaternions: np.ndarray  # (n_neurons, n_joints, 4) w, x, y, z
+
+    @classmethod
+    def of(cls, limb: Limb, postures: np.ndarray) -> "FKTable":
+        return cls(limb.forward(postures), matrix_to_quaternion_wxyz(limb.local_rotations(postures)))
+
+    @property
+    def end_effectors(self) -> np.ndarray:
+        return self.positions[:, -1, :]
+
+
+@dataclass(frozen=True)
+class ClipInfo:
+    name: str
+    frames: int
+    sha256: str
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "frames": self.frames, "sha256": self.sha256}
+
+
+@dataclass(frozen=True)
+class IKModel:
+    skeleton: str
+    limb_name: str
+    limb: Limb
+    posture_map: PostureMap
+    ranges: DofRanges
+    fk_table: FKTable
+    workspace: Workspace
+    clips: tuple[ClipInfo, ...]
+    audit: dict = field(default_factory=dict)
+
+    @property
+    def model_id(self) -> str:
+        return f"{self.skeleton}/{self.limb_name}"
+
+    @property
+    def default_tolerance(self) -> float:
+        return 1e-4 * self.limb.limb_length
+
+    @property
+    def default_max_distance(self) -> float:
+        return 0.05 * self.limb.limb_length
+
+    def training_info(self) -> dict:
+        return {
+            "parameters": self.posture_map.params.to_dict(),
+            "clips": [c.to_dict() for c in self.clips],
+            "audit": dict(self.audit),
+            "dof_ranges_source": self.ranges.source,
+        }
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """The limb and its continuous postures, read from one skeleton's BVH files."""
+
+    limb: Limb
+    postures: np.ndarray
+    clips: tuple[ClipInfo, ...]
+
+
+def load_training_data(paths: list[str | Path], chain: list[str], end_effector: str) -> TrainingData:
+    """Read every file, check it matches the first one's chain, and gather continuous postures."""
+    if not paths:
+        raise BVHError("no training file given")
+    limb, blocks, clips = None, [], []
+    for path in paths:
+        motion = read_bvh(path)
+        this = Limb.from_motion(motion, chain, end_effector)
+        if limb is None:
+            limb = this
+        else:
+            limb.check_compatible(this, str(path))
+        blocks.append(this.continuous_dofs(motion))
+        clips.append(ClipInfo(Path(path).name, motion.n_frames, motion.sha256))
+    postures = np.vstack(blocks)
+    if postures.shape[0] == 0:
+        raise BVHError(f"{paths[0]}: the training files hold no frame")
+    return TrainingData(limb, postures, tuple(clips))
+
+
+def train_model(
+    skeleton: str,
+    limb_name: str,
+    data: TrainingData,
+    params: UPMParams = UPMParams(),
+    range_override: str | Path | None = None,
+    progress: bool | None = None,
+) -> IKModel:
+    posture_map = train_upm(data.postures, params, progress=progress)
+    ranges = DofRanges.from_data(data.postures)
+    if range_override is not None:
+        ranges = ranges.with_override(range_override, data.limb)
+    return IKModel(
+        skeleton=skeleton,
+        limb_name=limb_name,
+        limb=data.limb,
+        posture_map=posture_map,
+        ranges=ranges,
+        fk_table=FKTable.of(data.limb, posture_map.weights),
+        workspace=Workspace.build(data.limb, ranges, data.postures, seed=params.seed),
+        clips=data.clips,
+        audit=audit(posture_map, data.postures),
+    )
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

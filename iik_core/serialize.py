@@ -1,0 +1,87 @@
+"""Solutions as the contract's JSON objects (plain dicts and lists; no web types).
+
+:func:`batch_to_dicts` converts whole arrays with one ``tolist()`` each and zips them, so a
+batch of thousands of answers costs no per-target numpy calls.
+"""
+from __future__ import annotations
+
+from .skeleton import Limb
+from .solver import BatchSolution, Solution
+
+
+def solution_to_dict(limb: Limb, solution: Solution) -> dict:
+    return _assemble(
+        limb,
+        solution.dofs.tolist(),
+        solution.positions.tolist(),
+        solution.quaternions.tolist(),
+        float(solution.error),
+        bool(solution.reachable),
+        solution.neuron,
+        solution.refined,
+        int(solution.iterations),
+    )
+
+
+def batch_to_dicts(limb: Limb, batch: BatchSolution) -> list[dict]:
+    rows = zip(
+        batch.dofs.tolist(),
+        batch.positions.tolist(),
+        batch.quaternions.tolist(),
+        batch.errors.tolist(),
+        batch.reachable.tolist(),
+        batch.neurons.tolist(),
+        batch.iterations.tolist(),
+    )
+    return [
+        _assemble(limb, dofs, positions, quats, error, reachable, neuron, batch.refined, iterations)
+        for dofs, positions, quats, error, reachable, neuron, iterations in rows
+    ]
+
+
+def _assemble(limb, dofs, positions, quats, error, reachable, neuron, refined, iterations) -> dict:
+    joints = [
+        {
+            "name": name,
+            "channels": list(channels),
+            "rotation_deg": dofs[s.start : s.stop],
+            "quaternion_wxyz": quat,
+        }
+        for name, channels, s, quat in zip(limb.joint_names, limb.channels, limb.dof_slices, quats)
+    ]
+    return {
+        "dofs": dofs,
+        "joints": joints,
+        "positions": positions,
+        "end_effector": positions[-1],
+        "error": error,
+        "reachable": reachable,
+        "neuron": None if neuron is None else int(neuron),
+        "refined": refined,
+        "iterations": iterations,
+    }
+
+
+def model_summary(model) -> dict:
+    """The contract's ModelSummary."""
+    limb = model.limb
+    return {
+        "id": model.model_id,
+        "skeleton": model.skeleton,
+        "limb": model.limb_name,
+        "joints": list(limb.joint_names),
+        "end_effector_joint": limb.end_effector_label,
+        "dof": limb.dof,
+        "neurons": model.posture_map.n_neurons,
+        "limb_length": limb.limb_length,
+    }
+
+
+def model_detail(model) -> dict:
+    """ModelSummary plus channels, DOF ranges and training information."""
+    return {
+        **model_summary(model),
+        "channels": [list(c) for c in model.limb.channels],
+        "dof_ranges": model.ranges.as_list(),
+        "training": model.training_info(),
+    }

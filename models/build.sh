@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Rebuilds every shipped default model from the motion capture in ../shared/mocap/.
+# Usage (from the project root): bash models/build.sh [MOCAP_DIR]
+set -euo pipefail
+here="$(cd "$(dirname "$0")" && pwd)"
+mocap="${1:-$here/../../shared/mocap}"
+out="$here"
+cmu=("$mocap"/cmu/*.bvh)
+dm=("$mocap"/deepmimic/*.bvh)
+[ -e "${cmu[0]}" ] || { echo "build.sh: no BVH files in $mocap/cmu" >&2; exit 1; }
+[ -e "${dm[0]}" ] || { echo "build.sh: no BVH files in $mocap/deepmimic" >&2; exit 1; }
+
+iik train "${cmu[@]}" --skeleton cmu --limb right_leg --chain RightHip,RightKnee,RightAnkle --end-effector RightToe --models-dir "$out"
+iik train "${cmu[@]}" --skeleton cmu --limb left_leg --chain LeftHip,LeftKnee,LeftAnkle --end-effector LeftToe --models-dir "$out"
+iik train "${cmu[@]}" --skeleton cmu --limb right_arm --chain RightShoulder,RightElbow --end-effector RightWrist --models-dir "$out"
+iik train "${cmu[@]}" --skeleton cmu --limb left_arm --chain LeftShoulder,LeftElbow --end-effector LeftWrist --models-dir "$out"
+iik train "${dm[@]}" --skeleton deepmimic --limb right_leg --chain right_hip,right_knee,right_ankle --end-effector end-site --models-dir "$out"
+iik train "${dm[@]}" --skeleton deepmimic --limb left_leg --chain left_hip,left_knee,left_ankle --end-effector end-site --models-dir "$out"
