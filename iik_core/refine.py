@@ -85,14 +85,18 @@ def refine_ccd(
     tolerance: float,
     max_iterations: int,
     halvings: int = HALVINGS,
+    polish: bool = True,
 ) -> RefineResult:
-    """Refine ``start`` (inside the table) toward ``target``; see the module notes."""
+    """Refine ``start`` (inside the table) toward ``target``; see the module notes.
+
+    ``polish=False`` gives the paper's limited CCD alone (used to compare methods).
+    """
     q = np.array(start, dtype=np.float64)
     t = np.asarray(target, dtype=np.float64)
     positions = np.empty((kin.offsets.shape[0] + 1, 3))
     error, iterations = _refine(
         kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi,
-        q, t, float(tolerance), int(max_iterations), int(halvings), positions,
+        q, t, float(tolerance), int(max_iterations), int(halvings), bool(polish), positions,
     )
     return RefineResult(q, positions, float(error), int(iterations))
 
@@ -101,22 +105,72 @@ def refine_ccd(
 
 
 @numba.njit(cache=True)
-def _axis_matrix(axis, angle_rad):
-    out = np.eye(3)
+def _mm(a, b):
+    """3×3 product without BLAS (the matrices are tiny; a library call costs more than the math)."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    return out
+
+
+@numba.njit(cache=True)
+def _mtm(a, b):
+    """``a.T @ b`` for 3×3."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[0, i] * b[0, j] + a[1, i] * b[1, j] + a[2, i] * b[2, j]
+    return out
+
+
+@numba.njit(cache=True)
+def _mv(a, v):
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = a[i, 0] * v[0] + a[i, 1] * v[1] + a[i, 2] * v[2]
+    return out
+
+
+@numba.njit(cache=True)
+def _cross(a, b):
+    out = np.empty(3)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@numba.njit(cache=True)
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@numba.njit(cache=True)
+def _turn(m, axis, angle_rad):
+    """``m @ R_axis(angle)`` in place: only two columns change."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     j, k = (axis + 1) % 3, (axis + 2) % 3
-    out[j, j] = c
-    out[k, k] = c
-    out[j, k] = -s
-    out[k, j] = s
+    for i in range(3):
+        mj, mk = m[i, j], m[i, k]
+        m[i, j] = c * mj + s * mk
+        m[i, k] = -s * mj + c * mk
+
+
+@numba.njit(cache=True)
+def _identity():
+    out = np.zeros((3, 3))
+    out[0, 0] = 1.0
+    out[1, 1] = 1.0
+    out[2, 2] = 1.0
     return out
 
 
 @numba.njit(cache=True)
 def _local(q, axes, first, last):
-    out = np.eye(3)
+    out = _identity()
     for c in range(first, last):
-        out = out @ _axis_matrix(axes[c], np.radians(q[c]))
+        _turn(out, axes[c], np.radians(q[c]))
     return out
 
 
@@ -124,15 +178,16 @@ def _local(q, axes, first, last):
 def _forward(q, offsets, end_offset, axes, starts, positions, parents):
     """Positions into ``positions``; ``parents[j]`` = global frame of joint j's parent."""
     n = offsets.shape[0]
-    frame = np.eye(3)
+    frame = _identity()
     for j in range(n):
         parents[j] = frame
         if j == 0:
             positions[0, :] = 0.0
         else:
-            positions[j] = positions[j - 1] + frame @ offsets[j]
-        frame = frame @ _local(q, axes, starts[j], starts[j + 1])
-    positions[n] = positions[n - 1] + frame @ end_offset
+            positions[j] = positions[j - 1] + _mv(frame, offsets[j])
+        for c in range(starts[j], starts[j + 1]):
+            _turn(frame, axes[c], np.radians(q[c]))
+    positions[n] = positions[n - 1] + _mv(frame, end_offset)
 
 
 @numba.njit(cache=True)
@@ -143,8 +198,18 @@ def _distance(a, b):
 @numba.njit(cache=True)
 def _rodrigues(u, angle):
     c, s = np.cos(angle), np.sin(angle)
-    k = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
-    return np.eye(3) + s * k + (1.0 - c) * (k @ k)
+    out = np.empty((3, 3))
+    t = 1.0 - c
+    out[0, 0] = c + t * u[0] * u[0]
+    out[0, 1] = t * u[0] * u[1] - s * u[2]
+    out[0, 2] = t * u[0] * u[2] + s * u[1]
+    out[1, 0] = t * u[1] * u[0] + s * u[2]
+    out[1, 1] = c + t * u[1] * u[1]
+    out[1, 2] = t * u[1] * u[2] - s * u[0]
+    out[2, 0] = t * u[2] * u[0] - s * u[1]
+    out[2, 1] = t * u[2] * u[1] + s * u[0]
+    out[2, 2] = c + t * u[2] * u[2]
+    return out
 
 
 @numba.njit(cache=True)
@@ -182,9 +247,9 @@ def _ccd_ball(q, j, offsets, end_offset, axes, starts, lo, hi, t, positions, par
     na, nb = np.sqrt(np.sum(a * a)), np.sqrt(np.sum(b * b))
     if na < 1e-12 or nb < 1e-12:
         return
-    cross = np.cross(a, b)
+    cross = _cross(a, b)
     ncross = np.sqrt(np.sum(cross * cross))
-    angle = np.arccos(min(1.0, max(-1.0, np.dot(a, b) / (na * nb))))
+    angle = np.arccos(min(1.0, max(-1.0, _dot(a, b) / (na * nb))))
     if ncross < 1e-15 or angle < 1e-12:
         return
     u = cross / ncross
@@ -193,7 +258,7 @@ def _ccd_ball(q, j, offsets, end_offset, axes, starts, lo, hi, t, positions, par
     current = q[first : first + 3].copy()
     candidate = current
     for _ in range(halvings + 1):
-        turned = parent.T @ _rodrigues(u, angle) @ parent @ local
+        turned = _mtm(parent, _mm(_rodrigues(u, angle), _mm(parent, local)))
         candidate = _to_euler_near(turned, axes, first, current)
         if _inside(candidate, lo, hi, first):
             q[first : first + 3] = candidate
@@ -207,15 +272,15 @@ def _ccd_hinge(q, j, offsets, end_offset, axes, starts, lo, hi, t, positions, pa
     """CCD on a joint with one or two channels: each channel about its own current axis."""
     first, last = starts[j], starts[j + 1]
     for c in range(last - 1, first - 1, -1):
-        frame = parents[j] @ _local(q, axes, first, c)
+        frame = _mm(parents[j], _local(q, axes, first, c))
         u = frame[:, axes[c]].copy()
         a = positions[-1] - positions[j]
         b = t - positions[j]
-        a = a - np.dot(a, u) * u
-        b = b - np.dot(b, u) * u
+        a = a - _dot(a, u) * u
+        b = b - _dot(b, u) * u
         if np.sum(a * a) < 1e-24 or np.sum(b * b) < 1e-24:
             continue
-        step = np.degrees(np.arctan2(np.dot(u, np.cross(a, b)), np.dot(a, b)))
+        step = np.degrees(np.arctan2(_dot(u, _cross(a, b)), _dot(a, b)))
         one = np.empty(1)
         accepted = False
         for _ in range(halvings + 1):
@@ -260,9 +325,9 @@ def _jacobian(q, axes, starts, positions, parents):
     jac = np.zeros((3, dof))
     for j in range(starts.shape[0] - 1):
         for c in range(starts[j], starts[j + 1]):
-            frame = parents[j] @ _local(q, axes, starts[j], c)
+            frame = _mm(parents[j], _local(q, axes, starts[j], c))
             u = frame[:, axes[c]].copy()
-            jac[:, c] = np.cross(u, positions[-1] - positions[j]) * (np.pi / 180.0)
+            jac[:, c] = _cross(u, positions[-1] - positions[j]) * (np.pi / 180.0)
     return jac
 
 
@@ -283,7 +348,7 @@ def _solve3(m, v):
     inv[0, 2] = m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1]
     inv[1, 2] = m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]
     inv[2, 2] = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
-    return (inv @ v) / det
+    return _mv(inv, v) / det
 
 
 @numba.njit(cache=True)
@@ -318,7 +383,7 @@ def _polish(q, offsets, end_offset, axes, starts, lo, hi, t, positions, parents,
 
 
 @numba.njit(cache=True)
-def _refine(offsets, end_offset, axes, starts, lo, hi, q, t, tolerance, max_iterations, halvings, positions):
+def _refine(offsets, end_offset, axes, starts, lo, hi, q, t, tolerance, max_iterations, halvings, polish, positions):
     parents = np.empty((offsets.shape[0], 3, 3))
     _forward(q, offsets, end_offset, axes, starts, positions, parents)
     error = _distance(positions[-1], t)
@@ -335,7 +400,7 @@ def _refine(offsets, end_offset, axes, starts, lo, hi, q, t, tolerance, max_iter
         else:
             _ccd_sweep(q, offsets, end_offset, axes, starts, lo, hi, t, positions, parents, halvings)
             new_error = _distance(positions[-1], t)
-            polishing = error - new_error < STALL_GAIN * error
+            polishing = polish and error - new_error < STALL_GAIN * error
         error = new_error
     return _distance(positions[-1], t), iterations
 

@@ -19,9 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
-
 from .model import IKModel
+from .nearest import NearestIndex
 from .refine import Kinematics, joint_quaternions, prepare_start, refine_ccd
 
 DEFAULT_MAX_ITERATIONS = 100
@@ -75,27 +74,26 @@ class Solver:
         self.kinematics = Kinematics.of(model.limb, model.ranges)
         self._table = model.fk_table
         self._weights = model.posture_map.weights
-        self._tree = cKDTree(self._table.end_effectors)
+        self._index = NearestIndex(self._table.end_effectors)
 
     # --- solve -------------------------------------------------------------------------
     def solve(
         self, target, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None
     ) -> Solution:
         target = _vector3(target)
-        distance, neuron = self._tree.query(target)
-        neuron = int(neuron)
+        distance, neuron = self._index.query(target)
         if refine:
             start = np.clip(self._weights[neuron], self.kinematics.lo, self.kinematics.hi)
             return self._refined(start, target, tolerance, max_iterations, neuron)
-        return self._neuron_solution(neuron, float(distance), bool(self.model.workspace.contains(target)))
+        return self._neuron_solution(neuron, distance, self.model.workspace.contains_one(target))
 
     def solve_batch(
         self, targets, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
-        workers: int = 1,
     ) -> BatchSolution:
         targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
-        distances, neurons = self._tree.query(targets, workers=workers)
-        neurons = np.asarray(neurons, dtype=np.int64)
+        if not np.all(np.isfinite(targets)):
+            raise ValueError("targets must hold finite numbers")
+        distances, neurons = self._index.query_batch(targets)
         if not refine:
             return BatchSolution(
                 self._weights[neurons], self._table.positions[neurons], self._table.quaternions[neurons],
@@ -125,9 +123,9 @@ class Solver:
             raise ValueError("max_candidates must be at least 1")
         radius = self.model.default_max_distance if max_distance is None else float(max_distance)
         separation = 2.0 * self.model.posture_map.params.radius if separation is None else float(separation)
-        near = np.asarray(self._tree.query_ball_point(target, radius), dtype=np.int64)
+        near = self._index.query_radius(target, radius)
         if near.size == 0:
-            near = np.array([int(self._tree.query(target)[1])])
+            near = np.array([self._index.query(target)[1]])
         distance = np.linalg.norm(self._table.end_effectors[near] - target, axis=1)
         order = np.lexsort((near, distance))
         chosen: list[int] = []
@@ -137,7 +135,7 @@ class Solver:
                 chosen.append(int(near[i]))
                 if len(chosen) == max_candidates:
                     break
-        reachable = bool(self.model.workspace.contains(target))
+        reachable = self.model.workspace.contains_one(target)
         return [
             self._neuron_solution(c, float(np.linalg.norm(self._table.end_effectors[c] - target)), reachable)
             for c in chosen

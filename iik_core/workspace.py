@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.ndimage import binary_dilation
 
@@ -40,6 +41,10 @@ class Workspace:
         grid = binary_dilation(grid, structure=np.ones((3, 3, 3), dtype=bool))
         return cls(origin, float(cell), grid)
 
+    def contains_one(self, point: np.ndarray) -> bool:
+        """:meth:`contains` for a single point, without numpy's per-call overhead."""
+        return bool(_contains_one(self.origin, self.cell, self.occupied, point))
+
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Per point ``(..., 3)``: whether it lies in a reachable voxel."""
         points = np.asarray(points, dtype=float)
@@ -48,3 +53,14 @@ class Workspace:
         clipped = np.clip(index, 0, np.array(self.occupied.shape) - 1)
         hit = self.occupied[clipped[..., 0], clipped[..., 1], clipped[..., 2]]
         return inside & hit
+
+
+@numba.njit(cache=True)
+def _contains_one(origin, cell, occupied, point):
+    index = np.empty(3, dtype=np.int64)
+    for k in range(3):
+        v = np.floor((point[k] - origin[k]) / cell)
+        if not (0 <= v < occupied.shape[k]):
+            return False
+        index[k] = np.int64(v)
+    return occupied[index[0], index[1], index[2]]

@@ -1,0 +1,159 @@
+"""Benchmark of the core library: parsing, training, solve, batch, refine and naturalness.
+
+Run from the project root:  python bench/bench_core.py [--mocap ../shared/mocap] [--quick]
+
+Every quality figure uses a map trained on 131_01 + 131_02 and scored on 131_03 (the hop),
+which the map never saw. Timings are medians over repeated calls after a warm-up (the numba
+kernels compile, or load from their cache, on first use); the first-call cost is printed too.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from iik_core.bvh import read_bvh
+from iik_core.model import load_training_data, train_model
+from iik_core.posture_map import UPMParams, train_upm
+from iik_core.refine import Kinematics, refine_ccd
+from iik_core.solver import Solver
+
+LEG = (["RightHip", "RightKnee", "RightAnkle"], "RightToe")
+LEFT_LEG = (["LeftHip", "LeftKnee", "LeftAnkle"], "LeftToe")
+
+
+def timed(fn, repeat: int) -> list[float]:
+    out = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - start)
+    return out
+
+
+def bench_parse(cmu: list[Path]) -> None:
+    print("## Parsing (read_bvh, best of 5)")
+    for path in cmu:
+        best = min(timed(lambda: read_bvh(path), 5))
+        motion = read_bvh(path)
+        print(f"  {path.name}: {path.stat().st_size / 1e6:.2f} MB, {motion.n_frames} frames x "
+              f"{motion.n_channels} channels: {best * 1e3:.1f} ms")
+
+
+def bench_training(cmu: list[Path]) -> None:
+    print("## UPM training (paper's parameters)")
+    right = load_training_data(cmu, *LEG).postures
+    left = load_training_data(cmu, *LEFT_LEG).postures
+    start = time.perf_counter()
+    train_upm(right[:50], UPMParams())
+    print(f"  first call (compile or load numba cache): {time.perf_counter() - start:.2f} s")
+    for name, samples in [("CMU right leg, 3 clips", right), ("10,000 frames", ten_thousand(right, left))]:
+        times = timed(lambda: train_upm(samples, UPMParams()), 3)
+        n = train_upm(samples, UPMParams()).n_neurons
+        print(f"  {name}: {samples.shape[0]} frames x {samples.shape[1]} DOF -> {n} neurons, "
+              f"{min(times):.2f} s (best of 3)")
+
+
+def ten_thousand(right: np.ndarray, left: np.ndarray) -> np.ndarray:
+    """10,000 leg postures: both legs of the three CMU clips, then midpoints of consecutive frames."""
+    mid = 0.5 * (right[1:] + right[:-1])
+    return np.vstack([right, left, mid])[:10_000]
+
+
+def bench_solve(cmu: list[Path], held_out: np.ndarray) -> None:
+    print("## Solve on a 2,000-neuron map (in-process)")
+    data = load_training_data(cmu, *LEG)
+    # R = 3 degrees over all three clips grows just over 2,000 neurons; the cap holds it there.
+    model = train_model("cmu", "bench", data, UPMParams(radius=3.0, max_neurons=2000))
+    solver = Solver(model)
+    targets = held_out[:, -1]
+    solver.solve(targets[0])
+    single = timed_each(solver.solve, targets, repeat=3)
+    print(f"  neurons: {model.posture_map.n_neurons}")
+    print(f"  solve, one target per call: median {single * 1e6:.1f} us")
+    many = np.tile(targets, (100_000 // len(targets) + 1, 1))[:100_000]
+    solver.solve_batch(many[:10])
+    best = min(timed(lambda: solver.solve_batch(many), 5))
+    print(f"  solve_batch, 100,000 targets: {best * 1e3:.1f} ms = {len(many) / best:,.0f} targets/s")
+
+
+def timed_each(fn, targets, repeat: int) -> float:
+    samples = []
+    for _ in range(repeat):
+        for t in targets:
+            start = time.perf_counter()
+            fn(t)
+            samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
+def naturalness(cmu: list[Path]) -> None:
+    train, test = cmu[:2], cmu[2]
+    data = load_training_data(train, *LEG)
+    model = train_model("cmu", "holdout", data, UPMParams())
+    truth_data = load_training_data([test], *LEG)
+    truth = truth_data.limb.forward(truth_data.postures)
+    solver = Solver(model)
+    limb, length = model.limb, model.limb.limb_length
+    tol = model.default_tolerance
+    kin = solver.kinematics
+    free = dataclasses.replace(kin, lo=np.full(limb.dof, -np.inf), hi=np.full(limb.dof, np.inf))
+    rest = np.zeros(limb.dof)
+    targets = truth[:, -1]
+    solver.solve(targets[0], refine=True)
+    refine_ccd(free, rest, targets[0], tol, 100, polish=False)
+    print(f"## Refine and naturalness: map of {model.posture_map.n_neurons} neurons trained on "
+          f"{', '.join(p.name for p in train)}; {len(targets)} held-out frames of {test.name}")
+    methods = {
+        "IIK (lookup)": lambda t: solver.solve(t),
+        "IIK + refine": lambda t: solver.solve(t, refine=True),
+        "CCD from rest, no limits": lambda t: refine_ccd(free, rest, t, tol, 100, polish=False),
+        "CCD from rest, DOF table": lambda t: refine_ccd(kin, rest, t, tol, 100, polish=False),
+    }
+    print("  | method | end-effector error % (mean / p95) | inner-joint error % (mean / p95) "
+          "| DOFs outside table % | median us |")
+    print("  | --- | --- | --- | --- | --- |")
+    for name, run in methods.items():
+        rows, times = [], []
+        for t in targets:
+            start = time.perf_counter()
+            result = run(t)
+            times.append(time.perf_counter() - start)
+            rows.append((result.dofs, result.positions))
+        dofs = np.array([r[0] for r in rows])
+        positions = np.array([r[1] for r in rows])
+        ee = np.linalg.norm(positions[:, -1] - targets, axis=1) / length * 100
+        inner = np.linalg.norm(positions[:, 1:-1] - truth[:, 1:-1], axis=2).mean(axis=1) / length * 100
+        outside = model.ranges.outside_share(dofs) * 100
+        print(f"  | {name} | {ee.mean():.3f} / {np.percentile(ee, 95):.3f} | "
+              f"{inner.mean():.2f} / {np.percentile(inner, 95):.2f} | {outside:.1f} | "
+              f"{statistics.median(times) * 1e6:.0f} |")
+        if name == "IIK + refine":
+            reached = np.mean(ee <= tol / length * 100 * (1 + 1e-9)) * 100
+            its = [solver.solve(t, refine=True).iterations for t in targets]
+            print(f"  (IIK + refine: {reached:.1f} % of targets within the tolerance "
+                  f"{tol:.2g} = 0.01 % of limb length; iterations median {statistics.median(its):.0f}, "
+                  f"max {max(its)})")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mocap", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "mocap")
+    args = parser.parse_args()
+    cmu = sorted((args.mocap / "cmu").glob("131_0[123].bvh"))
+    if len(cmu) != 3:
+        raise SystemExit(f"bench: expected 131_01..03.bvh under {args.mocap / 'cmu'}")
+    held = load_training_data([cmu[2]], *LEG)
+    held_out = held.limb.forward(held.postures)
+    bench_parse(cmu)
+    bench_training(cmu)
+    bench_solve(cmu, held_out)
+    naturalness(cmu)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,203 @@
+"""Shared fixtures for the core test suite.
+
+The motion-capture clips live beside the project (``../shared/mocap``) and are read in place.
+Their absence is a failure of the test set-up, never a reason to skip.
+
+Expensive objects (trained models, solvers, the held-out truth) are session-scoped: every
+module that needs the CMU right-leg map trained on 131_01 + 131_02 gets the same one.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from iik_core.bvh import Motion, read_bvh
+from iik_core.model import IKModel, TrainingData, load_training_data, train_model
+from iik_core.skeleton import Limb
+from iik_core.solver import Solver
+
+MOCAP = Path(__file__).resolve().parents[1].parent / "shared" / "mocap"
+CMU_CHAIN = ("RightHip", "RightKnee", "RightAnkle")
+CMU_END = "RightToe"
+DM_CHAIN = ("right_hip", "right_knee", "right_ankle")
+DM_END = "end-site"
+HELDOUT_STEP = 10  # every 10th frame of 131_03
+
+
+def mocap_path(*parts: str) -> Path:
+    """A clip under ../shared/mocap; fails the test when it is missing."""
+    path = MOCAP.joinpath(*parts)
+    if not path.is_file():
+        pytest.fail(f"motion-capture clip {path} is missing: the tests need ../shared/mocap beside the project")
+    return path
+
+
+def deepmimic_paths() -> list[Path]:
+    paths = sorted((MOCAP / "deepmimic").glob("*.bvh"))
+    if not paths:
+        pytest.fail(f"no DeepMimic clips under {MOCAP / 'deepmimic'}")
+    return paths
+
+
+# --- an FK written independently of the library, on scipy's rotations ------------------------
+
+
+def reference_fk(offsets, end_offset, axes, dofs) -> np.ndarray:
+    """Limb-space positions ``(n, n_joints + 1, 3)`` with scipy rotations (intrinsic, upper case).
+
+    ``axes`` is one string per joint (``"ZYX"``, ``"Z"``, ``""``), ``dofs`` ``(n, dof)`` degrees.
+    """
+    dofs = np.atleast_2d(np.asarray(dofs, dtype=float))
+    n = dofs.shape[0]
+    offsets = np.asarray(offsets, dtype=float)
+    frame = np.tile(np.eye(3), (n, 1, 1))
+    points = [np.zeros((n, 3))]
+    start = 0
+    for i, ax in enumerate(axes):
+        if i > 0:
+            points.append(points[-1] + frame @ offsets[i])
+        if ax:
+            angles = dofs[:, start : start + len(ax)]
+            frame = frame @ Rotation.from_euler(ax, angles, degrees=True).as_matrix()
+        start += len(ax)
+    points.append(points[-1] + frame @ np.asarray(end_offset, dtype=float))
+    return np.stack(points, axis=1)
+
+
+def reference_quaternions(axes, dofs) -> np.ndarray:
+    """Per joint ``(w, x, y, z)`` with ``w >= 0`` from scipy, ``(n_joints, 4)`` for one posture."""
+    out, start = [], 0
+    for ax in axes:
+        if ax:
+            q = Rotation.from_euler(ax, dofs[start : start + len(ax)], degrees=True).as_quat()
+            q = np.array([q[3], q[0], q[1], q[2]])
+        else:
+            q = np.array([1.0, 0.0, 0.0, 0.0])
+        out.append(-q if q[0] < 0 else q)
+        start += len(ax)
+    return np.array(out)
+
+
+@pytest.fixture(scope="session")
+def ref_fk():
+    return reference_fk
+
+
+@pytest.fixture(scope="session")
+def ref_quaternions():
+    return reference_quaternions
+
+
+# --- the contract's Solution object --------------------------------------------------------
+
+
+def check_solution_dict(doc: dict, joint_names, channels, target=None) -> None:
+    """Assert ``doc`` has the contract's Solution fields, types and internal consistency."""
+    expected = {"dofs", "joints", "positions", "end_effector", "error", "reachable", "neuron", "refined", "iterations"}
+    assert expected <= set(doc), f"missing fields: {expected - set(doc)}"
+    dof = sum(len(c) for c in channels)
+    assert isinstance(doc["dofs"], list) and len(doc["dofs"]) == dof
+    assert all(isinstance(v, float) and math.isfinite(v) for v in doc["dofs"])
+    assert isinstance(doc["joints"], list) and len(doc["joints"]) == len(joint_names)
+    start = 0
+    for joint, name, chans in zip(doc["joints"], joint_names, channels):
+        assert joint["name"] == name
+        assert joint["channels"] == list(chans)
+        assert joint["rotation_deg"] == doc["dofs"][start : start + len(chans)]
+        quat = np.array(joint["quaternion_wxyz"], dtype=float)
+        assert quat.shape == (4,) and quat[0] >= 0
+        assert np.linalg.norm(quat) == pytest.approx(1.0, abs=1e-9)
+        axes = "".join(c[0] for c in chans)
+        expect = reference_quaternions([axes], np.array(joint["rotation_deg"]))[0]
+        np.testing.assert_allclose(quat, expect, atol=1e-9)
+        start += len(chans)
+    positions = np.array(doc["positions"], dtype=float)
+    assert positions.shape == (len(joint_names) + 1, 3)
+    np.testing.assert_array_equal(positions[0], [0.0, 0.0, 0.0])
+    assert doc["end_effector"] == doc["positions"][-1]
+    assert isinstance(doc["error"], float) and doc["error"] >= 0
+    assert isinstance(doc["reachable"], bool)
+    assert doc["neuron"] is None or (isinstance(doc["neuron"], int) and not isinstance(doc["neuron"], bool))
+    assert isinstance(doc["refined"], bool)
+    assert isinstance(doc["iterations"], int) and doc["iterations"] >= 0
+    if not doc["refined"]:
+        assert doc["iterations"] == 0
+    if target is not None:
+        assert doc["error"] == pytest.approx(float(np.linalg.norm(positions[-1] - np.asarray(target))), rel=1e-9, abs=1e-12)
+
+
+@pytest.fixture(scope="session")
+def check_solution():
+    return check_solution_dict
+
+
+# --- data and trained models ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def cmu_paths() -> dict[str, Path]:
+    return {name: mocap_path("cmu", f"{name}.bvh") for name in ("131_01", "131_02", "131_03")}
+
+
+@pytest.fixture(scope="session")
+def cmu_training(cmu_paths) -> TrainingData:
+    """The right leg of 131_01 + 131_02 (walks)."""
+    return load_training_data([cmu_paths["131_01"], cmu_paths["131_02"]], list(CMU_CHAIN), CMU_END)
+
+
+@pytest.fixture(scope="session")
+def cmu_model(cmu_training) -> IKModel:
+    """A UPM with the paper's parameters, trained once per session on 131_01 + 131_02."""
+    return train_model("cmu", "right_leg", cmu_training, progress=False)
+
+
+@pytest.fixture(scope="session")
+def cmu_solver(cmu_model) -> Solver:
+    return Solver(cmu_model)
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """Frames of 131_03 (hop), never seen in training: raw dofs and true limb-space positions."""
+
+    motion: Motion
+    limb: Limb
+    dofs: np.ndarray  # (n, 9) as stored in the file
+    positions: np.ndarray  # (n, 4, 3): hip, knee, ankle, toe
+
+    @property
+    def targets(self) -> np.ndarray:
+        return self.positions[:, -1, :]
+
+
+@pytest.fixture(scope="session")
+def heldout(cmu_paths, cmu_training) -> HeldOut:
+    motion = read_bvh(cmu_paths["131_03"])
+    limb = Limb.from_motion(motion, list(CMU_CHAIN), CMU_END)
+    # The comparison is only fair if the held-out leg has the training leg's bones.
+    np.testing.assert_allclose(limb.offsets, cmu_training.limb.offsets, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(limb.end_offset, cmu_training.limb.end_offset, rtol=0, atol=1e-9)
+    dofs = limb.raw_dofs(motion)[::HELDOUT_STEP]
+    positions = reference_fk(limb.offsets, limb.end_offset, limb.axes, dofs)
+    return HeldOut(motion, limb, dofs, positions)
+
+
+@pytest.fixture(scope="session")
+def dm_training() -> TrainingData:
+    """The DeepMimic right leg (hip 3 channels, hinge knee 1 channel, ankle 3) from every clip."""
+    return load_training_data(deepmimic_paths(), list(DM_CHAIN), DM_END)
+
+
+@pytest.fixture(scope="session")
+def dm_model(dm_training) -> IKModel:
+    return train_model("deepmimic", "right_leg", dm_training, progress=False)
+
+
+@pytest.fixture(scope="session")
+def dm_solver(dm_model) -> Solver:
+    return Solver(dm_model)
