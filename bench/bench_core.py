@@ -108,7 +108,9 @@ def naturalness(cmu: list[Path]) -> None:
     refine_ccd(free, rest, targets[0], tol, 100, polish=False)
     print(f"## Refine and naturalness: map of {model.posture_map.n_neurons} neurons trained on "
           f"{', '.join(p.name for p in train)}; {len(targets)} held-out frames of {test.name}")
+    frames = NearestFrame(data.limb.forward(data.postures), data.postures)
     methods = {
+        "nearest training frame (reference)": frames.solve,
         "IIK (lookup)": lambda t: solver.solve(t),
         "IIK + refine": lambda t: solver.solve(t, refine=True),
         "CCD from rest, no limits": lambda t: refine_ccd(free, rest, t, tol, 100, polish=False),
@@ -138,6 +140,26 @@ def naturalness(cmu: list[Path]) -> None:
             print(f"  (IIK + refine: {reached:.1f} % of targets within the tolerance "
                   f"{tol:.2g} = 0.01 % of limb length; iterations median {statistics.median(its):.0f}, "
                   f"max {max(its)})")
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    dofs: np.ndarray
+    positions: np.ndarray
+
+
+class NearestFrame:
+    """The plain lookup IIK is measured against: the training frame whose toe is nearest."""
+
+    def __init__(self, positions: np.ndarray, postures: np.ndarray) -> None:
+        from iik_core.nearest import NearestIndex
+
+        self.positions, self.postures = positions, postures
+        self.index = NearestIndex(positions[:, -1])
+
+    def solve(self, target):
+        _, i = self.index.query(target)
+        return Frame(self.postures[i], self.positions[i])
 
 
 def main() -> None:
