@@ -93,7 +93,15 @@ def load_model(path: str | Path) -> IKModel:
 
 def read_metadata(path: str | Path) -> dict:
     """The header metadata only (checksum verified)."""
-    return _split(Path(path).read_bytes())[0]["metadata"]
+    path = Path(path)
+    try:
+        return _split(path.read_bytes())[0]["metadata"]
+    except OSError as err:
+        raise ModelFileError(f"{path}: cannot read ({err.strerror or err})") from None
+    except ModelFileError as err:
+        raise ModelFileError(f"{path}: {err}") from None
+    except (KeyError, TypeError) as err:
+        raise ModelFileError(f"{path}: inconsistent model contents ({err})") from None
 
 
 def _split(raw: bytes) -> tuple[dict, memoryview]:

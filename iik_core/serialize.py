@@ -41,12 +41,7 @@ def batch_to_dicts(limb: Limb, batch: BatchSolution) -> list[dict]:
 
 def _assemble(limb, dofs, positions, quats, error, reachable, neuron, refined, iterations) -> dict:
     joints = [
-        {
-            "name": name,
-            "channels": list(channels),
-            "rotation_deg": dofs[s.start : s.stop],
-            "quaternion_wxyz": quat,
-        }
+        {"name": name, "channels": list(channels), "rotation_deg": dofs[s.start : s.stop], "quaternion_wxyz": quat}
         for name, channels, s, quat in zip(limb.joint_names, limb.channels, limb.dof_slices, quats)
     ]
     return {

@@ -16,6 +16,7 @@ the channel values: the map, the DOF range table and the answers all stay in tha
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -71,15 +72,15 @@ class Limb:
     def n_joints(self) -> int:
         return len(self.joint_names)
 
-    @property
+    @cached_property
     def axes(self) -> tuple[str, ...]:
         return tuple(axes_of(c) for c in self.channels)
 
-    @property
+    @cached_property
     def dof(self) -> int:
         return sum(len(c) for c in self.channels)
 
-    @property
+    @cached_property
     def dof_slices(self) -> tuple[slice, ...]:
         out, start = [], 0
         for c in self.channels:
@@ -87,11 +88,11 @@ class Limb:
             start += len(c)
         return tuple(out)
 
-    @property
+    @cached_property
     def bone_lengths(self) -> np.ndarray:
         return np.linalg.norm(np.vstack([self.offsets[1:], self.end_offset[None]]), axis=1)
 
-    @property
+    @cached_property
     def limb_length(self) -> float:
         return float(self.bone_lengths.sum())
 
@@ -155,7 +156,6 @@ def continuous_dofs(raw: np.ndarray, dof_slices: tuple[slice, ...]) -> np.ndarra
         block = out[:, s]
         if block.shape[0] == 0 or block.shape[1] == 0:
             continue
-        block[0] = nearest_euler(block[0], np.zeros(block.shape[1])) if block.shape[1] != 3 else block[0]
         for t in range(1, block.shape[0]):
             block[t] = nearest_euler(block[t], block[t - 1])
         turns = np.floor((np.median(block, axis=0) + 180.0) / 360.0)

@@ -90,7 +90,9 @@ class Solver:
     def solve_batch(
         self, targets, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
     ) -> BatchSolution:
-        targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
+        targets = np.asarray(targets, dtype=np.float64)
+        if targets.ndim != 2 or targets.shape[1] != 3:
+            raise ValueError(f"targets must have shape (n, 3), got {targets.shape}")
         if not np.all(np.isfinite(targets)):
             raise ValueError("targets must hold finite numbers")
         distances, neurons = self._index.query_batch(targets)

@@ -3,6 +3,9 @@
 The motion-capture clips live beside the project (``../shared/mocap``) and are read in place.
 Their absence is a failure of the test set-up, never a reason to skip.
 
+Test modules never import this file (another conftest further down the tree would shadow the
+name ``conftest``); everything they share comes through fixtures.
+
 Expensive objects (trained models, solvers, the held-out truth) are session-scoped: every
 module that needs the CMU right-leg map trained on 131_01 + 131_02 gets the same one.
 """
@@ -81,6 +84,17 @@ def reference_quaternions(axes, dofs) -> np.ndarray:
         out.append(-q if q[0] < 0 else q)
         start += len(ax)
     return np.array(out)
+
+
+@pytest.fixture(scope="session")
+def mocap_file():
+    """``mocap_file("cmu", "131_01.bvh")``: the clip's path; the test fails when it is missing."""
+    return mocap_path
+
+
+@pytest.fixture(scope="session")
+def deepmimic_files() -> list[Path]:
+    return deepmimic_paths()
 
 
 @pytest.fixture(scope="session")

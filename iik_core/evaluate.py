@@ -1,0 +1,393 @@
+"""``iik eval``: score a model on held-out motion against CCD, FABRIK and ikpy.
+
+For every scored frame of the held-out clips, the truth is the clip's own posture: the limb is
+rebuilt from the held-out file (its own OFFSETs, checked compatible with the model's limb), its
+continuous DOFs are run through forward kinematics, and the true end-effector position (limb
+space) becomes the target. Each method answers that target alone, with no knowledge of the
+frame before it. Per method:
+
+* ``end_effector``: distance from the answer's end effector to the target, % of limb length;
+* ``inner_joints``: distance of each inner joint (the chain joints after the first, before the
+  end effector: knee and ankle for a leg) to the true one, % of limb length, pooled over joints
+  and frames. This is the naturalness measure: a target can be reached by many postures, only
+  the one the person used puts the knee where it was;
+* ``outside_table``: share of DOF values outside the model's DOF range table. Each joint's angles
+  are first put in the representative of the same rotation that lies best in the table (both
+  Euler branches, any multiple of 360°), so no method is charged for a mere change of notation;
+* ``us_per_solve``: the median wall time of one call, microseconds, one target at a time.
+
+Methods: ``iik`` (map lookup), ``iik+refine`` (lookup then the model's limited CCD with
+polishing), ``ccd_free``, ``ccd_limited``, ``fabrik`` and ``ikpy`` (when installed); see
+:mod:`.peers`. Every iterative method gets the same tolerance (the model's default, 0.0001 ×
+limb length) and the same iteration limit.
+
+Heavy imports (the solvers, matplotlib, minisom, ikpy) happen inside the handler, so listing
+the ``iik`` commands stays fast and works without the ``report`` extra.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .cli import UsageError, add_models_dir, models_dir_of, open_model
+
+METHODS = ("iik", "iik+refine", "ccd_free", "ccd_limited", "fabrik", "ikpy")
+DEFAULT_IKPY_FRAMES = 100  # ikpy costs tens of milliseconds a solve
+DEFAULT_MAX_ITERATIONS = 100
+
+
+class EvalUsageError(UsageError, ValueError):
+    """A usage error that ``cli.main`` prints as one line however the CLI module was started.
+
+    (Under ``python -m iik_core.cli`` the running CLI is ``__main__``, whose ``UsageError`` is not
+    the class imported here; it does catch ``ValueError``.)
+    """
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "eval", help="score a model on held-out motion against CCD, FABRIK and ikpy",
+        description="Score a model on held-out BVH clips of its skeleton: for each frame the true "
+                    "end-effector position is the target; every method is compared on end-effector "
+                    "and inner-joint error, DOFs outside the range table and time per solve.",
+    )
+    p.add_argument("model", metavar="S/L")
+    p.add_argument("heldout", nargs="+", type=Path, metavar="HELDOUT.bvh")
+    p.add_argument("--train", nargs="+", type=Path, default=None, metavar="FILE.bvh",
+                   help="report: training data for the UPM vs. SOM comparison "
+                        "(default: the model's training clips, found by sha256)")
+    p.add_argument("--report", type=Path, default=None, metavar="DIR",
+                   help="write the report's PNG pictures into DIR (needs the 'report' extra)")
+    p.add_argument("--json", action="store_true", help="print one JSON document instead of the table")
+    p.add_argument("--frames", type=int, default=None, metavar="N",
+                   help="score at most N held-out frames, evenly spaced (default: every frame)")
+    p.add_argument("--ikpy-frames", type=int, default=DEFAULT_IKPY_FRAMES, metavar="N",
+                   help=f"ikpy scores at most N of those frames, evenly spaced (default {DEFAULT_IKPY_FRAMES}; "
+                        "0 leaves ikpy out)")
+    p.add_argument("--max-iterations", type=int, default=DEFAULT_MAX_ITERATIONS,
+                   help=f"iteration limit of every iterative method (default {DEFAULT_MAX_ITERATIONS})")
+    add_models_dir(p)
+    p.set_defaults(handler=run)
+
+
+# --- held-out data ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class HeldOutClip:
+    path: Path
+    name: str
+    sha256: str
+    frame_time: float
+    dofs: np.ndarray  # (n_frames, dof): continuous postures
+    positions: np.ndarray  # (n_frames, n_joints + 1, 3): limb-space truth, end effector last
+
+    @property
+    def targets(self) -> np.ndarray:
+        return self.positions[:, -1, :]
+
+
+def load_heldout(model, paths) -> tuple[list[HeldOutClip], list[str]]:
+    """Read the held-out clips; warnings for clips that were part of the model's training data."""
+    from .bvh import BVHError, read_bvh
+    from .skeleton import Limb
+
+    limb = model.limb
+    trained = {c.sha256: c.name for c in model.clips}
+    clips, warnings = [], []
+    for path in paths:
+        motion = read_bvh(path)
+        own = Limb.from_motion(motion, list(limb.joint_names), limb.end_effector)
+        limb.check_compatible(own, str(path))
+        if motion.n_frames == 0:
+            raise BVHError(f"{path}: the clip holds no frame")
+        dofs = own.continuous_dofs(motion)
+        clips.append(HeldOutClip(Path(path), Path(path).name, motion.sha256, motion.frame_time,
+                                 dofs, own.forward(dofs)))
+        if motion.sha256 in trained:
+            warnings.append(
+                f"held-out clip {path} is the model's training clip {trained[motion.sha256]} "
+                f"(same sha256 {motion.sha256[:12]}…): its scores measure recall of training data, "
+                "not generalisation to new motion"
+            )
+    return clips, warnings
+
+
+def evenly(count: int, limit: int | None) -> np.ndarray:
+    """At most ``limit`` indices of ``range(count)``, evenly spaced (all when ``limit`` is None)."""
+    if limit is None or limit >= count:
+        return np.arange(count)
+    return np.unique(np.round(np.linspace(0, count - 1, max(limit, 1))).astype(np.int64))
+
+
+# --- scoring ------------------------------------------------------------------------------------
+
+def table_representation(limb, ranges, dofs: np.ndarray) -> np.ndarray:
+    """Each joint's angles in the representative of its rotation that lies best in the table.
+
+    Candidates per joint: the angles as given and the representative nearest the table's middle
+    (:func:`~iik_core.rotations.nearest_euler`: both Euler branches, any multiple of 360°). The
+    second is taken only when it has fewer channels outside the table.
+    """
+    from .rotations import nearest_euler
+
+    dofs = np.array(dofs, dtype=float)
+    lo, hi = ranges.lo, ranges.hi
+    middle = 0.5 * (lo + hi)
+    for s in limb.dof_slices:
+        here = dofs[..., s]
+        other = nearest_euler(here, np.broadcast_to(middle[s], here.shape))
+        bad_here = np.sum((here < lo[s] - 1e-6) | (here > hi[s] + 1e-6), axis=-1)
+        bad_other = np.sum((other < lo[s] - 1e-6) | (other > hi[s] + 1e-6), axis=-1)
+        dofs[..., s] = np.where((bad_other < bad_here)[..., None], other, here)
+    return dofs
+
+
+def _stats(values: np.ndarray) -> dict:
+    values = np.asarray(values, dtype=float).ravel()
+    if values.size == 0:
+        return {"mean": None, "p95": None, "max": None}
+    return {"mean": float(values.mean()), "p95": float(np.percentile(values, 95)), "max": float(values.max())}
+
+
+@dataclass
+class MethodRun:
+    """One method's answers for the scored frames."""
+
+    name: str
+    frames: np.ndarray  # indices into the scored frames
+    dofs: np.ndarray  # (n, dof)
+    positions: np.ndarray  # (n, n_joints + 1, 3)
+    micros: np.ndarray  # (n,) wall time per solve
+    iterations: np.ndarray | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def score(model, run: MethodRun, truth: np.ndarray) -> dict:
+    """The method's figures against ``truth`` ``(n_scored, n_joints + 1, 3)``."""
+    limb = model.limb
+    length = limb.limb_length
+    true = truth[run.frames]
+    ee = np.linalg.norm(run.positions[:, -1] - true[:, -1], axis=-1) / length * 100.0
+    inner_names = list(limb.joint_names[1:])
+    inner = np.linalg.norm(run.positions[:, 1:-1] - true[:, 1:-1], axis=-1) / length * 100.0
+    outside = model.ranges.outside_share(table_representation(limb, model.ranges, run.dofs)) * 100.0
+    tolerance = model.default_tolerance
+    reached = np.linalg.norm(run.positions[:, -1] - true[:, -1], axis=-1) <= tolerance * (1 + 1e-9)
+    out = {
+        "frames": int(len(run.frames)),
+        "end_effector_error_pct": _stats(ee),
+        "inner_joint_error_pct": {
+            **_stats(inner),
+            "joints": {name: _stats(inner[:, i]) for i, name in enumerate(inner_names)},
+        },
+        "dofs_outside_table_pct": float(outside),
+        "us_per_solve_median": float(np.median(run.micros)),
+        "reached_within_tolerance_pct": float(reached.mean() * 100.0),
+    }
+    if run.iterations is not None:
+        out["iterations_median"] = float(np.median(run.iterations))
+    if run.notes:
+        out["notes"] = list(run.notes)
+    return out
+
+
+def _timed(fn, targets: np.ndarray):
+    """``fn(target)`` for every target, with the wall time of each call in microseconds."""
+    fn(targets[0])  # warm-up: compiled kernels, caches
+    results, micros = [], np.empty(len(targets))
+    clock = time.perf_counter_ns
+    for i, target in enumerate(targets):
+        start = clock()
+        results.append(fn(target))
+        micros[i] = (clock() - start) / 1000.0
+    return results, micros
+
+
+def run_methods(model, targets: np.ndarray, max_iterations: int = DEFAULT_MAX_ITERATIONS,
+                ikpy_frames: int | None = DEFAULT_IKPY_FRAMES, log=None) -> dict[str, MethodRun]:
+    """Every available method on every target (ikpy on an evenly spaced subset)."""
+    from .peers import Fabrik, IkpyPeer, ccd, free_kinematics, ikpy_available
+    from .refine import Kinematics
+    from .solver import Solver
+
+    limb, tolerance = model.limb, model.default_tolerance
+    every = np.arange(len(targets))
+    solver = Solver(model)
+    runs: dict[str, MethodRun] = {}
+
+    found, micros = _timed(lambda t: solver.solve(t), targets)
+    runs["iik"] = MethodRun("iik", every, np.array([s.dofs for s in found]),
+                            np.array([s.positions for s in found]), micros)
+    found, micros = _timed(lambda t: solver.solve(t, refine=True, max_iterations=max_iterations), targets)
+    runs["iik+refine"] = MethodRun("iik+refine", every, np.array([s.dofs for s in found]),
+                                   np.array([s.positions for s in found]), micros,
+                                   np.array([s.iterations for s in found]))
+    limited = Kinematics.of(limb, model.ranges)
+    for name, kin in (("ccd_free", free_kinematics(limited)), ("ccd_limited", limited)):
+        found, micros = _timed(lambda t, kin=kin: ccd(kin, t, tolerance, max_iterations), targets)
+        runs[name] = MethodRun(name, every, np.array([r.dofs for r in found]),
+                               np.array([r.positions for r in found]), micros,
+                               np.array([r.iterations for r in found]))
+    fabrik = Fabrik(limb)
+    found, micros = _timed(lambda t: fabrik.solve(t, tolerance, max_iterations), targets)
+    dofs = np.array([r.dofs for r in found])
+    runs["fabrik"] = MethodRun("fabrik", every, dofs, limb.forward(dofs), micros,
+                               np.array([r.iterations for r in found]))
+    if ikpy_frames != 0:
+        if ikpy_available():
+            chosen = evenly(len(targets), ikpy_frames)
+            peer = IkpyPeer(limb)
+            found, micros = _timed(peer.solve, targets[chosen])
+            dofs = np.array(found)
+            notes = []
+            if len(chosen) < len(targets):
+                notes.append(f"ikpy scored on {len(chosen)} of the {len(targets)} frames, evenly spaced "
+                             "(it takes tens of milliseconds a solve; see --ikpy-frames)")
+            runs["ikpy"] = MethodRun("ikpy", chosen, dofs, limb.forward(dofs), micros, notes=notes)
+        elif log is not None:
+            log("ikpy is not installed: the ikpy row is left out (install the 'report' extra: pip install 'iik[report]')")
+    return runs
+
+
+def evaluate(model, clips: list[HeldOutClip], frames: int | None = None,
+             ikpy_frames: int | None = DEFAULT_IKPY_FRAMES, max_iterations: int = DEFAULT_MAX_ITERATIONS,
+             log=None) -> tuple[dict, dict[str, MethodRun], np.ndarray]:
+    """Score every method; returns the JSON-able results, the raw runs and the scored indices."""
+    truth = np.concatenate([c.positions for c in clips])
+    true_dofs = np.concatenate([c.dofs for c in clips])
+    scored = evenly(len(truth), frames)
+    runs = run_methods(model, truth[scored, -1], max_iterations, ikpy_frames, log)
+    methods = {name: score(model, runs[name], truth[scored]) for name in METHODS if name in runs}
+    limb = model.limb
+    results = {
+        "model": model.model_id,
+        "limb_length": limb.limb_length,
+        "inner_joints": list(limb.joint_names[1:]),
+        "tolerance": model.default_tolerance,
+        "max_iterations": int(max_iterations),
+        "heldout": [{"path": str(c.path), "name": c.name, "sha256": c.sha256, "frames": int(len(c.dofs))}
+                    for c in clips],
+        "frames_scored": int(len(scored)),
+        "frames_total": int(len(truth)),
+        "heldout_truth": {
+            "dofs_outside_table_pct": model.ranges.outside_share(
+                table_representation(limb, model.ranges, true_dofs[scored])) * 100.0,
+            "targets_in_reach_grid_pct": float(model.workspace.contains(truth[scored, -1]).mean() * 100.0),
+        },
+        "methods": [name for name in METHODS if name in runs],
+    }
+    results.update(methods)
+    return results, runs, scored
+
+
+# --- output -------------------------------------------------------------------------------------
+
+def _f(value, digits: int = 2) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"
+
+
+def markdown_table(results: dict) -> str:
+    inner = ", ".join(results["inner_joints"]) or "none"
+    lines = [
+        f"| method | frames | end effector mean % | end effector p95 % | inner joints mean % "
+        f"| inner joints p95 % | DOFs outside table % | µs per solve (median) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for name in results["methods"]:
+        m = results[name]
+        ee, ij = m["end_effector_error_pct"], m["inner_joint_error_pct"]
+        time_digits = 0 if m["us_per_solve_median"] >= 100 else 1
+        lines.append(
+            f"| `{name}` | {m['frames']} | {_f(ee['mean'], 3)} | {_f(ee['p95'], 3)} | {_f(ij['mean'])} "
+            f"| {_f(ij['p95'])} | {_f(m['dofs_outside_table_pct'], 1)} | {m['us_per_solve_median']:.{time_digits}f} |"
+        )
+    truth = results["heldout_truth"]
+    names = ", ".join(c["name"] for c in results["heldout"])
+    lines += [
+        "",
+        f"{results['model']} on {names}: {results['frames_scored']} of {results['frames_total']} frames scored; "
+        f"errors in % of the limb length ({results['limb_length']:.4g}); inner joints: {inner}. "
+        f"The held-out truth itself has {truth['dofs_outside_table_pct']:.1f} % of its DOFs outside the table.",
+    ]
+    for name in results["methods"]:
+        for note in results[name].get("notes", []):
+            lines.append(f"Note: {note}.")
+    return "\n".join(lines)
+
+
+def _require_report_extra() -> None:
+    missing = []
+    for module in ("matplotlib", "minisom"):
+        try:
+            __import__(module)
+        except ImportError:
+            missing.append(module)
+    if missing:
+        raise EvalUsageError(
+            f"--report needs the 'report' extra ({', '.join(missing)} not installed): pip install 'iik[report]'"
+        )
+
+
+def run(args) -> int:
+    if args.frames is not None and args.frames < 1:
+        raise EvalUsageError("--frames must be at least 1")
+    if args.ikpy_frames < 0:
+        raise EvalUsageError("--ikpy-frames must not be negative")
+    if args.max_iterations < 0:
+        raise EvalUsageError("--max-iterations must not be negative")
+    if args.report is not None:
+        _require_report_extra()
+        if args.report.exists() and not args.report.is_dir():
+            raise EvalUsageError(f"--report {args.report}: not a directory")
+    for path in list(args.heldout) + list(args.train or []):
+        if not path.is_file():
+            raise EvalUsageError(f"{path}: no such file")
+    try:
+        model = open_model(models_dir_of(args), args.model)
+    except UsageError as err:
+        raise EvalUsageError(str(err)) from None
+    notices: list[str] = []
+
+    def log(message: str) -> None:
+        notices.append(message)
+        print(f"iik eval: {message}", file=sys.stderr, flush=True)
+
+    if args.train and args.report is None:
+        log("--train only feeds the report's UPM vs. SOM picture; without --report it is not used")
+    clips, warnings = load_heldout(model, args.heldout)
+    for warning in warnings:
+        print(f"iik eval: WARNING: {warning}", file=sys.stderr, flush=True)
+    started = time.perf_counter()
+    results, runs, scored = evaluate(model, clips, args.frames, args.ikpy_frames or 0, args.max_iterations, log)
+    results["warnings"] = list(warnings)
+    results["notices"] = notices
+    results["seconds"] = time.perf_counter() - started
+    if args.report is not None:
+        from .report import write_report
+
+        results["report"] = write_report(model, clips, results, runs, scored, args.report,
+                                         train=args.train, log=log, max_iterations=args.max_iterations)
+    if args.json:
+        print(json.dumps(results, allow_nan=False))
+        return 0
+    for warning in warnings:
+        print(f"**WARNING: not a hold-out test.** {warning}.\n")
+    print(markdown_table(results))
+    if args.report is not None:
+        print()
+        print(report_summary(results["report"]))
+    return 0
+
+
+def report_summary(report: dict) -> str:
+    lines = [f"Report pictures in {report['directory']}:"]
+    for figure in report["figures"]:
+        lines.append(f"- {figure['file']}: {figure['summary']}")
+    for note in report.get("notes", []):
+        lines.append(f"Note: {note}")
+    return "\n".join(lines)
