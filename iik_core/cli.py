@@ -25,7 +25,7 @@ from .posture_map import UPMParams
 MODEL_PART = re.compile(r"^[a-z0-9_-]{1,64}$")
 
 
-class UsageError(Exception):
+class UsageError(ValueError):
     """A problem with what the user asked for; printed as one line."""
 
 

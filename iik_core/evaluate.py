@@ -41,14 +41,6 @@ DEFAULT_IKPY_FRAMES = 100  # ikpy costs tens of milliseconds a solve
 DEFAULT_MAX_ITERATIONS = 100
 
 
-class EvalUsageError(UsageError, ValueError):
-    """A usage error that ``cli.main`` prints as one line however the CLI module was started.
-
-    (Under ``python -m iik_core.cli`` the running CLI is ``__main__``, whose ``UsageError`` is not
-    the class imported here; it does catch ``ValueError``.)
-    """
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "eval", help="score a model on held-out motion against CCD, FABRIK and ikpy",
@@ -328,29 +320,26 @@ def _require_report_extra() -> None:
         except ImportError:
             missing.append(module)
     if missing:
-        raise EvalUsageError(
+        raise UsageError(
             f"--report needs the 'report' extra ({', '.join(missing)} not installed): pip install 'iik[report]'"
         )
 
 
 def run(args) -> int:
     if args.frames is not None and args.frames < 1:
-        raise EvalUsageError("--frames must be at least 1")
+        raise UsageError("--frames must be at least 1")
     if args.ikpy_frames < 0:
-        raise EvalUsageError("--ikpy-frames must not be negative")
+        raise UsageError("--ikpy-frames must not be negative")
     if args.max_iterations < 0:
-        raise EvalUsageError("--max-iterations must not be negative")
+        raise UsageError("--max-iterations must not be negative")
     if args.report is not None:
         _require_report_extra()
         if args.report.exists() and not args.report.is_dir():
-            raise EvalUsageError(f"--report {args.report}: not a directory")
+            raise UsageError(f"--report {args.report}: not a directory")
     for path in list(args.heldout) + list(args.train or []):
         if not path.is_file():
-            raise EvalUsageError(f"{path}: no such file")
-    try:
-        model = open_model(models_dir_of(args), args.model)
-    except UsageError as err:
-        raise EvalUsageError(str(err)) from None
+            raise UsageError(f"{path}: no such file")
+    model = open_model(models_dir_of(args), args.model)
     notices: list[str] = []
 
     def log(message: str) -> None:
