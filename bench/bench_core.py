@@ -19,7 +19,6 @@ import numpy as np
 from iik_core.bvh import read_bvh
 from iik_core.model import load_training_data, train_model
 from iik_core.posture_map import UPMParams, train_upm
-from iik_core.refine import Kinematics, refine_ccd
 from iik_core.solver import Solver
 
 LEG = (["RightHip", "RightKnee", "RightAnkle"], "RightToe")
@@ -92,54 +91,29 @@ def timed_each(fn, targets, repeat: int) -> float:
 
 
 def naturalness(cmu: list[Path]) -> None:
+    """The table of ``iik eval`` (same scoring code), plus the plain nearest-training-frame lookup."""
+    from iik_core.evaluate import METHODS, MethodRun, evaluate, load_heldout, markdown_table, score
+
     train, test = cmu[:2], cmu[2]
     data = load_training_data(train, *LEG)
     model = train_model("cmu", "holdout", data, UPMParams())
-    truth_data = load_training_data([test], *LEG)
-    truth = truth_data.limb.forward(truth_data.postures)
-    solver = Solver(model)
-    limb, length = model.limb, model.limb.limb_length
-    tol = model.default_tolerance
-    kin = solver.kinematics
-    free = dataclasses.replace(kin, lo=np.full(limb.dof, -np.inf), hi=np.full(limb.dof, np.inf))
-    rest = np.zeros(limb.dof)
-    targets = truth[:, -1]
-    solver.solve(targets[0], refine=True)
-    refine_ccd(free, rest, targets[0], tol, 100, polish=False)
+    clips, _ = load_heldout(model, [test])
     print(f"## Refine and naturalness: map of {model.posture_map.n_neurons} neurons trained on "
-          f"{', '.join(p.name for p in train)}; {len(targets)} held-out frames of {test.name}")
+          f"{', '.join(p.name for p in train)}; held-out {test.name}")
+    results, runs, scored = evaluate(model, clips, ikpy_frames=0)
+    truth = clips[0].positions[scored]
     frames = NearestFrame(data.limb.forward(data.postures), data.postures)
-    methods = {
-        "nearest training frame (reference)": frames.solve,
-        "IIK (lookup)": lambda t: solver.solve(t),
-        "IIK + refine": lambda t: solver.solve(t, refine=True),
-        "CCD from rest, no limits": lambda t: refine_ccd(free, rest, t, tol, 100, polish=False),
-        "CCD from rest, DOF table": lambda t: refine_ccd(kin, rest, t, tol, 100, polish=False),
-    }
-    print("  | method | end-effector error % (mean / p95) | inner-joint error % (mean / p95) "
-          "| DOFs outside table % | median us |")
-    print("  | --- | --- | --- | --- | --- |")
-    for name, run in methods.items():
-        rows, times = [], []
-        for t in targets:
-            start = time.perf_counter()
-            result = run(t)
-            times.append(time.perf_counter() - start)
-            rows.append((result.dofs, result.positions))
-        dofs = np.array([r[0] for r in rows])
-        positions = np.array([r[1] for r in rows])
-        ee = np.linalg.norm(positions[:, -1] - targets, axis=1) / length * 100
-        inner = np.linalg.norm(positions[:, 1:-1] - truth[:, 1:-1], axis=2).mean(axis=1) / length * 100
-        outside = model.ranges.outside_share(dofs) * 100
-        print(f"  | {name} | {ee.mean():.3f} / {np.percentile(ee, 95):.3f} | "
-              f"{inner.mean():.2f} / {np.percentile(inner, 95):.2f} | {outside:.1f} | "
-              f"{statistics.median(times) * 1e6:.0f} |")
-        if name == "IIK + refine":
-            reached = np.mean(ee <= tol / length * 100 * (1 + 1e-9)) * 100
-            its = [solver.solve(t, refine=True).iterations for t in targets]
-            print(f"  (IIK + refine: {reached:.1f} % of targets within the tolerance "
-                  f"{tol:.2g} = 0.01 % of limb length; iterations median {statistics.median(its):.0f}, "
-                  f"max {max(its)})")
+    found = [frames.solve(t) for t in truth[:, -1]]
+    lookup = MethodRun("nearest_frame", np.arange(len(truth)), np.array([f.dofs for f in found]),
+                       np.array([f.positions for f in found]), np.full(len(found), np.nan))
+    results["nearest_frame"] = score(model, lookup, truth)
+    results["methods"] = ["nearest_frame"] + [m for m in METHODS if m in runs]
+    print(markdown_table(results))
+    refined = results["iik+refine"]
+    print(f"iik+refine: {refined['reached_within_tolerance_pct']:.1f} % of targets within the tolerance "
+          f"({model.default_tolerance:.3g} = 0.01 % of limb length); median iterations "
+          f"{refined['iterations_median']:.0f}; refine time is the iik+refine median minus the iik median.")
+    print("nearest_frame = the training frame whose toe is nearest the target (the reference lookup).")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,7 +131,7 @@ class NearestFrame:
         self.positions, self.postures = positions, postures
         self.index = NearestIndex(positions[:, -1])
 
-    def solve(self, target):
+    def solve(self, target) -> Frame:
         _, i = self.index.query(target)
         return Frame(self.postures[i], self.positions[i])
 
