@@ -10,6 +10,8 @@ points. Query: depth-first with the distance to the splitting plane as the pruni
 """
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -28,25 +30,25 @@ class NearestIndex:
         order, nodes = _build(points, leaf_size)
         self._order = order
         self._points = np.ascontiguousarray(points[order])
-        self._dim, self._split, self._left, self._right, self._start, self._end = nodes
-
-    def _tree(self):
-        return self._points, self._dim, self._split, self._left, self._right, self._start, self._end
+        self._arrays = (self._points, *nodes)
 
     def query(self, target: np.ndarray) -> tuple[float, int]:
         """Distance to and index of the point nearest ``target`` ``(3,)``."""
-        d2, i = _nearest(*self._tree(), np.asarray(target, dtype=np.float64))
-        return float(np.sqrt(d2)), int(self._order[i])
+        d2, i = _nearest(*self._arrays, np.asarray(target, dtype=np.float64))
+        return math.sqrt(d2), int(self._order[i])
 
     def query_batch(self, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distances and indices of the nearest points for ``targets`` ``(m, 3)``."""
         targets = np.ascontiguousarray(targets, dtype=np.float64).reshape(-1, 3)
-        d2, i = _nearest_batch(*self._tree(), targets)
+        d2, i = _nearest_batch(*self._arrays, targets)
         return np.sqrt(d2), self._order[i]
 
     def query_radius(self, target: np.ndarray, radius: float) -> np.ndarray:
         """Indices of every point within ``radius`` of ``target`` (unordered)."""
-        found = _within(*self._tree(), np.asarray(target, dtype=np.float64), float(radius) ** 2)
+        radius = float(radius)
+        # radius * radius, not radius ** 2: the product overflows to inf (every point) where the
+        # power raises OverflowError.
+        found = _within(*self._arrays, np.asarray(target, dtype=np.float64), radius * radius)
         return self._order[found]
 
 

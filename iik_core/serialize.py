@@ -24,18 +24,22 @@ def solution_to_dict(limb: Limb, solution: Solution) -> dict:
 
 
 def batch_to_dicts(limb: Limb, batch: BatchSolution) -> list[dict]:
-    rows = zip(
-        batch.dofs.tolist(),
-        batch.positions.tolist(),
-        batch.quaternions.tolist(),
-        batch.errors.tolist(),
-        batch.reachable.tolist(),
-        batch.neurons.tolist(),
-        batch.iterations.tolist(),
-    )
+    # Column by column: each joint's rotations and quaternions come out of numpy in one
+    # tolist() for the whole batch, so the per-row work is only building the dicts.
+    joint_columns = [
+        [
+            {"name": name, "channels": list(channels), "rotation_deg": rotation, "quaternion_wxyz": quat}
+            for rotation, quat in zip(batch.dofs[:, s].tolist(), batch.quaternions[:, j].tolist())
+        ]
+        for j, (name, channels, s) in enumerate(zip(limb.joint_names, limb.channels, limb.dof_slices))
+    ]
+    refined = batch.refined
     return [
-        _assemble(limb, dofs, positions, quats, error, reachable, neuron, batch.refined, iterations)
-        for dofs, positions, quats, error, reachable, neuron, iterations in rows
+        {"dofs": dofs, "joints": list(joints), "positions": positions, "end_effector": positions[-1],
+         "error": error, "reachable": reachable, "neuron": neuron, "refined": refined, "iterations": iterations}
+        for dofs, joints, positions, error, reachable, neuron, iterations in zip(
+            batch.dofs.tolist(), zip(*joint_columns), batch.positions.tolist(), batch.errors.tolist(),
+            batch.reachable.tolist(), batch.neurons.tolist(), batch.iterations.tolist())
     ]
 
 

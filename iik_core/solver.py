@@ -107,10 +107,11 @@ class Solver:
                           tolerance, max_iterations, int(n))
             for n, t in zip(neurons, targets)
         ]
+        n, joints = len(solved), self.limb.n_joints  # explicit shapes: an empty batch stacks too
         return BatchSolution(
-            np.array([s.dofs for s in solved]).reshape(len(solved), -1),
-            np.array([s.positions for s in solved]).reshape(len(solved), -1, 3),
-            np.array([s.quaternions for s in solved]).reshape(len(solved), -1, 4),
+            np.array([s.dofs for s in solved]).reshape(n, self.limb.dof),
+            np.array([s.positions for s in solved]).reshape(n, joints + 1, 3),
+            np.array([s.quaternions for s in solved]).reshape(n, joints, 4),
             np.array([s.error for s in solved], dtype=np.float64),
             np.array([s.reachable for s in solved], dtype=bool),
             neurons, True, np.array([s.iterations for s in solved], dtype=np.int64),
@@ -175,6 +176,6 @@ def _vector3(value) -> np.ndarray:
     target = np.asarray(value, dtype=np.float64)
     if target.shape != (3,):
         raise ValueError(f"a target needs 3 coordinates, got shape {target.shape}")
-    if not np.all(np.isfinite(target)):
+    if not np.isfinite(target).all():
         raise ValueError("a target must hold finite numbers")
     return target

@@ -1,0 +1,401 @@
+"""Load benchmark of the pose service against the floor of its stack, in one run.
+
+Started here, each as its own process on loopback:
+
+* the service exactly as users start it: ``iik serve`` with default settings and the shipped
+  models (only the port is chosen, so the run does not collide with a server already running);
+* the HTTP floor: a bare FastAPI app (no middleware, no access log) whose one POST validates
+  a 3-vector and answers ``{"ok": true}``;
+* the WebSocket floor: a bare WebSocket echo on the same stack.
+
+Measured:
+
+* HTTP throughput and latency (wrk with a Lua POST script when ``wrk`` is installed, else a
+  raw asyncio keep-alive client), solve vs the no-op, at 1 and 8 connections; rounds alternate
+  between the two servers and the median round is reported, so background load hits both;
+* WebSocket round trip (sequential, one message in flight): one solve vs the echo of the
+  same message, plus the four limbs of one VR frame in one array message; for reference, a
+  bare endpoint in the echo's process that parses, calls the core and encodes (what the
+  answer costs without any of the service's code);
+* a batch of 1,000 targets: the ``Server-Timing`` solve time and the whole HTTP answer
+  (request sent to last byte received).
+
+Usage (from the project root): ``python bench/bench_service.py [--quick]``. Loopback only;
+every loop is bounded and the script stops its servers by itself.
+"""
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+PROJECT = Path(__file__).resolve().parents[1]
+HOST = "127.0.0.1"
+MODEL = "cmu/right_leg"
+TARGET = [1.5, -14.0, 2.0]
+SOLVE_BODY = json.dumps({"target": TARGET})
+FRAME_MODELS = ("cmu/right_leg", "cmu/left_leg", "cmu/right_arm", "cmu/left_arm")
+
+# The issue's figures.
+HTTP_RATIO_MIN = 0.8
+WS_RATIO_MAX = 1.25
+BATCH_SOLVE_MS_MAX = 10.0
+BATCH_WHOLE_MS_MAX = 30.0
+
+
+# --- the floor apps (imported by uvicorn from this file) --------------------------------------
+
+def floor_http_app():
+    from typing import Annotated
+
+    from fastapi import FastAPI
+    from pydantic import BaseModel, Field
+
+    class Target(BaseModel):
+        target: Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=3, max_length=3)]
+
+    app = FastAPI()
+
+    @app.post("/noop")
+    async def noop(body: Target):
+        return {"ok": True}
+
+    return app
+
+
+def floor_ws_app():
+    from fastapi import FastAPI, WebSocket, WebSocketDisconnect
+
+    from iik_core.model_file import load_model
+    from iik_core.serialize import solution_to_dict
+    from iik_core.solver import Solver
+    from service import codec
+
+    skeleton, limb = MODEL.split("/")
+    solver = Solver(load_model(PROJECT / "models" / skeleton / f"{limb}.iikm"))
+    solver.solve(TARGET)  # compile / load the kernels before the first message
+    app = FastAPI()
+
+    @app.websocket("/echo")
+    async def echo(websocket: WebSocket):
+        await websocket.accept()
+        try:
+            while True:
+                await websocket.send_text(await websocket.receive_text())
+        except WebSocketDisconnect:
+            pass
+
+    @app.websocket("/core")
+    async def core_only(websocket: WebSocket):
+        """Not a floor, a reference: the core's cost per answer without any service code."""
+        await websocket.accept()
+        try:
+            while True:
+                request = codec.loads(await websocket.receive_text())
+                result = solution_to_dict(solver.limb, solver.solve(request["target"]))
+                await websocket.send_text(codec.dumps({"id": request["id"], "result": result}).decode())
+        except WebSocketDisconnect:
+            pass
+
+    return app
+
+
+# --- processes -------------------------------------------------------------------------------
+
+@dataclass
+class Process:
+    name: str
+    url: str
+    popen: subprocess.Popen
+    log: Path
+
+    def stop(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.terminate()
+            try:
+                self.popen.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(timeout=5)
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind((HOST, 0))
+        return sock.getsockname()[1]
+
+
+def clean_env() -> dict:
+    """The environment without IIK_* settings: the service runs with its defaults."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("IIK_")}
+
+
+def start(name: str, command: list[str], port: int, logs: Path, cwd: Path) -> Process:
+    log = logs / f"{name}.log"
+    with log.open("wb") as out:
+        popen = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=cwd, env=clean_env())
+    return Process(name, f"http://{HOST}:{port}", popen, log)
+
+
+def start_service(logs: Path) -> Process:
+    port = free_port()
+    iik = Path(sys.executable).with_name("iik")
+    command = [str(iik)] if iik.exists() else [sys.executable, "-m", "iik_core.cli"]
+    return start("service", [*command, "serve", "--port", str(port)], port, logs, PROJECT)
+
+
+def start_floor(name: str, factory: str, logs: Path) -> Process:
+    port = free_port()
+    command = [sys.executable, "-m", "uvicorn", f"bench_service:{factory}", "--factory", "--app-dir",
+               str(Path(__file__).resolve().parent), "--host", HOST, "--port", str(port),
+               "--no-access-log", "--log-level", "warning"]
+    return start(name, command, port, logs, PROJECT)
+
+
+def wait_listening(process: Process, timeout: float = 180.0) -> None:
+    port = int(process.url.rsplit(":", 1)[1])
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if process.popen.poll() is not None:
+            raise SystemExit(f"{process.name} exited early:\n{process.log.read_text(errors='replace')}")
+        try:
+            with socket.create_connection((HOST, port), timeout=1):
+                return
+        except OSError:
+            time.sleep(0.2)
+    raise SystemExit(f"{process.name} did not start listening in {timeout:.0f} s")
+
+
+# --- HTTP load -------------------------------------------------------------------------------
+
+@dataclass
+class Load:
+    rps: float
+    p50_ms: float
+    p99_ms: float
+
+
+WRK_SCRIPT = """wrk.method = "POST"
+wrk.body = '%s'
+wrk.headers["Content-Type"] = "application/json"
+"""
+_UNITS = {"us": 1e-3, "ms": 1.0, "s": 1e3}
+
+
+def wrk_load(url: str, connections: int, seconds: float, script: Path) -> Load:
+    out = subprocess.run(
+        ["wrk", "-t1", f"-c{connections}", f"-d{seconds:.0f}s", "--latency", "-s", str(script), url],
+        capture_output=True, text=True, timeout=seconds + 30,
+    ).stdout
+    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
+
+    def percentile(p: str) -> float:
+        value, unit = re.search(rf"^\s+{p}%\s+([\d.]+)(us|ms|s)\s*$", out, re.M).groups()
+        return float(value) * _UNITS[unit]
+
+    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    if errors:
+        raise SystemExit(f"wrk saw {errors.group(1)} error answers from {url}")
+    return Load(rps, percentile("50"), percentile("99"))
+
+
+async def _client_loop(host: str, port: int, request: bytes, stop_at: float, latencies: list) -> None:
+    reader, writer = await asyncio.open_connection(host, port)
+    try:
+        while time.perf_counter() < stop_at:
+            start_time = time.perf_counter()
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            if not head.startswith(b"HTTP/1.1 200"):
+                raise SystemExit(f"error answer: {head[:80]!r}")
+            length = int(re.search(rb"content-length: (\d+)", head, re.I).group(1))
+            await reader.readexactly(length)
+            latencies.append((time.perf_counter() - start_time) * 1000)
+    finally:
+        writer.close()
+
+
+def asyncio_load(url: str, connections: int, seconds: float, body: str) -> Load:
+    """Fallback when wrk is missing: raw keep-alive HTTP/1.1 on asyncio streams."""
+    host, port, path = re.match(r"http://([^:/]+):(\d+)(/.*)", url).groups()
+    request = (f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
+               f"Content-Length: {len(body)}\r\n\r\n{body}").encode()
+
+    async def run() -> list[float]:
+        latencies: list[float] = []
+        stop_at = time.perf_counter() + seconds
+        await asyncio.gather(*(_client_loop(host, int(port), request, stop_at, latencies) for _ in range(connections)))
+        return latencies
+
+    latencies = asyncio.run(run())
+    latencies.sort()
+    return Load(len(latencies) / seconds, latencies[len(latencies) // 2], latencies[int(len(latencies) * 0.99)])
+
+
+def http_rounds(floor: Process, service: Process, connections: int, seconds: float, rounds: int,
+                work: Path) -> tuple[Load, Load]:
+    urls = (floor.url + "/noop", f"{service.url}/v1/models/{MODEL}/solve")
+    script = work / "post.lua"
+    script.write_text(WRK_SCRIPT % SOLVE_BODY)
+    use_wrk = shutil.which("wrk") is not None
+    results: tuple[list[Load], list[Load]] = ([], [])
+    for _ in range(rounds):
+        for url, out in zip(urls, results):
+            out.append(wrk_load(url, connections, seconds, script) if use_wrk
+                       else asyncio_load(url, connections, seconds, SOLVE_BODY))
+    return _median_round(results[0]), _median_round(results[1])
+
+
+def _median_round(loads: list[Load]) -> Load:
+    return sorted(loads, key=lambda load: load.rps)[len(loads) // 2]
+
+
+# --- WebSocket round trips ---------------------------------------------------------------------
+
+def ws_round_trips(url: str, message: str, count: int, warm_up: int = 300) -> tuple[float, float]:
+    from websockets.sync.client import connect
+
+    with connect(url, compression=None, max_size=None) as ws:
+        for _ in range(warm_up):
+            ws.send(message)
+            ws.recv()
+        times = []
+        for _ in range(count):
+            start_time = time.perf_counter()
+            ws.send(message)
+            answer = ws.recv()
+            times.append((time.perf_counter() - start_time) * 1000)
+    if '"error"' in answer[:200]:
+        raise SystemExit(f"{url} answered an error: {answer[:300]}")
+    times.sort()
+    return times[len(times) // 2], times[int(len(times) * 0.99)]
+
+
+def ws_rounds(echo: Process, service: Process, count: int, rounds: int) -> dict:
+    echo_url = "ws" + echo.url.removeprefix("http") + "/echo"
+    stream_url = "ws" + service.url.removeprefix("http") + "/v1/stream"
+    single = json.dumps({"id": 1, "op": "solve", "model": MODEL, "target": TARGET})
+    frame = json.dumps([{"id": i, "op": "solve", "model": m, "target": TARGET} for i, m in enumerate(FRAME_MODELS)])
+    core_url = "ws" + echo.url.removeprefix("http") + "/core"
+    runs: dict[str, list] = {"echo": [], "core": [], "solve": [], "frame": []}
+    for _ in range(rounds):
+        runs["echo"].append(ws_round_trips(echo_url, single, count))
+        runs["core"].append(ws_round_trips(core_url, single, count))
+        runs["solve"].append(ws_round_trips(stream_url, single, count))
+        runs["frame"].append(ws_round_trips(stream_url, frame, count // 2))
+    return {name: sorted(found)[len(found) // 2] for name, found in runs.items()}  # the median run by p50
+
+
+# --- batch of 1,000 ----------------------------------------------------------------------------
+
+def batch_timings(service: Process, requests: int, warm_up: int = 10) -> dict:
+    import httpx
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    targets = (rng.normal(size=(1000, 3)) * 3.0 + [0.0, -12.0, 1.0]).tolist()
+    body = json.dumps({"targets": targets}).encode()
+    solve_ms, whole_ms = [], []
+    with httpx.Client(base_url=service.url, timeout=60) as client:
+        for i in range(warm_up + requests):
+            start_time = time.perf_counter()
+            response = client.post(f"/v1/models/{MODEL}/solve/batch", content=body,
+                                   headers={"content-type": "application/json"})
+            elapsed = (time.perf_counter() - start_time) * 1000
+            if response.status_code != 200:
+                raise SystemExit(f"batch answered {response.status_code}: {response.text[:300]}")
+            if i >= warm_up:
+                whole_ms.append(elapsed)
+                solve_ms.append(float(response.headers["server-timing"].split("dur=")[1]))
+    return {"solve": _p50_p90(solve_ms), "whole": _p50_p90(whole_ms), "bytes": len(response.content)}
+
+
+def _p50_p90(values: list[float]) -> tuple[float, float]:
+    values = sorted(values)
+    return statistics.median(values), values[int(len(values) * 0.9)]
+
+
+# --- report ----------------------------------------------------------------------------------
+
+def verdict(ok: bool) -> str:
+    return "met" if ok else "NOT met"
+
+
+def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[str]:
+    lines = [f"# iik pose service benchmark ({machine}; HTTP load: {tool})", ""]
+    lines += ["| HTTP POST | connections | requests/s | p50 ms | p99 ms |", "| --- | ---: | ---: | ---: | ---: |"]
+    for connections, (floor, service) in http.items():
+        lines.append(f"| no-op floor | {connections} | {floor.rps:,.0f} | {floor.p50_ms:.3f} | {floor.p99_ms:.3f} |")
+        lines.append(f"| solve | {connections} | {service.rps:,.0f} | {service.p50_ms:.3f} | {service.p99_ms:.3f} |")
+    lines += ["", "| WebSocket round trip | p50 ms | p99 ms |", "| --- | ---: | ---: |"]
+    lines.append(f"| echo floor | {ws['echo'][0]:.3f} | {ws['echo'][1]:.3f} |")
+    lines.append(f"| reference: bare endpoint calling the core (parse, Solver.solve, solution_to_dict, encode) "
+                 f"| {ws['core'][0]:.3f} | {ws['core'][1]:.3f} |")
+    lines.append(f"| solve (one request) | {ws['solve'][0]:.3f} | {ws['solve'][1]:.3f} |")
+    lines.append(f"| four limbs in one array message | {ws['frame'][0]:.3f} | {ws['frame'][1]:.3f} |")
+    lines += ["", "| batch of 1,000 targets | p50 ms | p90 ms |", "| --- | ---: | ---: |"]
+    lines.append(f"| Server-Timing solve | {batch['solve'][0]:.2f} | {batch['solve'][1]:.2f} |")
+    lines.append(f"| whole HTTP answer ({batch['bytes'] / 1e6:.1f} MB) | {batch['whole'][0]:.2f} | {batch['whole'][1]:.2f} |")
+    lines += ["", "Figures (issue 3):"]
+    for connections, (floor, service) in http.items():
+        ratio = service.rps / floor.rps
+        lines.append(f"- HTTP solve throughput / no-op at {connections} connection(s): {ratio:.2f} "
+                     f"(target >= {HTTP_RATIO_MIN}): {verdict(ratio >= HTTP_RATIO_MIN)}")
+    ws_ratio = ws["solve"][0] / ws["echo"][0]
+    lines.append(f"- WebSocket round trip p50 / echo p50: {ws_ratio:.2f} (target <= {WS_RATIO_MAX}): "
+                 f"{verdict(ws_ratio <= WS_RATIO_MAX)}; the bare core endpoint alone: "
+                 f"{ws['core'][0] / ws['echo'][0]:.2f}, the service layer adds {1000 * (ws['solve'][0] - ws['core'][0]):.0f} µs")
+    lines.append(f"- batch of 1,000, Server-Timing p50: {batch['solve'][0]:.2f} ms (target <= {BATCH_SOLVE_MS_MAX:.0f}): "
+                 f"{verdict(batch['solve'][0] <= BATCH_SOLVE_MS_MAX)}")
+    lines.append(f"- batch of 1,000, whole answer p50: {batch['whole'][0]:.2f} ms (target <= {BATCH_WHOLE_MS_MAX:.0f}): "
+                 f"{verdict(batch['whole'][0] <= BATCH_WHOLE_MS_MAX)}")
+    return lines
+
+
+def machine_text() -> str:
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return f"{os.cpu_count()} CPUs, load average {load:.2f} at start, Python {sys.version.split()[0]}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=4.0, help="length of one HTTP load run")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per measurement")
+    parser.add_argument("--round-trips", type=int, default=3000, help="WebSocket round trips per run")
+    parser.add_argument("--batches", type=int, default=50, help="batch requests timed")
+    parser.add_argument("--quick", action="store_true", help="1 round, 2 s runs (a smoke test)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.seconds, args.rounds, args.round_trips, args.batches = 2.0, 1, 1000, 15
+    machine = machine_text()
+    with tempfile.TemporaryDirectory(prefix="iik-bench-") as work_dir:
+        work = Path(work_dir)
+        processes = [start_service(work), start_floor("http-floor", "floor_http_app", work),
+                     start_floor("ws-floor", "floor_ws_app", work)]
+        service, floor, echo = processes
+        try:
+            for process in processes:
+                wait_listening(process)
+            http = {c: http_rounds(floor, service, c, args.seconds, args.rounds, work) for c in (1, 8)}
+            ws = ws_rounds(echo, service, args.round_trips, args.rounds)
+            batch = batch_timings(service, args.batches)
+        finally:
+            for process in processes:
+                process.stop()
+    tool = "wrk" if shutil.which("wrk") else "asyncio client (wrk not installed)"
+    print("\n".join(report(http, ws, batch, tool, machine)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

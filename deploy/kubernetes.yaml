@@ -1,0 +1,81 @@
+# The pose service on Kubernetes: 3 replicas behind one Service.
+#
+#   kubectl apply -f deploy/kubernetes.yaml
+#
+# Replace the image with the one you pushed (built from the project's Dockerfile). Each pod runs
+# one server process; scale with `replicas` (or a HorizontalPodAutoscaler on CPU) rather than
+# `--workers`, so the scheduler spreads the load. Every request and every WebSocket connection
+# is independent of the others: no session affinity is needed.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: iik-pose
+  labels: {app.kubernetes.io/name: iik-pose}
+spec:
+  replicas: 3
+  selector:
+    matchLabels: {app.kubernetes.io/name: iik-pose}
+  strategy:
+    type: RollingUpdate
+    rollingUpdate: {maxUnavailable: 0, maxSurge: 1}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: iik-pose}
+    spec:
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+      terminationGracePeriodSeconds: 30
+      containers:
+        - name: iik
+          image: iik:0.1.0  # your registry's copy of the image
+          imagePullPolicy: IfNotPresent
+          ports:
+            - {name: http, containerPort: 8000}
+          env:
+            - {name: IIK_LOG_LEVEL, value: info}
+            # - {name: IIK_CORS_ORIGINS, value: "https://your-web-client.example"}
+          resources:
+            requests: {cpu: 500m, memory: 384Mi}
+            limits: {cpu: "1", memory: 768Mi}
+          securityContext:
+            allowPrivilegeEscalation: false
+            capabilities: {drop: [ALL]}
+          # The models are loaded and the kernels warmed up before the port opens; on a node
+          # whose CPU differs from the build machine's, numba recompiles once (~30 s).
+          startupProbe:
+            httpGet: {path: /healthz, port: http}
+            periodSeconds: 2
+            failureThreshold: 60
+          readinessProbe:
+            httpGet: {path: /healthz, port: http}
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 2
+          livenessProbe:
+            httpGet: {path: /healthz, port: http}
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: iik-pose
+  labels: {app.kubernetes.io/name: iik-pose}
+spec:
+  # ClusterIP for callers inside the cluster; use LoadBalancer (or an Ingress) to expose it.
+  type: ClusterIP
+  selector: {app.kubernetes.io/name: iik-pose}
+  ports:
+    - {name: http, port: 80, targetPort: http}
+---
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: iik-pose
+spec:
+  minAvailable: 2
+  selector:
+    matchLabels: {app.kubernetes.io/name: iik-pose}

@@ -1,0 +1,124 @@
+"""The FastAPI application: ``create_app(settings)`` and the factory ``app_from_env`` for workers.
+
+No middleware is installed by default: the body limit is enforced where bodies are read, and
+CORS is added only when origins are configured. What the hot path runs is the route itself.
+"""
+from __future__ import annotations
+
+import gc
+import logging
+
+from fastapi import FastAPI
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import Response
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import Request
+
+from . import __version__
+from .errors import ApiError, field_path
+from .registry import ModelRegistry
+from .routes import health, models, solve, stream
+from .settings import Settings
+
+log = logging.getLogger("iik.service")
+
+DESCRIPTION = """Natural-posture inverse kinematics: the posture a limb takes to reach a target,
+learned from motion capture. Every target and position is in the model's limb space (see the
+model detail). Errors are JSON: `{"error": {"code", "message", "fields"?}}`.
+The WebSocket `/v1/stream` takes `{"id", "op": "solve"|"candidates"|"refine", "model": "S/L", ...}`
+or arrays of them."""
+
+
+def create_app(settings: Settings, registry: ModelRegistry | None = None) -> FastAPI:
+    """The service for ``settings``; loads the models unless a ``registry`` is given."""
+    if registry is None:
+        registry = ModelRegistry.load(settings.models_dir)
+    app = FastAPI(title="iik pose service", version=__version__, description=DESCRIPTION)
+    app.state.settings = settings
+    app.state.registry = registry
+    # The compute routes first: routes are matched in order, and they are the hot path.
+    for router in (solve.router, stream.router, models.router, health.router):
+        app.include_router(router)
+    _install_error_handlers(app)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware, allow_origins=list(settings.cors_origins), allow_methods=["GET", "POST"],
+            allow_headers=["*"], expose_headers=["Server-Timing"],
+        )
+    _tune_garbage_collector()
+    return app
+
+
+def _tune_garbage_collector() -> None:
+    """Exclude the start-up heap from collection and collect young objects less often.
+
+    The process holds ~150,000 long-lived objects (the web stack, numba, the models); a batch
+    answer creates tens of thousands of short-lived dicts and lists, which with the default
+    thresholds set off young collections every 700 allocations and, now and then, full ones
+    over the whole heap. Measured on a 1,000-target batch: Server-Timing p50 9.2 ms, p90 63 ms
+    with the defaults; p50 7 ms, p90 7.5 ms frozen with these thresholds. Frozen objects are
+    never scanned (they are never garbage either); the answers' objects are freed by reference
+    counting, so a higher young threshold only delays the collection of rare cyclic garbage.
+    """
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 20, 10)
+
+
+def app_from_env() -> FastAPI:
+    """Factory for ``uvicorn --factory`` and ``iik serve --workers N``: settings from ``IIK_*``.
+
+    The parent process of ``iik serve`` has logged every model already, so workers log only
+    their one-line summary.
+    """
+    settings = Settings.from_env()
+    return create_app(settings, ModelRegistry.load(settings.models_dir, announce=False))
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(ApiError, _api_error)
+    app.add_exception_handler(RequestValidationError, _request_validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(Exception, _unexpected_error)
+
+
+def _json_error(status: int, code: str, message: str, headers: dict | None = None, fields=None) -> Response:
+    return Response(ApiError(status, code, message, fields).body(), status_code=status,
+                    media_type="application/json", headers=headers)
+
+
+async def _api_error(request: Request, exc: ApiError) -> Response:
+    # A refused body may not have been read: closing lets the client start clean.
+    headers = {"Connection": "close"} if exc.status == 413 else None
+    return _json_error(exc.status, exc.code, exc.message, headers, exc.fields)
+
+
+async def _request_validation_error(request: Request, exc: RequestValidationError) -> Response:
+    # FastAPI's own handler echoes the input; ours names the field and the problem only.
+    fields = [{"field": field_path(tuple(e.get("loc", ()))), "message": e.get("msg", "invalid")}
+              for e in exc.errors()[:5]]
+    message = "; ".join(f"{f['field']}: {f['message']}" for f in fields) or "invalid request"
+    return _json_error(422, "invalid_request", message, fields=fields)
+
+
+_CODES = {404: "not_found", 405: "method_not_allowed"}
+
+
+async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+    code = _CODES.get(exc.status_code, "http_error")
+    if exc.status_code == 404:
+        message = f"no route {request.method} {request.url.path[:200]}"
+    elif exc.status_code == 405:
+        message = f"{request.method} is not allowed on {request.url.path[:200]}"
+    else:
+        message = str(exc.detail)[:300]
+    return _json_error(exc.status_code, code, message, headers=getattr(exc, "headers", None))
+
+
+async def _unexpected_error(request: Request, exc: Exception) -> Response:
+    if isinstance(exc, ValidationError):  # a schema problem that escaped a route: still the client's
+        return _json_error(422, "invalid_request", "the request is not valid")
+    log.exception("internal error answering %s %s", request.method, request.url.path[:200])
+    return _json_error(500, "internal_error", "the service failed to answer; the error has been logged")

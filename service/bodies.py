@@ -1,0 +1,84 @@
+"""Reading and validating request bodies (HTTP bodies and WebSocket messages alike).
+
+The routes read their bodies themselves instead of letting FastAPI do it, for three reasons:
+the size limit is enforced while reading (from the declared ``Content-Length`` before a byte
+is read, and by counting for chunked bodies); a batch over the limit is refused before its
+targets are validated; and every problem is reported in the service's own error shape.
+The codec parses (it refuses NaN, Infinity and overflowing numbers outright), pydantic validates.
+"""
+from __future__ import annotations
+
+from pydantic import BaseModel, ValidationError
+from starlette.requests import Request
+
+from . import codec
+from .errors import ApiError, from_validation, invalid_json
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    declared = _declared_length(request.scope)
+    if declared is not None and declared > limit:
+        raise _too_large(f"the body declares {declared} bytes", limit)
+    # Straight from the ASGI receive channel: most bodies arrive in one message, and this
+    # skips the async-generator machinery of Request.stream() on the hot path.
+    receive, chunks, size = request.receive, [], 0
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            raise ApiError(400, "client_disconnected", "the client went away before sending its whole body")
+        chunk = message.get("body", b"")
+        size += len(chunk)
+        if size > limit:
+            raise _too_large(f"the body exceeds {limit} bytes", limit)
+        chunks.append(chunk)
+        if not message.get("more_body", False):
+            return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+
+
+def decode(raw: bytes | str, what: str = "the body"):
+    if not raw or not raw.strip():
+        raise ApiError(422, "invalid_json", f"{what} is empty; send a JSON object")
+    try:
+        return codec.loads(raw)
+    except codec.JSONDecodeError as err:
+        if _non_finite_at(raw, err.pos):
+            raise ApiError(422, "invalid_json", f"{what} holds NaN or Infinity, which are not JSON numbers; "
+                                                "send finite numbers") from None
+        raise invalid_json(err, what) from None
+
+
+def _non_finite_at(raw: bytes | str, pos: int) -> bool:
+    """Whether the parse failed on a NaN / Infinity literal (a common mistake worth naming)."""
+    window = raw[pos : pos + 9]
+    if isinstance(window, bytes):
+        window = window.decode("ascii", "replace")
+    return window.lstrip("-+").startswith(("NaN", "nan", "Infinity", "inf"))
+
+
+def validate(model: type[BaseModel], data, prefix: tuple = ()) -> BaseModel:
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        raise from_validation(err, prefix) from None
+
+
+def check_batch_size(data, limit: int, field: str = "targets") -> None:
+    """413 for an over-long batch, before validating any of its items."""
+    items = data.get(field) if isinstance(data, dict) else data
+    if isinstance(items, list) and len(items) > limit:
+        raise ApiError(413, "batch_too_large", f"{field}: {len(items)} items exceed the batch limit of {limit}")
+
+
+def _declared_length(scope) -> int | None:
+    # Read straight from the ASGI headers: cheaper than building a Headers object per request.
+    for name, value in scope["headers"]:
+        if name == b"content-length":
+            try:
+                return int(value)
+            except ValueError:
+                return None
+    return None
+
+
+def _too_large(what: str, limit: int) -> ApiError:
+    return ApiError(413, "body_too_large", f"{what}; the request body limit is {limit} bytes")

@@ -1,0 +1,156 @@
+"""``iik serve``: run the service with uvicorn (joins ``iik`` through the ``iik.commands`` entry point).
+
+Start-up order, so that every failure is one line before anything is served:
+settings (options over ``IIK_*``) → the models directory exists → the listening socket is bound
+(port in use fails here) → the models are loaded and warmed up, logged one line each →
+uvicorn serves on the already-bound socket. With ``--workers N`` the parent does all of this
+too, so the numerical kernels are compiled (and cached) once, then N worker processes share the
+socket and each loads the models from their files.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import errno
+import inspect
+import logging
+import logging.config
+import os
+import socket
+from pathlib import Path
+
+import uvicorn
+from uvicorn.config import LOGGING_CONFIG, WS_PROTOCOLS
+from uvicorn.supervisors import Multiprocess
+
+from iik_core.cli import UsageError
+
+from .settings import Settings, SettingsError
+
+log = logging.getLogger("iik.service")
+
+APP_FACTORY = "service.app:app_from_env"
+# uvicorn's sans-I/O protocol on `websockets` where this uvicorn has it, else the classic one.
+WS_PROTOCOL = "websockets-sansio" if "websockets-sansio" in WS_PROTOCOLS else "websockets"
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "serve", help="serve the models over HTTP and WebSocket",
+        description="Serve every model under the models directory (REST under /v1, WebSocket /v1/stream, "
+                    "OpenAPI at /docs). Settings not given as options come from IIK_* environment variables.",
+    )
+    p.add_argument("--models-dir", type=Path, default=None,
+                   help="models directory (default: $IIK_MODELS_DIR, else ./models, else the shipped models)")
+    p.add_argument("--host", default=None, help="interface to listen on (default: $IIK_HOST, else 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="TCP port (default: $IIK_PORT, else 8000; 0: any free)")
+    p.add_argument("--workers", type=int, default=None, help="server processes (default: $IIK_WORKERS, else 1)")
+    p.set_defaults(handler=serve)
+
+
+def serve(args: argparse.Namespace) -> int:
+    settings = _settings_of(args)
+    if not settings.models_dir.is_dir():
+        raise UsageError(f"models directory {settings.models_dir} does not exist (set --models-dir or IIK_MODELS_DIR)")
+    logging.config.dictConfig(log_config(settings))
+    sock = bind(settings.host, settings.port)
+    port = sock.getsockname()[1]
+    from .app import create_app  # imported late: `iik --help` need not load the web stack
+    from .registry import ModelRegistry
+
+    registry = ModelRegistry.load(settings.models_dir)
+    if not registry.entries:
+        log.warning("no model could be loaded from %s: the service will list none", settings.models_dir)
+    log.info("iik serve: listening on http://%s:%d (%d worker%s); OpenAPI at /docs", _host_text(settings.host),
+             port, settings.workers, "" if settings.workers == 1 else "s")
+    if settings.workers == 1:
+        return _run_single(settings, create_app(settings, registry), sock)
+    return _run_workers(settings.model_copy(update={"port": port}), sock)
+
+
+def _settings_of(args: argparse.Namespace) -> Settings:
+    try:
+        return Settings.from_env(models_dir=args.models_dir, host=args.host, port=args.port, workers=args.workers)
+    except SettingsError as err:
+        raise UsageError(str(err)) from None
+
+
+def bind(host: str, port: int) -> socket.socket:
+    """The listening socket, bound now so that a port in use is reported before loading models."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    # proto=IPPROTO_TCP matters: asyncio only sets TCP_NODELAY on accepted sockets whose proto
+    # says TCP, and without it Nagle's algorithm adds ~40 ms to every answer.
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as err:
+        sock.close()
+        reason = "the port is in use" if err.errno == errno.EADDRINUSE else (err.strerror or str(err))
+        raise UsageError(f"cannot listen on {_host_text(host)}:{port}: {reason}") from None
+    sock.set_inheritable(True)  # the worker processes serve on it too
+    return sock
+
+
+def uvicorn_config(settings: Settings, app) -> uvicorn.Config:
+    return uvicorn.Config(
+        app,
+        factory=isinstance(app, str),
+        host=settings.host,
+        port=settings.port,
+        workers=settings.workers,
+        log_config=log_config(settings),
+        log_level=settings.log_level,
+        access_log=settings.access_log,
+        # The `websockets` package's implementation, named explicitly: without the dependency
+        # the server should fail at start, not silently serve no WebSocket.
+        ws=WS_PROTOCOL,
+        ws_max_size=settings.ws_hard_limit_bytes,
+        # Answers are ~1.5 kB; compressing each one costs more latency than it saves on a LAN.
+        ws_per_message_deflate=False,
+        lifespan="off",
+        server_header=False,
+    )
+
+
+def _run_single(settings: Settings, app, sock: socket.socket) -> int:
+    server = uvicorn.Server(uvicorn_config(settings, app))
+    server.run(sockets=[sock])
+    return 0 if server.started else 1
+
+
+def _run_workers(settings: Settings, sock: socket.socket) -> int:
+    # The workers are new interpreters: they rebuild these settings from the environment.
+    os.environ.update(settings.to_env())
+    config = uvicorn_config(settings, APP_FACTORY)
+    if "target" in inspect.signature(Multiprocess).parameters:  # older uvicorn releases
+        Multiprocess(config, target=uvicorn.Server(config).run, sockets=[sock]).run()
+    else:
+        Multiprocess(config, sockets=[sock]).run()
+    return 0
+
+
+def log_config(settings: Settings) -> dict:
+    """uvicorn's logging set-up plus our ``iik`` logger on the same handler.
+
+    Without the access log, uvicorn's per-connection WebSocket lines are dropped as well: with
+    many rigs reconnecting they are access logging by another name.
+    """
+    config = copy.deepcopy(LOGGING_CONFIG)
+    config["loggers"]["iik"] = {"handlers": ["default"], "level": settings.log_level.upper(), "propagate": False}
+    if not settings.access_log:
+        config.setdefault("filters", {})["quiet_connections"] = {"()": QuietConnections}
+        config["loggers"]["uvicorn.error"]["filters"] = ["quiet_connections"]
+    return config
+
+
+class QuietConnections(logging.Filter):
+    """Drops uvicorn's one-line-per-WebSocket-connection messages."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.msg if isinstance(record.msg, str) else ""
+        return not (message.startswith('%s - "WebSocket') or message in ("connection open", "connection closed"))
+
+
+def _host_text(host: str) -> str:
+    return f"[{host}]" if ":" in host else host

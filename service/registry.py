@@ -1,0 +1,141 @@
+"""The models the service answers for, loaded once at start-up.
+
+Every ``*.iikm`` file under the models directory is tried. One that cannot be used (corrupt,
+truncated, an unsupported version, a name that is not a valid ``SKELETON/LIMB`` id) is logged
+with its path and the reason and skipped; the others serve.
+
+Each model gets a warm-up (solve, refine, candidates, a refined batch) before the service
+accepts traffic: the numerical kernels are compiled on their first call (or read from numba's
+cache), and that cost belongs to start-up, not to the first user's request.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from iik_core.cli import MODEL_PART
+from iik_core.model import IKModel
+from iik_core.model_file import EXTENSION, ModelFileError, load_model
+from iik_core.serialize import model_detail, model_summary
+from iik_core.solver import Solver
+
+from . import codec
+
+log = logging.getLogger("iik.service")
+
+
+@dataclass(frozen=True)
+class ModelEntry:
+    id: str
+    path: Path
+    model: IKModel
+    solver: Solver
+    summary: dict
+    detail_json: bytes  # the detail answer never changes: encoded once
+
+    @property
+    def limb(self):
+        return self.model.limb
+
+    @property
+    def dof(self) -> int:
+        return self.model.limb.dof
+
+
+@dataclass(frozen=True)
+class Skipped:
+    path: Path
+    reason: str
+
+
+@dataclass
+class ModelRegistry:
+    models_dir: Path
+    entries: dict[str, ModelEntry] = field(default_factory=dict)
+    skipped: list[Skipped] = field(default_factory=list)
+    listing_json: bytes = b'{"models":[]}'
+
+    @classmethod
+    def load(cls, models_dir: str | Path, announce: bool = True) -> "ModelRegistry":
+        """Load every model under ``models_dir``; ``announce`` logs one line per model."""
+        registry = cls(Path(models_dir))
+        started = time.perf_counter()
+        for path in sorted(Path(models_dir).rglob(f"*{EXTENSION}")):
+            registry._add(path)
+        registry.listing_json = codec.dumps({"models": [e.summary for e in registry.entries.values()]})
+        registry._report(time.perf_counter() - started, announce)
+        return registry
+
+    def get(self, model_id: str) -> ModelEntry | None:
+        return self.entries.get(model_id)
+
+    @property
+    def ids(self) -> list[str]:
+        return list(self.entries)
+
+    def _add(self, path: Path) -> None:
+        model_id, problem = _id_of(self.models_dir, path)
+        if problem:
+            self._skip(path, problem)
+            return
+        try:
+            model = load_model(path)
+        except ModelFileError as err:
+            # The message already starts with the path.
+            self._skip(path, str(err).removeprefix(f"{path}: "))
+            return
+        if model.model_id != model_id:
+            self._skip(path, f"the file holds model {model.model_id}, not {model_id} as its path says")
+            return
+        solver = Solver(model)
+        try:
+            _warm_up(solver)
+        except (ValueError, ArithmeticError) as err:
+            self._skip(path, f"the model does not answer a test target ({err})")
+            return
+        self.entries[model_id] = ModelEntry(
+            model_id, path, model, solver, model_summary(model), codec.dumps(model_detail(model))
+        )
+
+    def _skip(self, path: Path, reason: str) -> None:
+        self.skipped.append(Skipped(path, reason))
+        log.warning("skipped model file %s: %s", path, reason)
+
+    def _report(self, seconds: float, announce: bool) -> None:
+        if announce:
+            for entry in self.entries.values():
+                s = entry.summary
+                log.info("loaded model %s: %d DOF, %d neurons, limb length %.4g (%s)",
+                         entry.id, s["dof"], s["neurons"], s["limb_length"], entry.path)
+        log.info("%d model(s) ready from %s in %.1f s, %d file(s) skipped",
+                 len(self.entries), self.models_dir, seconds, len(self.skipped))
+        if announce and not codec.FAST:
+            log.warning("orjson is not installed: answers are encoded with the standard library "
+                        "(a 1,000-target batch takes ~20x longer to encode)")
+
+
+def _id_of(models_dir: Path, path: Path) -> tuple[str, str | None]:
+    """The model id a file's place promises (``DIR/SKELETON/LIMB.iikm``), or why it has none."""
+    relative = path.relative_to(models_dir)
+    if len(relative.parts) != 2:
+        return "", f"not at SKELETON/LIMB{EXTENSION} under the models directory"
+    skeleton, limb = relative.parts[0], relative.name[: -len(EXTENSION)]
+    if not (MODEL_PART.match(skeleton) and MODEL_PART.match(limb)):
+        return "", f"{skeleton}/{limb} is not a valid model id (each part must match [a-z0-9_-]{{1,64}})"
+    return f"{skeleton}/{limb}", None
+
+
+def _warm_up(solver: Solver) -> None:
+    """Call every entry point once, so compilation happens now rather than on a request."""
+    reachable = solver.model.fk_table.end_effectors[0]
+    targets = np.vstack([reachable, reachable + 0.01 * solver.limb.limb_length])
+    solver.solve(reachable)
+    solver.solve(targets[1], refine=True)
+    solver.refine(targets[1], solver.model.posture_map.weights[0])
+    solver.candidates(reachable)
+    solver.solve_batch(targets)
+    solver.solve_batch(targets, refine=True)

@@ -1,0 +1,53 @@
+"""The compute routes: solve, solve/batch, candidates, refine.
+
+Each answers with the core's dicts encoded directly (no response-model validation) and a
+``Server-Timing: solve;dur=<ms>`` header covering the computation and the assembly of the
+answer's dicts.
+"""
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import Response
+
+from .. import codec, compute
+from ..deps import BatchCall, CandidatesCall, RefineCall, SolveCall
+from ..schemas import (
+    BatchRequest, Candidates, CandidatesRequest, RefineRequest, Solution, Solutions, SolveRequest,
+    error_responses, request_body_doc,
+)
+
+router = APIRouter(prefix="/v1/models/{skeleton}/{limb}", tags=["solve"])
+_ERRORS = error_responses(404, 413, 422)
+
+
+def timed_json(body: dict, seconds: float) -> Response:
+    return Response(codec.dumps(body), media_type="application/json",
+                    headers={"Server-Timing": f"solve;dur={seconds * 1000:.3f}"})
+
+
+@router.post("/solve", response_model=Solution, responses=_ERRORS, openapi_extra=request_body_doc(SolveRequest),
+             summary="The natural posture reaching a target")
+async def solve(call: SolveCall) -> Response:
+    body, seconds = await compute.run(compute.solve, call.entry, call.req)
+    return timed_json(body, seconds)
+
+
+@router.post("/solve/batch", response_model=Solutions, responses=_ERRORS,
+             openapi_extra=request_body_doc(BatchRequest), summary="Many targets, answers in order")
+async def solve_batch(call: BatchCall) -> Response:
+    body, seconds = await compute.run(compute.solve_batch, call.entry, call.req)
+    return timed_json(body, seconds)
+
+
+@router.post("/candidates", response_model=Candidates, responses=_ERRORS,
+             openapi_extra=request_body_doc(CandidatesRequest), summary="Distinct postures reaching a target")
+async def candidates(call: CandidatesCall) -> Response:
+    body, seconds = await compute.run(compute.candidates, call.entry, call.req)
+    return timed_json(body, seconds)
+
+
+@router.post("/refine", response_model=Solution, responses=_ERRORS, openapi_extra=request_body_doc(RefineRequest),
+             summary="Refine a given posture onto a target")
+async def refine(call: RefineCall) -> Response:
+    body, seconds = await compute.run(compute.refine, call.entry, call.req)
+    return timed_json(body, seconds)

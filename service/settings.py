@@ -1,0 +1,119 @@
+"""The service's settings: one typed object, read from ``IIK_*`` environment variables.
+
+Every field ``name`` is read from ``IIK_<NAME>`` (upper case). ``iik serve`` options override
+the environment; with ``--workers N`` the options travel to the worker processes through the
+same variables, so a worker builds exactly the settings its parent validated.
+
+We validate with a plain pydantic model rather than pydantic-settings: the mapping is one line
+per field and it keeps the package's dependencies to what it already needs.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+ENV_PREFIX = "IIK_"
+MIB = 1024 * 1024
+
+# The models shipped with the project sit beside the packages (``<project>/models``); they
+# are the default when the current directory has no ``models/`` of its own.
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+
+LogLevel = Literal["critical", "error", "warning", "info", "debug"]
+
+
+class SettingsError(ValueError):
+    """An environment variable (or option) with a value the service cannot use."""
+
+
+def default_models_dir() -> Path:
+    """``./models`` when it exists (the contract's default), else the shipped models."""
+    local = Path("models")
+    if local.is_dir() or not SHIPPED_MODELS_DIR.is_dir():
+        return local
+    return SHIPPED_MODELS_DIR
+
+
+class Settings(BaseModel):
+    """What the service needs to know; see ``docs/service.md`` for the table of variables."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    models_dir: Path = Field(default_factory=default_models_dir, description="directory of SKELETON/LIMB.iikm files")
+    host: str = Field("127.0.0.1", min_length=1, description="interface to listen on")
+    port: Annotated[int, Field(ge=0, le=65535)] = Field(8000, description="TCP port (0: any free port)")
+    workers: Annotated[int, Field(ge=1, le=64)] = Field(1, description="server processes")
+    batch_limit: Annotated[int, Field(ge=1)] = Field(10_000, description="most targets in one batch or WebSocket array")
+    max_body_bytes: Annotated[int, Field(ge=1024)] = Field(8 * MIB, description="largest HTTP request body")
+    ws_max_message_bytes: Annotated[int, Field(ge=1024)] = Field(
+        1 * MIB, description="largest WebSocket message answered; larger ones get an error answer"
+    )
+    cors_origins: tuple[str, ...] = Field((), description="allowed CORS origins (empty: no CORS)")
+    log_level: LogLevel = "info"
+    access_log: bool = Field(False, description="log one line per request (costs throughput)")
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value):
+        # The environment carries a comma-separated list.
+        if isinstance(value, str):
+            return tuple(part.strip() for part in value.split(",") if part.strip())
+        return value
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_level(cls, value):
+        return value.lower() if isinstance(value, str) else value
+
+    @property
+    def ws_hard_limit_bytes(self) -> int:
+        """The transport's own frame limit: past it the connection closes with 1009.
+
+        Messages between the answered limit and this one are read and answered with an error
+        (the connection stays open); the hard limit only protects memory from absurd frames.
+        """
+        return 4 * self.ws_max_message_bytes
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None, **overrides) -> "Settings":
+        """Settings from ``IIK_*`` variables; ``overrides`` (not None) win over the environment."""
+        environ = os.environ if environ is None else environ
+        values = {}
+        for name in cls.model_fields:
+            raw = environ.get(env_name(name))
+            if raw is not None and raw.strip() != "":
+                values[name] = raw.strip()
+        given = {k: v for k, v in overrides.items() if v is not None}
+        values.update(given)
+        try:
+            return cls(**values)
+        except ValidationError as err:
+            raise SettingsError(_describe(err, given)) from None
+
+    def to_env(self) -> dict[str, str]:
+        """The ``IIK_*`` variables that rebuild these settings in another process."""
+        out = {}
+        for name in type(self).model_fields:
+            value = getattr(self, name)
+            if isinstance(value, tuple):
+                value = ",".join(value)
+            elif isinstance(value, bool):
+                value = "true" if value else "false"
+            out[env_name(name)] = str(value)
+        return out
+
+
+def env_name(field: str) -> str:
+    return ENV_PREFIX + field.upper()
+
+
+def _describe(err: ValidationError, options: Mapping) -> str:
+    """Name the option when the bad value came from one, else the environment variable."""
+    problem = err.errors(include_url=False)[0]
+    field = str(problem["loc"][0]) if problem["loc"] else "settings"
+    source = "--" + field.replace("_", "-") if field in options else env_name(field)
+    return f"{source}: {problem['msg']}"

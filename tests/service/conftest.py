@@ -1,0 +1,214 @@
+"""Fixtures for the service tests: a REAL server, reached over loopback.
+
+By default a session starts ``iik serve`` as a subprocess on a free port with its own models
+directory: three shipped model files copied into a temporary directory, plus files that must
+be skipped (a corrupt one, one with an invalid name). Readiness is awaited by polling
+``/healthz``; the server is always terminated at the end, and its log is printed when a test
+failed.
+
+With ``IIK_TEST_SERVER_URL`` set (e.g. to a container), the tests talk to that server instead.
+It must serve the shipped models with default settings. Skipped then, because they read the
+test server's own models directory or log (they use the ``local_server`` fixture):
+``test_start_up_logs_models_and_skipped_files``, ``test_skipped_files_are_not_listed`` and
+``test_no_access_log_by_default``. The tests of the ``iik serve`` command itself (``launch``,
+``run_iik``) still start local processes: they test the command, not the server under test.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+
+from iik_core.model_file import load_model
+from iik_core.solver import Solver
+
+PROJECT = Path(__file__).resolve().parents[2]
+SHIPPED = PROJECT / "models"
+TEST_MODELS = ("cmu/right_leg", "cmu/left_arm", "deepmimic/right_leg")
+REMOTE_URL = os.environ.get("IIK_TEST_SERVER_URL", "").rstrip("/")
+STARTUP_TIMEOUT = 180.0  # a first start on a fresh machine compiles the numerical kernels
+IIK = Path(sys.executable).with_name("iik")
+
+LOCAL_ONLY = "needs the server started by the tests (its models directory and log)"
+
+
+@dataclass
+class Server:
+    url: str
+    process: subprocess.Popen | None = None
+    log_path: Path | None = None
+    models_dir: Path | None = None
+
+    @property
+    def ws_url(self) -> str:
+        return "ws" + self.url.removeprefix("http") + "/v1/stream"
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path else ""
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def iik_command() -> list[str]:
+    return [str(IIK)] if IIK.exists() else [sys.executable, "-m", "iik_core.cli"]
+
+
+def make_models_dir(root: Path) -> Path:
+    models = root / "models"
+    for model_id in TEST_MODELS:
+        skeleton, limb = model_id.split("/")
+        (models / skeleton).mkdir(parents=True, exist_ok=True)
+        shutil.copy(SHIPPED / skeleton / f"{limb}.iikm", models / skeleton / f"{limb}.iikm")
+    # Must be skipped, each with its reason in the log: a truncated file and a bad id.
+    good = (SHIPPED / "cmu" / "left_leg.iikm").read_bytes()
+    (models / "cmu" / "broken.iikm").write_bytes(good[: len(good) // 2])
+    (models / "cmu" / "Bad Name.iikm").write_bytes(good)
+    return models
+
+
+def start_server(models_dir: Path, log_path: Path, *extra: str, env: dict | None = None) -> Server:
+    port = free_port()
+    log = log_path.open("wb")
+    process = subprocess.Popen(
+        [*iik_command(), "serve", "--models-dir", str(models_dir), "--port", str(port), *extra],
+        stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})}, cwd=models_dir.parent,
+    )
+    log.close()
+    server = Server(f"http://127.0.0.1:{port}", process, log_path, models_dir)
+    wait_ready(server)
+    return server
+
+
+def wait_ready(server: Server, timeout: float = STARTUP_TIMEOUT) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if server.process is not None and server.process.poll() is not None:
+            stop_server(server)
+            pytest.fail(f"iik serve exited with {server.process.returncode}:\n{server.log()}")
+        try:
+            if httpx.get(server.url + "/healthz", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    stop_server(server)
+    pytest.fail(f"iik serve was not ready after {timeout:.0f} s:\n{server.log()}")
+
+
+def stop_server(server: Server) -> None:
+    process = server.process
+    if process is None or process.poll() is not None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(timeout=10)
+
+
+@pytest.fixture(scope="session")
+def server(tmp_path_factory, request) -> Server:
+    if REMOTE_URL:
+        remote = Server(REMOTE_URL)
+        wait_ready(remote, timeout=60)
+        yield remote
+        return
+    root = tmp_path_factory.mktemp("service")
+    started = start_server(make_models_dir(root), root / "server.log")
+    yield started
+    stop_server(started)
+    if request.session.testsfailed:
+        sys.stderr.write(f"\n----- iik serve log ({started.log_path}) -----\n{started.log()}\n")
+
+
+@pytest.fixture(scope="session")
+def local_server(server) -> Server:
+    """The server started by the tests (skips when the tests target ``IIK_TEST_SERVER_URL``)."""
+    if server.process is None:
+        pytest.skip(LOCAL_ONLY)
+    return server
+
+
+@pytest.fixture(scope="session")
+def http(server):
+    with httpx.Client(base_url=server.url, timeout=60) as client:
+        yield client
+
+
+@pytest.fixture(scope="session")
+def solvers() -> dict[str, Solver]:
+    """The core, called directly on the same model files the server loaded."""
+    out = {}
+    for model_id in TEST_MODELS:
+        skeleton, limb = model_id.split("/")
+        out[model_id] = Solver(load_model(SHIPPED / skeleton / f"{limb}.iikm"))
+    return out
+
+
+def _assert_same(got, expected, path: str = "answer") -> None:
+    """Equal structure, equal ints/bools/strings, floats equal to 1e-9 relative (JSON round trip)."""
+    if isinstance(expected, dict):
+        assert isinstance(got, dict) and set(got) == set(expected), f"{path}: keys {sorted(got)} != {sorted(expected)}"
+        for key in expected:
+            _assert_same(got[key], expected[key], f"{path}.{key}")
+    elif isinstance(expected, (list, tuple)):
+        assert isinstance(got, list) and len(got) == len(expected), f"{path}: length {len(got)} != {len(expected)}"
+        for i, (g, e) in enumerate(zip(got, expected)):
+            _assert_same(g, e, f"{path}[{i}]")
+    elif isinstance(expected, bool) or expected is None or isinstance(expected, (str, int)) and not isinstance(expected, float):
+        assert got == expected and type(got) is type(expected), f"{path}: {got!r} != {expected!r}"
+    else:
+        assert isinstance(got, (int, float)) and not isinstance(got, bool), f"{path}: {got!r} is not a number"
+        assert abs(got - expected) <= 1e-9 * max(1.0, abs(expected)), f"{path}: {got!r} != {expected!r}"
+
+
+@pytest.fixture(scope="session")
+def assert_same():
+    """``assert_same(server_answer, core_answer)``: the service answers what the core computes."""
+    return _assert_same
+
+
+
+@pytest.fixture
+def test_models_dir(tmp_path) -> Path:
+    """A fresh copy of the test models directory (with the files that must be skipped)."""
+    return make_models_dir(tmp_path)
+
+
+@pytest.fixture
+def launch(tmp_path):
+    """``launch(models_dir, *options, env=...)``: one more ``iik serve``, stopped after the test."""
+    started: list[Server] = []
+
+    def _launch(models_dir: Path, *options: str, env: dict | None = None) -> Server:
+        server = start_server(models_dir, tmp_path / f"server-{len(started)}.log", *options, env=env)
+        started.append(server)
+        return server
+
+    yield _launch
+    for server in started:
+        stop_server(server)
+
+
+@pytest.fixture
+def run_iik(tmp_path):
+    """``run_iik(*args, env=...)``: run ``iik`` to completion (bounded) and return the finished process."""
+
+    def _run(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+        return subprocess.run([*iik_command(), *args], capture_output=True, text=True, timeout=timeout,
+                              cwd=tmp_path, env={**os.environ, **(env or {})})
+
+    return _run
