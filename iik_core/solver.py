@@ -81,11 +81,23 @@ class Solver:
         self, target, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None
     ) -> Solution:
         target = _vector3(target)
-        distance, neuron = self._index.query(target)
+        neuron, distance, reachable = self._lookup(target)
         if refine:
             start = np.clip(self._weights[neuron], self.kinematics.lo, self.kinematics.hi)
             return self._refined(start, target, tolerance, max_iterations, neuron)
-        return self._neuron_solution(neuron, distance, self.model.workspace.contains_one(target))
+        return self._neuron_solution(neuron, distance, reachable)
+
+    def lookup(self, target) -> tuple[int, float, bool]:
+        """The unrefined answer in brief: ``(neuron, end-effector distance, reachable)``.
+
+        For callers that keep each neuron's answer ready-made (a service caching its encoded
+        JSON, say): the rest of the answer is the neuron's FK-table row.
+        """
+        return self._lookup(_vector3(target))
+
+    def _lookup(self, target: np.ndarray) -> tuple[int, float, bool]:
+        distance, neuron = self._index.query(target)
+        return neuron, distance, self.model.workspace.contains_one(target)
 
     def solve_batch(
         self, targets, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,

@@ -31,6 +31,8 @@ INLINE_WORK = 600
 
 
 def solve(entry: ModelEntry, req: SolveRequest) -> dict:
+    if not req.refine:  # the hot path: the neuron's answer is encoded already
+        return entry.neuron_answer(*entry.solver.lookup(req.target))
     solution = entry.solver.solve(req.target, req.refine, req.tolerance, req.max_iterations)
     return solution_to_dict(entry.limb, solution)
 

@@ -20,8 +20,8 @@ import numpy as np
 from iik_core.cli import MODEL_PART
 from iik_core.model import IKModel
 from iik_core.model_file import EXTENSION, ModelFileError, load_model
-from iik_core.serialize import model_detail, model_summary
-from iik_core.solver import Solver
+from iik_core.serialize import batch_to_dicts, model_detail, model_summary
+from iik_core.solver import BatchSolution, Solver
 
 from . import codec
 
@@ -36,6 +36,7 @@ class ModelEntry:
     solver: Solver
     summary: dict
     detail_json: bytes  # the detail answer never changes: encoded once
+    neuron_json: list[tuple] = field(repr=False, default_factory=list)
 
     @property
     def limb(self):
@@ -44,6 +45,13 @@ class ModelEntry:
     @property
     def dof(self) -> int:
         return self.model.limb.dof
+
+    def neuron_answer(self, neuron: int, error: float, reachable: bool) -> dict:
+        """An unrefined Solution from the neuron's ready-encoded posture fields (same JSON as
+        ``solution_to_dict``): answering costs no per-request list building or float formatting."""
+        dofs, joints, positions, end_effector = self.neuron_json[neuron]
+        return {"dofs": dofs, "joints": joints, "positions": positions, "end_effector": end_effector,
+                "error": error, "reachable": reachable, "neuron": neuron, "refined": False, "iterations": 0}
 
 
 @dataclass(frozen=True)
@@ -98,7 +106,8 @@ class ModelRegistry:
             self._skip(path, f"the model does not answer a test target ({err})")
             return
         self.entries[model_id] = ModelEntry(
-            model_id, path, model, solver, model_summary(model), codec.dumps(model_detail(model))
+            model_id, path, model, solver, model_summary(model), codec.dumps(model_detail(model)),
+            _encoded_neurons(model),
         )
 
     def _skip(self, path: Path, reason: str) -> None:
@@ -113,9 +122,6 @@ class ModelRegistry:
                          entry.id, s["dof"], s["neurons"], s["limb_length"], entry.path)
         log.info("%d model(s) ready from %s in %.1f s, %d file(s) skipped",
                  len(self.entries), self.models_dir, seconds, len(self.skipped))
-        if announce and not codec.FAST:
-            log.warning("orjson is not installed: answers are encoded with the standard library "
-                        "(a 1,000-target batch takes ~20x longer to encode)")
 
 
 def _id_of(models_dir: Path, path: Path) -> tuple[str, str | None]:
@@ -127,6 +133,18 @@ def _id_of(models_dir: Path, path: Path) -> tuple[str, str | None]:
     if not (MODEL_PART.match(skeleton) and MODEL_PART.match(limb)):
         return "", f"{skeleton}/{limb} is not a valid model id (each part must match [a-z0-9_-]{{1,64}})"
     return f"{skeleton}/{limb}", None
+
+
+def _encoded_neurons(model: IKModel) -> list[tuple]:
+    """Per neuron, its Solution's posture fields as pre-encoded JSON fragments."""
+    table, weights = model.fk_table, model.posture_map.weights
+    n = len(weights)
+    every = BatchSolution(weights, table.positions, table.quaternions, np.zeros(n), np.zeros(n, dtype=bool),
+                          np.arange(n), False, np.zeros(n, dtype=np.int64))
+    return [
+        tuple(codec.fragment(row[key]) for key in ("dofs", "joints", "positions", "end_effector"))
+        for row in batch_to_dicts(model.limb, every)
+    ]
 
 
 def _warm_up(solver: Solver) -> None:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import socket
 
+import time
+
 import httpx
 import pytest
 
@@ -46,6 +48,10 @@ def test_access_log_can_be_turned_on(launch, test_models_dir):
 
 def test_several_workers_serve(launch, test_models_dir):
     server = launch(test_models_dir, "--workers", "2")
+    # /healthz answers once the first worker is up; wait (bounded) for the parent and both workers.
+    deadline = time.monotonic() + 180
+    while server.log().count("model(s) ready from") < 3 and time.monotonic() < deadline:
+        time.sleep(0.2)
     with httpx.Client(base_url=server.url) as client:
         for _ in range(20):  # new connections are spread over the workers
             answer = client.post("/v1/models/cmu/left_arm/solve", json={"target": [0.0, -7.0, 0.5]},
