@@ -16,6 +16,7 @@ an unrefined one, whether the target lies in the limb's reach grid (:mod:`.works
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,6 +186,16 @@ class Solver:
 
 
 def _vector3(value) -> np.ndarray:
+    if type(value) in (list, tuple) and len(value) == 3:
+        # Plain Python checks: for a 3-list they cost a fraction of numpy's per-call overhead,
+        # and this runs on every single-target request.
+        try:
+            finite = all(math.isfinite(v) for v in value)
+        except TypeError:
+            raise ValueError("a target must hold 3 numbers") from None
+        if not finite:
+            raise ValueError("a target must hold finite numbers")
+        return np.array(value, dtype=np.float64)
     target = np.asarray(value, dtype=np.float64)
     if target.shape != (3,):
         raise ValueError(f"a target needs 3 coordinates, got shape {target.shape}")
