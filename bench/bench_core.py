@@ -103,9 +103,13 @@ def naturalness(cmu: list[Path]) -> None:
     results, runs, scored = evaluate(model, clips, ikpy_frames=0)
     truth = clips[0].positions[scored]
     frames = NearestFrame(data.limb.forward(data.postures), data.postures)
-    found = [frames.solve(t) for t in truth[:, -1]]
+    found, micros = [], []
+    for t in truth[:, -1]:
+        start = time.perf_counter_ns()
+        found.append(frames.solve(t))
+        micros.append((time.perf_counter_ns() - start) / 1000)
     lookup = MethodRun("nearest_frame", np.arange(len(truth)), np.array([f.dofs for f in found]),
-                       np.array([f.positions for f in found]), np.full(len(found), np.nan))
+                       np.array([f.positions for f in found]), np.array(micros))
     results["nearest_frame"] = score(model, lookup, truth)
     results["methods"] = ["nearest_frame"] + [m for m in METHODS if m in runs]
     print(markdown_table(results))
