@@ -215,3 +215,15 @@ def dm_model(dm_training) -> IKModel:
 @pytest.fixture(scope="session")
 def dm_solver(dm_model) -> Solver:
     return Solver(dm_model)
+
+
+# --- command-line options --------------------------------------------------------------------
+
+
+def pytest_addoption(parser) -> None:
+    # Registered here, in the initial conftest, so the option exists whatever paths are given.
+    parser.addoption(
+        "--container", metavar="IMAGE", default=None,
+        help="run the service suite against IMAGE started with podman (see docs/container.md), "
+             "and collect tests/container; e.g. --container localhost/iik:test",
+    )

@@ -6,15 +6,25 @@ be skipped (a corrupt one, one with an invalid name). Readiness is awaited by po
 ``/healthz``; the server is always terminated at the end, and its log is printed when a test
 failed.
 
-With ``IIK_TEST_SERVER_URL`` set (e.g. to a container), the tests talk to that server instead.
-It must serve the shipped models with default settings. Skipped then, because they read the
-test server's own models directory or log (they use the ``local_server`` fixture):
+With ``--container IMAGE`` (docs/container.md) the server under test is that image instead,
+started with podman on the host network and a free port, the same test models directory
+mounted read-only at /models (``IIK_MODELS_DIR=/models``) and ``IIK_HOST=127.0.0.1`` (on the
+host network the default 0.0.0.0 would expose it on every interface of the machine). Its log is
+``podman logs``; the container is removed at the end, whatever happened. Every test runs against
+it, those reading the server's log and models directory (``local_server``) included.
+
+With ``IIK_TEST_SERVER_URL`` set, the tests talk to that server instead. It must serve the
+shipped models with default settings. Skipped then, because they read the test server's own
+models directory or log (they use the ``local_server`` fixture):
 ``test_start_up_logs_models_and_skipped_files``, ``test_skipped_files_are_not_listed`` and
-``test_no_access_log_by_default``. The tests of the ``iik serve`` command itself (``launch``,
-``run_iik``) still start local processes: they test the command, not the server under test.
+``test_no_access_log_by_default``.
+
+In every mode the tests of the ``iik serve`` command itself (``launch``, ``run_iik``) start
+local processes: they test the command, not the server under test.
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import socket
@@ -37,21 +47,45 @@ REMOTE_URL = os.environ.get("IIK_TEST_SERVER_URL", "").rstrip("/")
 STARTUP_TIMEOUT = 180.0  # a first start on a fresh machine compiles the numerical kernels
 IIK = Path(sys.executable).with_name("iik")
 
-LOCAL_ONLY = "needs the server started by the tests (its models directory and log)"
+LOCAL_ONLY = "needs the server started by the tests (its models directory and log), not IIK_TEST_SERVER_URL"
+CONTAINER_MODELS_DIR = Path("/models")  # where the container sees the mounted test models
+PODMAN_HELPERS = PROJECT / "tests" / "container" / "iik_podman.py"
+
+
+def podman_helpers():
+    """tests/container/iik_podman.py (loaded by path: tests/container need not be on sys.path)."""
+    module = sys.modules.get("iik_podman")
+    if module is None:
+        spec = importlib.util.spec_from_file_location("iik_podman", PODMAN_HELPERS)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["iik_podman"] = module  # the container tests' `import iik_podman` finds the same module
+        try:
+            spec.loader.exec_module(module)
+        except BaseException:
+            del sys.modules["iik_podman"]
+            raise
+    return module
 
 
 @dataclass
 class Server:
     url: str
-    process: subprocess.Popen | None = None
+    process: subprocess.Popen | None = None  # a local `iik serve`
     log_path: Path | None = None
-    models_dir: Path | None = None
+    models_dir: Path | None = None  # the models directory as the server sees it (/models in a container)
+    container: str | None = None  # the podman container's name
 
     @property
     def ws_url(self) -> str:
         return "ws" + self.url.removeprefix("http") + "/v1/stream"
 
+    @property
+    def started_by_tests(self) -> bool:
+        return self.process is not None or self.container is not None
+
     def log(self) -> str:
+        if self.container is not None:
+            return podman_helpers().logs(self.container)
         return self.log_path.read_text(errors="replace") if self.log_path else ""
 
 
@@ -92,6 +126,12 @@ def start_server(models_dir: Path, log_path: Path, *extra: str, env: dict | None
 
 
 def wait_ready(server: Server, timeout: float = STARTUP_TIMEOUT) -> None:
+    if server.container is not None:
+        try:
+            podman_helpers().wait_ready(server.url, server.container, timeout)
+        except RuntimeError as err:
+            pytest.fail(str(err))
+        return
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if server.process is not None and server.process.poll() is not None:
@@ -119,25 +159,52 @@ def stop_server(server: Server) -> None:
         process.wait(timeout=10)
 
 
+def container_server(image: str, models_dir: Path, request):
+    """The image as the server under test (see the module's docstring); removed when done."""
+    podman = podman_helpers()
+    problem = podman.problem(image)
+    if problem:
+        pytest.fail(f"--container {image}: {problem}", pytrace=False)
+    name = podman.new_name()
+    port = free_port()
+    try:
+        podman.run_container(image, port, models_dir, env={"IIK_HOST": "127.0.0.1"}, name=name)
+        started = Server(f"http://127.0.0.1:{port}", models_dir=CONTAINER_MODELS_DIR, container=name)
+        wait_ready(started)
+        yield started
+        if request.session.testsfailed:
+            sys.stderr.write(f"\n----- podman logs {name} ({image}) -----\n{started.log()}\n")
+    finally:  # also after a failed start, a failed test or Ctrl-C
+        podman.remove(name)
+
+
 @pytest.fixture(scope="session")
 def server(tmp_path_factory, request) -> Server:
+    image = request.config.getoption("container")
     if REMOTE_URL:
+        if image:
+            pytest.fail("IIK_TEST_SERVER_URL and --container both name a server under test; give one", pytrace=False)
         remote = Server(REMOTE_URL)
         wait_ready(remote, timeout=60)
         yield remote
         return
     root = tmp_path_factory.mktemp("service")
+    if image:
+        yield from container_server(image, make_models_dir(root), request)
+        return
     started = start_server(make_models_dir(root), root / "server.log")
-    yield started
-    stop_server(started)
+    try:
+        yield started
+    finally:
+        stop_server(started)
     if request.session.testsfailed:
         sys.stderr.write(f"\n----- iik serve log ({started.log_path}) -----\n{started.log()}\n")
 
 
 @pytest.fixture(scope="session")
 def local_server(server) -> Server:
-    """The server started by the tests (skips when the tests target ``IIK_TEST_SERVER_URL``)."""
-    if server.process is None:
+    """The server started by the tests, a local process or a container (skips for ``IIK_TEST_SERVER_URL``)."""
+    if not server.started_by_tests:
         pytest.skip(LOCAL_ONLY)
     return server
 

@@ -39,7 +39,7 @@ def test_healthz(http):
 def test_model_listing_matches_core(http, solvers, server):
     listed = {m["id"]: m for m in http.get("/v1/models").json()["models"]}
     assert set(MODELS) <= set(listed)
-    if server.process is not None:  # our own models directory: exactly the loadable files
+    if server.started_by_tests:  # our own models directory: exactly the loadable files
         assert set(listed) == set(MODELS)
     for model_id in MODELS:
         assert listed[model_id] == model_summary(solvers[model_id].model)
