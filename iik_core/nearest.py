@@ -32,9 +32,19 @@ class NearestIndex:
         self._points = np.ascontiguousarray(points[order])
         self._arrays = (self._points, *nodes)
 
+    @property
+    def arrays(self) -> tuple:
+        """The tree's arrays, for compiled callers of :func:`nearest_in` (indices into the
+        tree's own point order; map them back with :attr:`order`)."""
+        return self._arrays
+
+    @property
+    def order(self) -> np.ndarray:
+        return self._order
+
     def query(self, target: np.ndarray) -> tuple[float, int]:
         """Distance to and index of the point nearest ``target`` ``(3,)``."""
-        d2, i = _nearest(*self._arrays, np.asarray(target, dtype=np.float64))
+        d2, i = nearest_in(*self._arrays, np.asarray(target, dtype=np.float64))
         return math.sqrt(d2), int(self._order[i])
 
     def query_batch(self, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -84,7 +94,8 @@ def _build(points: np.ndarray, leaf_size: int):
 
 
 @numba.njit(cache=True)
-def _nearest(points, dim, split, left, right, start, end, t):
+def nearest_in(points, dim, split, left, right, start, end, t):
+    """Squared distance and tree-order index of the point nearest ``t`` (compiled callers)."""
     best, best_i = np.inf, 0
     nodes = np.empty(_STACK, dtype=np.int64)
     bounds = np.empty(_STACK)
@@ -115,7 +126,7 @@ def _nearest_batch(points, dim, split, left, right, start, end, targets):
     d2 = np.empty(m)
     index = np.empty(m, dtype=np.int64)
     for k in range(m):
-        d2[k], index[k] = _nearest(points, dim, split, left, right, start, end, targets[k])
+        d2[k], index[k] = nearest_in(points, dim, split, left, right, start, end, targets[k])
     return d2, index
 
 

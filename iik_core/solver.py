@@ -20,9 +20,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numba
+
 from .model import IKModel
-from .nearest import NearestIndex
+from .nearest import NearestIndex, nearest_in
 from .refine import Kinematics, joint_quaternions, prepare_start, refine_ccd
+from .workspace import contains_in
 
 DEFAULT_MAX_ITERATIONS = 100
 
@@ -76,6 +79,9 @@ class Solver:
         self._table = model.fk_table
         self._weights = model.posture_map.weights
         self._index = NearestIndex(self._table.end_effectors)
+        ws = model.workspace
+        # One compiled call answers a single target: search and reach test together.
+        self._lookup_args = (*self._index.arrays, self._index.order, ws.origin, ws.cell, ws.occupied)
 
     # --- solve -------------------------------------------------------------------------
     def solve(
@@ -97,8 +103,7 @@ class Solver:
         return self._lookup(_vector3(target))
 
     def _lookup(self, target: np.ndarray) -> tuple[int, float, bool]:
-        distance, neuron = self._index.query(target)
-        return neuron, distance, self.model.workspace.contains_one(target)
+        return _lookup_kernel(*self._lookup_args, target)
 
     def solve_batch(
         self, targets, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
@@ -183,6 +188,12 @@ class Solver:
             result.dofs, result.positions, joint_quaternions(self.kinematics, result.dofs),
             result.error, result.error <= tolerance, neuron, True, result.iterations,
         )
+
+
+@numba.njit(cache=True)
+def _lookup_kernel(points, dim, split, left, right, start, end, order, origin, cell, occupied, target):
+    d2, i = nearest_in(points, dim, split, left, right, start, end, target)
+    return order[i], np.sqrt(d2), contains_in(origin, cell, occupied, target)
 
 
 def _vector3(value) -> np.ndarray:

@@ -43,7 +43,7 @@ class Workspace:
 
     def contains_one(self, point: np.ndarray) -> bool:
         """:meth:`contains` for a single point, without numpy's per-call overhead."""
-        return bool(_contains_one(self.origin, self.cell, self.occupied, point))
+        return bool(contains_in(self.origin, self.cell, self.occupied, point))
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Per point ``(..., 3)``: whether it lies in a reachable voxel."""
@@ -56,7 +56,8 @@ class Workspace:
 
 
 @numba.njit(cache=True)
-def _contains_one(origin, cell, occupied, point):
+def contains_in(origin, cell, occupied, point):
+    """Whether ``point`` lies in an occupied voxel (compiled callers)."""
     index = np.empty(3, dtype=np.int64)
     for k in range(3):
         v = np.floor((point[k] - origin[k]) / cell)

@@ -11,8 +11,11 @@ from __future__ import annotations
 from pydantic import BaseModel, ValidationError
 from starlette.requests import Request
 
+import math
+
 from . import codec
 from .errors import ApiError, from_validation, invalid_json
+from .schemas import MAX_MAGNITUDE, SolveRequest
 
 
 async def read_body(request: Request, limit: int) -> bytes:
@@ -56,10 +59,33 @@ def _non_finite_at(raw: bytes | str, pos: int) -> bool:
 
 
 def validate(model: type[BaseModel], data, prefix: tuple = ()) -> BaseModel:
+    if model is SolveRequest:
+        plain = _plain_solve(data)
+        if plain is not None:
+            return plain
     try:
         return model.model_validate(data)
     except ValidationError as err:
         raise from_validation(err, prefix) from None
+
+
+def _plain_solve(data) -> SolveRequest | None:
+    """The most frequent request, ``{"target": [x, y, z]}``, checked by hand (what the schema
+    would accept, and nothing else); ``None`` sends anything else through pydantic.
+
+    It is every frame of a streaming rig: skipping the general validator here is a measurable
+    share of a WebSocket round trip.
+    """
+    if type(data) is not dict or len(data) != 1:
+        return None
+    target = data.get("target")
+    if type(target) is not list or len(target) != 3:
+        return None
+    for v in target:
+        if type(v) is not float and type(v) is not int or abs(v) > MAX_MAGNITUDE or not math.isfinite(v):
+            return None
+    return SolveRequest.model_construct(target=[float(v) for v in target], refine=False, tolerance=None,
+                                        max_iterations=None)
 
 
 def check_batch_size(data, limit: int, field: str = "targets") -> None:

@@ -224,6 +224,6 @@ def pytest_addoption(parser) -> None:
     # Registered here, in the initial conftest, so the option exists whatever paths are given.
     parser.addoption(
         "--container", metavar="IMAGE", default=None,
-        help="run the service suite against IMAGE started with podman (see docs/container.md), "
+        help="run the service suite against IMAGE started with podman (see the README's section on the service image), "
              "and collect tests/container; e.g. --container localhost/iik:test",
     )

@@ -1,4 +1,4 @@
-"""The container tests: collected only with ``--container IMAGE`` (see docs/container.md).
+"""The container tests: collected only with ``--container IMAGE`` (see the README's section on the service image).
 
 Without the option this directory contributes nothing to a test run (the ordinary suite has no
 podman to rely on); with it, a missing podman or image fails the tests, never skips them.

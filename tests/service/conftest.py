@@ -6,7 +6,7 @@ be skipped (a corrupt one, one with an invalid name). Readiness is awaited by po
 ``/healthz``; the server is always terminated at the end, and its log is printed when a test
 failed.
 
-With ``--container IMAGE`` (docs/container.md) the server under test is that image instead,
+With ``--container IMAGE`` (the README's section on the service image) the server under test is that image instead,
 started with podman on the host network and a free port, the same test models directory
 mounted read-only at /models (``IIK_MODELS_DIR=/models``) and ``IIK_HOST=127.0.0.1`` (on the
 host network the default 0.0.0.0 would expose it on every interface of the machine). Its log is
