@@ -201,7 +201,7 @@ def _vector3(value) -> np.ndarray:
         # Plain Python checks: for a 3-list they cost a fraction of numpy's per-call overhead,
         # and this runs on every single-target request.
         try:
-            finite = all(math.isfinite(v) for v in value)
+            finite = math.isfinite(value[0]) and math.isfinite(value[1]) and math.isfinite(value[2])
         except TypeError:
             raise ValueError("a target must hold 3 numbers") from None
         if not finite:

@@ -58,7 +58,7 @@ def _non_finite_at(raw: bytes | str, pos: int) -> bool:
     return window.lstrip("-+").startswith(("NaN", "nan", "Infinity", "inf"))
 
 
-def validate(model: type[BaseModel], data, prefix: tuple = ()) -> BaseModel:
+def validate(model: type[BaseModel], data, prefix: tuple = ()) -> BaseModel | PlainSolve:
     if model is SolveRequest:
         plain = _plain_solve(data)
         if plain is not None:
@@ -69,7 +69,26 @@ def validate(model: type[BaseModel], data, prefix: tuple = ()) -> BaseModel:
         raise from_validation(err, prefix) from None
 
 
-def _plain_solve(data) -> SolveRequest | None:
+class PlainSolve:
+    """A checked ``{"target": [x, y, z]}``: SolveRequest's fields, the options at their defaults.
+
+    A slotted object rather than ``SolveRequest.model_construct``, which costs more than the
+    rest of the request's handling on this path.
+    """
+
+    __slots__ = ("target",)
+    refine = False
+    tolerance = None
+    max_iterations = None
+
+    def __init__(self, target: list[float]) -> None:
+        self.target = target
+
+    def model_dump(self) -> dict:
+        return {"target": self.target, "refine": False, "tolerance": None, "max_iterations": None}
+
+
+def _plain_solve(data) -> PlainSolve | None:
     """The most frequent request, ``{"target": [x, y, z]}``, checked by hand (what the schema
     would accept, and nothing else); ``None`` sends anything else through pydantic.
 
@@ -84,8 +103,7 @@ def _plain_solve(data) -> SolveRequest | None:
     for v in target:
         if type(v) is not float and type(v) is not int or abs(v) > MAX_MAGNITUDE or not math.isfinite(v):
             return None
-    return SolveRequest.model_construct(target=[float(v) for v in target], refine=False, tolerance=None,
-                                        max_iterations=None)
+    return PlainSolve([float(v) for v in target])
 
 
 def check_batch_size(data, limit: int, field: str = "targets") -> None:
