@@ -8,10 +8,10 @@ The codec parses (it refuses NaN, Infinity and overflowing numbers outright), py
 """
 from __future__ import annotations
 
+import math
+
 from pydantic import BaseModel, ValidationError
 from starlette.requests import Request
-
-import math
 
 from . import codec
 from .errors import ApiError, from_validation, invalid_json

@@ -21,6 +21,7 @@ from starlette.concurrency import run_in_threadpool
 from iik_core.serialize import batch_to_dicts, solution_to_dict
 from iik_core.solver import DEFAULT_MAX_ITERATIONS
 
+from .bodies import PlainSolve
 from .errors import ApiError
 from .registry import ModelEntry
 from .schemas import BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
@@ -70,6 +71,8 @@ OPERATIONS: dict[str, tuple[type, Callable[[ModelEntry, object], dict]]] = {
 
 def work_of(req) -> int:
     """Estimated cost of a request in :data:`INLINE_WORK` units."""
+    if type(req) is PlainSolve:  # the frame-rate case first
+        return 1
     if isinstance(req, CandidatesRequest):
         return 20 * req.max_candidates
     iterations = 1

@@ -75,11 +75,13 @@ class Session:
                 f"the message has {len(text)} characters; the limit is {self.settings.ws_max_message_bytes}"))
         try:
             data = decode(text, "the message")
-            if isinstance(data, list):
-                check_batch_size(data, self.settings.batch_limit, "message")
         except ApiError as err:
             return _error(None, err)
-        if isinstance(data, list):
+        if type(data) is list:
+            try:
+                check_batch_size(data, self.settings.batch_limit, "message")
+            except ApiError as err:
+                return _error(None, err)
             jobs = [self.prepare(item) for item in data]
             return codec.dumps(await _answer_all(jobs))
         job = self.prepare(data)
