@@ -144,23 +144,19 @@ class Solver:
             raise ValueError("max_candidates must be at least 1")
         radius = self.model.default_max_distance if max_distance is None else float(max_distance)
         separation = 2.0 * self.model.posture_map.params.radius if separation is None else float(separation)
+        nearest, _, reachable = self._lookup(target)
         near = self._index.query_radius(target, radius)
         if near.size == 0:
-            near = np.array([self._index.query(target)[1]])
+            near = np.array([nearest])
         distance = np.linalg.norm(self._table.end_effectors[near] - target, axis=1)
-        order = np.lexsort((near, distance))
-        chosen: list[int] = []
-        for i in order:
+        chosen: list[int] = []  # positions in near, best first
+        for i in np.lexsort((near, distance)):
             posture = self._weights[near[i]]
-            if all(np.linalg.norm(posture - self._weights[c]) > separation for c in chosen):
-                chosen.append(int(near[i]))
+            if all(np.linalg.norm(posture - self._weights[near[c]]) > separation for c in chosen):
+                chosen.append(int(i))
                 if len(chosen) == max_candidates:
                     break
-        reachable = self.model.workspace.contains_one(target)
-        return [
-            self._neuron_solution(c, float(np.linalg.norm(self._table.end_effectors[c] - target)), reachable)
-            for c in chosen
-        ]
+        return [self._neuron_solution(int(near[i]), float(distance[i]), reachable) for i in chosen]
 
     # --- refine ------------------------------------------------------------------------
     def refine(self, target, dofs, tolerance: float | None = None, max_iterations: int | None = None) -> Solution:
