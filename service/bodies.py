@@ -17,6 +17,13 @@ from . import codec
 from .errors import ApiError, from_validation, invalid_json
 from .schemas import MAX_MAGNITUDE, SolveRequest
 
+# Longest field name or value an error message repeats: past it, a name is cut (with "…"), so a
+# 50,000-character unknown key does not come back in the answer.
+MAX_ECHO = 100
+# Messages of the schemas' own checks, which already say what the value is: the generic
+# "(got an array of 4 items)" the error formatter appends is dropped after them.
+_SELF_DESCRIBING = ("must be a unit quaternion", "must hold exactly 4 numbers")
+
 
 async def read_body(request: Request, limit: int) -> bytes:
     declared = _declared_length(request.scope)
@@ -66,7 +73,21 @@ def validate(model: type[BaseModel], data, prefix: tuple = ()) -> BaseModel | Pl
     try:
         return model.model_validate(data)
     except ValidationError as err:
-        raise from_validation(err, prefix) from None
+        raise _tidy(from_validation(err, prefix)) from None
+
+
+def _tidy(err: ApiError) -> ApiError:
+    """Cap long field names (unknown keys are the client's text) and drop redundant tails."""
+    for problem in err.fields or ():
+        field, message = problem["field"], problem["message"]
+        short_field = field if len(field) <= MAX_ECHO else field[:MAX_ECHO] + "…"
+        short_message = message
+        if message.startswith(_SELF_DESCRIBING) and " (got " in message:
+            short_message = message[: message.rindex(" (got ")]
+        if (short_field, short_message) != (field, message):
+            err.message = err.message.replace(f"{field}: {message}", f"{short_field}: {short_message}", 1)
+            problem["field"], problem["message"] = short_field, short_message
+    return err
 
 
 class PlainSolve:
@@ -80,12 +101,21 @@ class PlainSolve:
     refine = False
     tolerance = None
     max_iterations = None
+    previous = None
+    orientation = None
+    orientation_weight = 1.0
+    hint = None
+    hint_weight = 1.0
+    limb_length = None
 
     def __init__(self, target: list[float]) -> None:
         self.target = target
 
     def model_dump(self) -> dict:
-        return {"target": self.target, "refine": False, "tolerance": None, "max_iterations": None}
+        return {**_SOLVE_DEFAULTS, "target": self.target}
+
+
+_SOLVE_DEFAULTS = {name: getattr(PlainSolve, name) for name in SolveRequest.model_fields if name != "target"}
 
 
 def _plain_solve(data) -> PlainSolve | None:

@@ -5,12 +5,18 @@ plain dicts (built by ``iik_core.serialize``). The routes time these calls for
 ``Server-Timing``: search, refinement and assembling the dicts are inside, parsing and JSON
 encoding are not.
 
+Around the core calls this module does only unit bookkeeping, no IK: with ``limb_length`` the
+request's lengths are scaled into the model's units and the answer's back (:class:`Scale`), and
+a target far outside the limb's reach gets a ``warnings`` entry (a world-space or wrong-unit
+target is the usual cause, and it would otherwise be only a silent ``reachable: false``).
+
 Work that could hold the event loop for more than about a millisecond (big batches, long
 refinements, large candidate searches) is run in the thread pool instead, so one heavy request
 does not delay the answers of every other connection.
 """
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from itertools import chain
@@ -23,43 +29,103 @@ from iik_core.solver import DEFAULT_MAX_ITERATIONS
 
 from .bodies import PlainSolve
 from .errors import ApiError
-from .registry import ModelEntry
-from .schemas import BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
+from .registry import FAR_FACTOR, ModelEntry
+from .schemas import MAX_MAGNITUDE, BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
 
 # Rough cost units (one unrefined solve or one refinement iteration ≈ 1–5 µs each). Above
 # this, the work goes to a thread. A default single refine (≤ 100 iterations) stays inline.
 INLINE_WORK = 600
 
 
-def solve(entry: ModelEntry, req: SolveRequest) -> dict:
-    if not req.refine:  # the hot path: the neuron's answer is encoded already
-        return entry.neuron_answer(*entry.solver.lookup(req.target))
-    solution = entry.solver.solve(req.target, req.refine, req.tolerance, req.max_iterations)
-    return solution_to_dict(entry.limb, solution)
+# --- solve ---------------------------------------------------------------------------------------
 
+def solve(entry: ModelEntry, req: SolveRequest, previous=None, track: bool = False) -> dict:
+    """A Solution; tracked from ``req.previous`` or, for a WebSocket track's frame (``track``),
+    from the track's last dofs ``previous``.
+
+    A track's frame is refined always, tracked when the track has a previous answer: its first
+    frame (or the first after a reset) is the stateless refined answer, so what a track starts
+    from does not depend on the request's ``refine`` flag.
+    """
+    if type(req) is PlainSolve and not track:  # the hot path: the neuron's answer is encoded already
+        return _neuron_answer(entry, req.target)
+    if req.previous is not None:
+        previous = _posture(entry, "previous", req.previous)
+    refined = req.refine or track or previous is not None
+    if not refined and req.orientation is None and req.hint is None and req.limb_length is None:
+        return _neuron_answer(entry, req.target)
+    scale = Scale.of(entry, req.limb_length)
+    target = scale.point(req.target, "target")
+    solution = entry.solver.solve(
+        target, refined, scale.distance(req.tolerance), req.max_iterations,
+        orientation=req.orientation, orientation_weight=req.orientation_weight,
+        hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight, previous=previous,
+    )
+    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution))
+
+
+def _neuron_answer(entry: ModelEntry, target) -> dict:
+    answer = entry.neuron_answer(*entry.solver.lookup(target))
+    x, y, z = target
+    if x * x + y * y + z * z > entry.far_squared:  # one compare on the hot path
+        answer["warnings"] = [far_warning(entry, target, IDENTITY)]
+    return answer
+
+
+# --- batch -----------------------------------------------------------------------------------
 
 def solve_batch(entry: ModelEntry, req: BatchRequest) -> dict:
-    if not req.targets:
+    count = len(req.targets)
+    orientations = _per_target(req.orientations, "orientations", count)
+    hints = _per_target(req.hints, "hints", count)
+    previous = None
+    if req.previous is not None:
+        if not req.sequence:
+            raise _invalid("previous", "only applies with \"sequence\": true (the frame the sequence moves on from)")
+        previous = _posture(entry, "previous", req.previous)
+    if not count:
         return {"solutions": []}  # the core's refined batch cannot stack zero answers
-    targets = _stack(req.targets)
-    batch = entry.solver.solve_batch(targets, req.refine, req.tolerance, req.max_iterations)
-    return {"solutions": batch_to_dicts(entry.limb, batch)}
+    scale = Scale.of(entry, req.limb_length)
+    targets = scale.points(_stack(req.targets), "targets")
+    if hints is not None:
+        hints = [scale.point(h, f"hints[{i}]") for i, h in enumerate(hints)]
+    batch = entry.solver.solve_batch(
+        targets, req.refine, scale.distance(req.tolerance), req.max_iterations,
+        orientations=orientations, hints=hints, orientation_weight=req.orientation_weight,
+        hint_weight=req.hint_weight, sequence=req.sequence, previous=previous,
+    )
+    solutions = batch_to_dicts(entry.limb, batch)
+    scale.answers(solutions)
+    far = np.flatnonzero(np.einsum("ij,ij->i", targets, targets) > entry.far_squared)
+    for i in far.tolist():
+        solutions[i]["warnings"] = [far_warning(entry, req.targets[i], scale)]
+    return {"solutions": solutions}
 
+
+# --- candidates and refine -------------------------------------------------------------------
 
 def candidates(entry: ModelEntry, req: CandidatesRequest) -> dict:
-    found = entry.solver.candidates(req.target, req.max_candidates, req.max_distance)
-    return {"candidates": [solution_to_dict(entry.limb, s) for s in found]}
+    scale = Scale.of(entry, req.limb_length)
+    target = scale.point(req.target, "target")
+    found = entry.solver.candidates(
+        target, req.max_candidates, scale.distance(req.max_distance),
+        orientation=req.orientation, orientation_weight=req.orientation_weight,
+        hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight,
+    )
+    answer = {"candidates": scale.answers([solution_to_dict(entry.limb, s) for s in found])}
+    return _warn_if_far(entry, scale, target, req.target, answer)
 
 
 def refine(entry: ModelEntry, req: RefineRequest) -> dict:
-    if len(req.dofs) != entry.dof:
-        raise ApiError(
-            422, "invalid_request",
-            f"dofs: model {entry.id} has {entry.dof} DOF, got {len(req.dofs)} values",
-            [{"field": "dofs", "message": f"must hold {entry.dof} numbers, got {len(req.dofs)}"}],
-        )
-    solution = entry.solver.refine(req.target, req.dofs, req.tolerance, req.max_iterations)
-    return solution_to_dict(entry.limb, solution)
+    dofs = _posture(entry, "dofs", req.dofs)
+    scale = Scale.of(entry, req.limb_length)
+    target = scale.point(req.target, "target")
+    solution = entry.solver.refine(
+        target, dofs, scale.distance(req.tolerance), req.max_iterations,
+        orientation=req.orientation, orientation_weight=req.orientation_weight,
+        hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight,
+    )
+    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution))
 
 
 OPERATIONS: dict[str, tuple[type, Callable[[ModelEntry, object], dict]]] = {
@@ -69,6 +135,123 @@ OPERATIONS: dict[str, tuple[type, Callable[[ModelEntry, object], dict]]] = {
 }
 
 
+# --- scale and warnings ------------------------------------------------------------------------
+
+class Scale:
+    """Lengths between the caller's units (``limb_length``) and the model's.
+
+    ``to_model`` = model limb length / caller's limb length. Targets, hints, ``tolerance`` and
+    ``max_distance`` are multiplied by it on the way in; positions, end effectors and errors
+    are divided on the way out. Angles (dofs, orientations) do not change with size.
+    """
+
+    __slots__ = ("to_model", "to_caller", "caller_length")
+
+    def __init__(self, model_length: float, caller_length: float | None) -> None:
+        self.caller_length = caller_length
+        if caller_length is None or caller_length == model_length:
+            self.to_model = self.to_caller = None
+        else:
+            self.to_model = model_length / caller_length
+            self.to_caller = caller_length / model_length
+
+    @classmethod
+    def of(cls, entry: ModelEntry, caller_length: float | None) -> "Scale":
+        return IDENTITY if caller_length is None else cls(entry.limb.limb_length, caller_length)
+
+    def point(self, value, field: str):
+        if value is None or self.to_model is None:
+            return value
+        scaled = [v * self.to_model for v in value]
+        if not all(abs(v) <= MAX_MAGNITUDE for v in scaled):
+            raise self._overflow(field)
+        return scaled
+
+    def points(self, values: np.ndarray, field: str) -> np.ndarray:
+        if self.to_model is None:
+            return values
+        scaled = values * self.to_model
+        if not np.all(np.abs(scaled) <= MAX_MAGNITUDE):
+            raise self._overflow(field)
+        return scaled
+
+    def distance(self, value: float | None) -> float | None:
+        if value is None or self.to_model is None:
+            return value
+        return min(value * self.to_model, MAX_MAGNITUDE)
+
+    def answer(self, solution: dict) -> dict:
+        """One Solution dict's lengths back in the caller's units (in place)."""
+        k = self.to_caller
+        if k is not None:
+            positions = [[x * k, y * k, z * k] for x, y, z in solution["positions"]]
+            solution["positions"], solution["end_effector"] = positions, positions[-1]
+            solution["error"] = solution["error"] * k
+        return solution
+
+    def answers(self, solutions: list[dict]) -> list[dict]:
+        if self.to_caller is not None:
+            for solution in solutions:
+                self.answer(solution)
+        return solutions
+
+    def _overflow(self, field: str) -> ApiError:
+        return _invalid("limb_length", f"{self.caller_length:g} puts {field} beyond ±{MAX_MAGNITUDE:g} model units "
+                                       "once scaled to the model's limb length")
+
+
+IDENTITY = Scale(1.0, None)
+
+
+def far_warning(entry: ModelEntry, caller_target, scale: Scale) -> str:
+    """Why a target far outside the limb's reach is probably in another space or unit."""
+    model_length = entry.limb.limb_length
+    distance = math.sqrt(sum(v * v for v in caller_target))
+    if scale.caller_length is None:
+        return (f"the target is {distance:.4g} from the limb's first joint, {distance / model_length:.1f} times "
+                f"the model's limb length of {model_length:.4g}: far outside the limb's reach. Is it in limb space "
+                "(the first joint at the origin) and in the model's units?")
+    return (f"the target is {distance:.4g} from the limb's first joint, {distance / scale.caller_length:.1f} times "
+            f"the limb_length of {scale.caller_length:.4g} you gave: far outside the limb's reach. Is it in limb "
+            f"space (the first joint at the origin) and in the same units as limb_length? (The model's own limb "
+            f"length is {model_length:.4g} in its units.)")
+
+
+def _finish(entry: ModelEntry, scale: Scale, model_target, caller_target, solution: dict) -> dict:
+    return _warn_if_far(entry, scale, model_target, caller_target, scale.answer(solution))
+
+
+def _warn_if_far(entry: ModelEntry, scale: Scale, model_target, caller_target, answer: dict) -> dict:
+    x, y, z = model_target
+    if x * x + y * y + z * z > entry.far_squared:
+        answer["warnings"] = [far_warning(entry, caller_target, scale)]
+    return answer
+
+
+# --- checks that need the model or the whole body -----------------------------------------------
+
+def _posture(entry: ModelEntry, field: str, dofs: list[float]) -> list[float]:
+    if len(dofs) != entry.dof:
+        raise ApiError(
+            422, "invalid_request",
+            f"{field}: model {entry.id} has {entry.dof} DOF, got {len(dofs)} values",
+            [{"field": field, "message": f"must hold {entry.dof} numbers, got {len(dofs)}"}],
+        )
+    return dofs
+
+
+def _per_target(values: list | None, field: str, count: int) -> list | None:
+    if values is not None and len(values) != count:
+        raise _invalid(field, f"must hold one entry per target ({count}), got {len(values)}")
+    return values
+
+
+def _invalid(field: str, problem: str) -> ApiError:
+    return ApiError(422, "invalid_request", f"{field}: {problem}", [{"field": field, "message": problem}])
+
+
+# --- running -----------------------------------------------------------------------------------
+
 def work_of(req) -> int:
     """Estimated cost of a request in :data:`INLINE_WORK` units."""
     if type(req) is PlainSolve:  # the frame-rate case first
@@ -76,7 +259,8 @@ def work_of(req) -> int:
     if isinstance(req, CandidatesRequest):
         return 20 * req.max_candidates
     iterations = 1
-    if isinstance(req, RefineRequest) or getattr(req, "refine", False):
+    if (isinstance(req, RefineRequest) or req.refine or req.previous is not None
+            or isinstance(req, BatchRequest) and req.sequence):
         iterations = DEFAULT_MAX_ITERATIONS if req.max_iterations is None else max(req.max_iterations, 1)
     count = len(req.targets) if isinstance(req, BatchRequest) else 1
     return count * iterations

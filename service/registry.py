@@ -4,13 +4,15 @@ Every ``*.iikm`` file under the models directory is tried. One that cannot be us
 truncated, an unsupported version, a name that is not a valid ``SKELETON/LIMB`` id) is logged
 with its path and the reason and skipped; the others serve.
 
-Each model gets a warm-up (solve, refine, candidates, a refined batch) before the service
-accepts traffic: the numerical kernels are compiled on their first call (or read from numba's
-cache), and that cost belongs to start-up, not to the first user's request.
+Each model gets a warm-up (every entry point, with and without orientation, hint and
+``previous``, a tracked sequence) before the service accepts traffic: the numerical kernels
+are compiled on their first call (or read from numba's cache), and that cost belongs to
+start-up, not to the first user's request.
 """
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +29,10 @@ from . import codec
 
 log = logging.getLogger("iik.service")
 
+# A target farther than this many limb lengths from the first joint gets a warning: it is most
+# likely in world space or in other units, not a pose the limb could take.
+FAR_FACTOR = 1.5
+
 
 @dataclass(frozen=True)
 class ModelEntry:
@@ -37,6 +43,7 @@ class ModelEntry:
     summary: dict
     detail_json: bytes  # the detail answer never changes: encoded once
     neuron_json: list[tuple] = field(repr=False, default_factory=list)
+    far_squared: float = math.inf  # (FAR_FACTOR × limb length)², compared with a target's squared norm
 
     @property
     def limb(self):
@@ -49,9 +56,11 @@ class ModelEntry:
     def neuron_answer(self, neuron: int, error: float, reachable: bool) -> dict:
         """An unrefined Solution from the neuron's ready-encoded posture fields (same JSON as
         ``solution_to_dict``): answering costs no per-request list building or float formatting."""
-        dofs, joints, positions, end_effector = self.neuron_json[neuron]
+        dofs, joints, positions, end_effector, orientation = self.neuron_json[neuron]
         return {"dofs": dofs, "joints": joints, "positions": positions, "end_effector": end_effector,
-                "error": error, "reachable": reachable, "neuron": neuron, "refined": False, "iterations": 0}
+                "end_effector_orientation_wxyz": orientation, "error": error, "reachable": reachable,
+                "neuron": neuron, "refined": False, "iterations": 0, "orientation_error_deg": None,
+                "tracked": False}
 
 
 @dataclass(frozen=True)
@@ -107,7 +116,7 @@ class ModelRegistry:
             return
         self.entries[model_id] = ModelEntry(
             model_id, path, model, solver, model_summary(model), codec.dumps(model_detail(model)),
-            _encoded_neurons(model),
+            _encoded_neurons(model), (FAR_FACTOR * model.limb.limb_length) ** 2,
         )
 
     def _skip(self, path: Path, reason: str) -> None:
@@ -139,21 +148,36 @@ def _encoded_neurons(model: IKModel) -> list[tuple]:
     """Per neuron, its Solution's posture fields as pre-encoded JSON fragments."""
     table, weights = model.fk_table, model.posture_map.weights
     n = len(weights)
-    every = BatchSolution(weights, table.positions, table.quaternions, np.zeros(n), np.zeros(n, dtype=bool),
-                          np.arange(n), False, np.zeros(n, dtype=np.int64))
-    return [
-        tuple(codec.fragment(row[key]) for key in ("dofs", "joints", "positions", "end_effector"))
-        for row in batch_to_dicts(model.limb, every)
-    ]
+    every = BatchSolution(
+        dofs=weights, positions=table.positions, quaternions=table.quaternions, errors=np.zeros(n),
+        reachable=np.zeros(n, dtype=bool), neurons=np.arange(n), refined=False,
+        iterations=np.zeros(n, dtype=np.int64), orientations=table.orientations,
+        orientation_errors=np.full(n, np.nan), tracked=False,
+    )
+    keys = ("dofs", "joints", "positions", "end_effector", "end_effector_orientation_wxyz")
+    return [tuple(codec.fragment(row[key]) for key in keys) for row in batch_to_dicts(model.limb, every)]
 
 
 def _warm_up(solver: Solver) -> None:
-    """Call every entry point once, so compilation happens now rather than on a request."""
-    reachable = solver.model.fk_table.end_effectors[0]
+    """Call every entry point once, in each of its forms, so that compilation happens now
+    rather than on a request."""
+    table = solver.model.fk_table
+    reachable = table.end_effectors[0]
     targets = np.vstack([reachable, reachable + 0.01 * solver.limb.limb_length])
+    orientation, hint = table.orientations[0], table.positions[0, 1]
+    start = solver.model.posture_map.weights[0]
+    six_dof = {"orientation": orientation, "hint": hint}
     solver.solve(reachable)
     solver.solve(targets[1], refine=True)
-    solver.refine(targets[1], solver.model.posture_map.weights[0])
+    solver.solve(targets[1], refine=True, **six_dof)
+    solver.solve(targets[1], previous=start)
+    solver.solve(targets[1], previous=start, **six_dof)
+    solver.refine(targets[1], start)
+    solver.refine(targets[1], start, **six_dof)
     solver.candidates(reachable)
+    solver.candidates(reachable, **six_dof)
     solver.solve_batch(targets)
     solver.solve_batch(targets, refine=True)
+    solver.solve_batch(targets, refine=True, orientations=[orientation, None], hints=[None, hint])
+    solver.solve_batch(targets, sequence=True)
+    solver.solve_batch(targets, sequence=True, previous=start, orientations=[orientation, orientation])

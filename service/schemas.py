@@ -7,67 +7,148 @@ finite, and within ``MAX_MAGNITUDE``; unknown fields are refused, so a typo such
 Answers are *documented* with these models (OpenAPI at ``/docs``) but are not validated through
 them at run time: the core already builds the contract's dicts, and the routes encode those
 directly (a batch of 1,000 solutions validated into models would cost more than solving it).
+
+Checks that need the model (``dofs`` / ``previous`` against its DOF count) or the whole body
+(``orientations`` / ``hints`` against the number of targets) are made in :mod:`.compute`.
 """
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic_core import PydanticCustomError
 
 # Coordinates far beyond any limb only overflow distances into infinity; refusing them keeps
 # every answer finite. 1e9 is beyond any capture unit (metres, centimetres, millimetres).
 MAX_MAGNITUDE = 1e9
 MAX_ITERATIONS = 10_000
 MAX_CANDIDATES = 64
+# The core's own tolerance on a quaternion's norm: refusing here names the field in the 422.
+UNIT_NORM_TOLERANCE = 1e-3
+
+
+def _unit_quaternion(value: list[float]) -> list[float]:
+    # Checked here rather than with min/max_length so that the message says what a quaternion is.
+    if len(value) != 4:
+        raise PydanticCustomError("quaternion_length", "must hold exactly 4 numbers [w, x, y, z], got {count}",
+                                  {"count": len(value)})
+    norm = math.sqrt(sum(v * v for v in value))
+    if abs(norm - 1.0) > UNIT_NORM_TOLERANCE:
+        raise PydanticCustomError("unit_quaternion", "must be a unit quaternion (norm {norm})", {"norm": f"{norm:.4g}"})
+    return value
+
 
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_MAGNITUDE, le=MAX_MAGNITUDE)]
 Vector3 = Annotated[list[Number], Field(min_length=3, max_length=3, description="limb-space x, y, z")]
 Distance = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=MAX_MAGNITUDE)]
 Iterations = Annotated[int, Field(strict=True, ge=0, le=MAX_ITERATIONS)]
+Quaternion = Annotated[list[Number], AfterValidator(_unit_quaternion), Field(
+    description="unit quaternion w, x, y, z (|norm - 1| <= 0.001)", json_schema_extra={"minItems": 4, "maxItems": 4})]
+Weight = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=1)]
+LimbLength = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, le=MAX_MAGNITUDE)]
+Dofs = list[Number]
 
 TARGET_EXAMPLE = [1.5, -14.0, 2.0]
+ORIENTATION_EXAMPLE = [0.9659, 0.0, 0.2588, 0.0]  # 30 degrees about y
+HINT_EXAMPLE = [0.0, -7.0, 6.0]  # knee forward (+z) of the cmu right leg
+PREVIOUS_EXAMPLE = [-4.1, 3.2, 18.5, 0.0, 0.0, 12.7, 1.9, -6.4, 3.3]
 _STRICT = ConfigDict(strict=True, extra="forbid")
+
+# Descriptions shared by every request that takes the field (OpenAPI at /docs).
+_ORIENTATION = Field(None, description="wanted limb-space rotation of the end-effector frame (the last chain "
+                                       "joint's global rotation), unit quaternion w, x, y, z",
+                     examples=[ORIENTATION_EXAMPLE])
+_ORIENTATION_WEIGHT = Field(1.0, description="how much the orientation counts against position, 0 to 1 "
+                                             "(position wins when both cannot be met)", examples=[0.5])
+_HINT = Field(None, description="limb-space point toward which the first inner joint (knee, elbow) should lie",
+              examples=[HINT_EXAMPLE])
+_HINT_WEIGHT = Field(1.0, description="how much the hint counts, 0 to 1", examples=[1.0])
+_LIMB_LENGTH = Field(None, description="the caller's own limb length: targets, hints and distances are then in the "
+                                       "caller's units and every length in the answer is scaled back to them",
+                     examples=[0.92])
+_PREVIOUS = Field(None, description="the dofs of the caller's last answer for this limb (one per DOF of the "
+                                    "model): the answer is then tracked, moving smoothly from it",
+                  examples=[PREVIOUS_EXAMPLE])
 
 
 class SolveRequest(BaseModel):
-    model_config = ConfigDict(
-        **_STRICT, json_schema_extra={"examples": [{"target": TARGET_EXAMPLE}, {"target": TARGET_EXAMPLE, "refine": True}]}
-    )
+    model_config = ConfigDict(**_STRICT, json_schema_extra={"examples": [
+        {"target": TARGET_EXAMPLE},
+        {"target": TARGET_EXAMPLE, "refine": True},
+        {"target": TARGET_EXAMPLE, "previous": PREVIOUS_EXAMPLE},
+        {"target": TARGET_EXAMPLE, "refine": True, "orientation": ORIENTATION_EXAMPLE, "hint": HINT_EXAMPLE},
+        {"target": [0.15, -1.4, 0.2], "limb_length": 1.72},
+    ]})
 
     target: Vector3
     refine: bool = Field(False, description="pull the posture onto the target (limited CCD)")
     tolerance: Distance | None = Field(None, description="refinement stops within this distance (default 0.0001 × limb length)")
     max_iterations: Iterations | None = Field(None, description="refinement iteration cap (default 100)")
+    previous: Dofs | None = _PREVIOUS
+    orientation: Quaternion | None = _ORIENTATION
+    orientation_weight: Weight = _ORIENTATION_WEIGHT
+    hint: Vector3 | None = _HINT
+    hint_weight: Weight = _HINT_WEIGHT
+    limb_length: LimbLength | None = _LIMB_LENGTH
 
 
 class BatchRequest(BaseModel):
-    model_config = ConfigDict(
-        **_STRICT, json_schema_extra={"examples": [{"targets": [TARGET_EXAMPLE, [0.0, -15.0, 3.0]], "refine": False}]}
-    )
+    model_config = ConfigDict(**_STRICT, json_schema_extra={"examples": [
+        {"targets": [TARGET_EXAMPLE, [0.0, -15.0, 3.0]], "refine": False},
+        {"targets": [TARGET_EXAMPLE, [1.6, -14.0, 2.1], [1.7, -13.9, 2.2]], "sequence": True},
+        {"targets": [TARGET_EXAMPLE, [0.0, -15.0, 3.0]], "refine": True,
+         "orientations": [ORIENTATION_EXAMPLE, None], "hints": [None, HINT_EXAMPLE]},
+    ]})
 
     targets: list[Vector3] = Field(description="at most the batch limit (default 10,000) targets")
     refine: bool = False
     tolerance: Distance | None = None
     max_iterations: Iterations | None = None
+    sequence: bool = Field(False, description="the targets are consecutive frames of one motion, answered as one "
+                                              "track (the first frame untracked, or tracked from previous)")
+    previous: Dofs | None = Field(None, description="with sequence: the dofs the first frame moves on from",
+                                  examples=[PREVIOUS_EXAMPLE])
+    orientations: list[Quaternion | None] | None = Field(
+        None, description="one per target (null where none is wanted)", examples=[[ORIENTATION_EXAMPLE, None]])
+    orientation_weight: Weight = _ORIENTATION_WEIGHT
+    hints: list[Vector3 | None] | None = Field(
+        None, description="one per target (null where none is wanted)", examples=[[None, HINT_EXAMPLE]])
+    hint_weight: Weight = _HINT_WEIGHT
+    limb_length: LimbLength | None = _LIMB_LENGTH
 
 
 class CandidatesRequest(BaseModel):
-    model_config = ConfigDict(**_STRICT, json_schema_extra={"examples": [{"target": TARGET_EXAMPLE, "max_candidates": 4}]})
+    model_config = ConfigDict(**_STRICT, json_schema_extra={"examples": [
+        {"target": TARGET_EXAMPLE, "max_candidates": 4},
+        {"target": TARGET_EXAMPLE, "max_candidates": 4, "hint": HINT_EXAMPLE},
+    ]})
 
     target: Vector3
     max_candidates: Annotated[int, Field(strict=True, ge=1, le=MAX_CANDIDATES)] = 8
     max_distance: Distance | None = Field(None, description="end-effector radius (default 0.05 × limb length)")
+    orientation: Quaternion | None = _ORIENTATION
+    orientation_weight: Weight = _ORIENTATION_WEIGHT
+    hint: Vector3 | None = _HINT
+    hint_weight: Weight = _HINT_WEIGHT
+    limb_length: LimbLength | None = _LIMB_LENGTH
 
 
 class RefineRequest(BaseModel):
-    model_config = ConfigDict(
-        **_STRICT, json_schema_extra={"examples": [{"target": TARGET_EXAMPLE, "dofs": [0.0] * 9, "max_iterations": 50}]}
-    )
+    model_config = ConfigDict(**_STRICT, json_schema_extra={"examples": [
+        {"target": TARGET_EXAMPLE, "dofs": [0.0] * 9, "max_iterations": 50},
+        {"target": TARGET_EXAMPLE, "dofs": [0.0] * 9, "orientation": ORIENTATION_EXAMPLE, "orientation_weight": 0.5},
+    ]})
 
     target: Vector3
-    dofs: list[Number] = Field(description="starting posture: one value per DOF of the model (degrees)")
+    dofs: Dofs = Field(description="starting posture: one value per DOF of the model (degrees)")
     tolerance: Distance | None = None
     max_iterations: Iterations | None = None
+    orientation: Quaternion | None = _ORIENTATION
+    orientation_weight: Weight = _ORIENTATION_WEIGHT
+    hint: Vector3 | None = _HINT
+    hint_weight: Weight = _HINT_WEIGHT
+    limb_length: LimbLength | None = _LIMB_LENGTH
 
 
 # --- answers (documentation) -------------------------------------------------------------------
@@ -89,6 +170,12 @@ class Solution(BaseModel):
     neuron: int | None
     refined: bool
     iterations: int
+    end_effector_orientation_wxyz: list[float] = Field(
+        description="limb-space rotation of the end-effector frame (the last chain joint), w, x, y, z")
+    orientation_error_deg: float | None = Field(description="angle to the asked orientation; null when none was asked")
+    tracked: bool = Field(False, description="answered as a track (from previous, or a WebSocket track)")
+    warnings: list[str] | None = Field(None, description="present when the request looks wrong, e.g. a target far "
+                                                         "outside the limb's reach (another space or unit?)")
 
 
 class Solutions(BaseModel):
@@ -97,6 +184,7 @@ class Solutions(BaseModel):
 
 class Candidates(BaseModel):
     candidates: list[Solution] = Field(description="distinct postures, best first")
+    warnings: list[str] | None = Field(None, description="present when the target is far outside the limb's reach")
 
 
 class ModelSummary(BaseModel):

@@ -6,6 +6,9 @@ one after another, so answers come back in the order they were sent while other 
 go on independently. Heavy messages (large arrays, long refinements) are computed in the
 thread pool so they do not hold up other connections.
 
+A ``solve`` request may name a ``"track"`` (see :mod:`..tracks`): the connection keeps each
+track's last answer and answers its next frame as tracked from it.
+
 A bad message, or a bad request inside an array, gets an error answer (``id`` null when no id
 could be read) and the connection stays open. Messages larger than the configured limit are
 answered with a ``message_too_large`` error without being parsed; frames above the transport's
@@ -25,6 +28,7 @@ from ..deps import RegistryDep, SettingsDep
 from ..errors import ApiError, describe, unknown_model
 from ..registry import ModelRegistry
 from ..settings import Settings
+from ..tracks import TrackTable, parse_track
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("iik.service")
@@ -67,6 +71,7 @@ class Session:
     def __init__(self, registry: ModelRegistry, settings: Settings) -> None:
         self.registry = registry
         self.settings = settings
+        self.tracks = TrackTable()
 
     async def reply(self, text: str) -> bytes:
         if len(text) > self.settings.ws_max_message_bytes:
@@ -96,7 +101,7 @@ class Session:
                 422, "invalid_request", "a request must be a JSON object with id, op and model"))
         request_id = item.get("id")
         op, model_id = item.get("op"), item.get("model")
-        if op not in compute.OPERATIONS:
+        if type(op) is not str or op not in compute.OPERATIONS:  # a list or object is not hashable
             known = ", ".join(compute.OPERATIONS)
             return Job(request_id, error=ApiError(422, "unknown_op", f"op must be one of {known}, got {describe(op)}"))
         if not isinstance(model_id, str):
@@ -105,11 +110,24 @@ class Session:
         if entry is None:
             return Job(request_id, error=unknown_model(model_id, self.registry.ids))
         schema, operation = compute.OPERATIONS[op]
+        fields = {k: v for k, v in item.items() if k not in _ENVELOPE}
         try:
-            req = validate(schema, {k: v for k, v in item.items() if k not in _ENVELOPE})
+            track = parse_track(fields) if op == "solve" else _no_track(op, fields)
+            req = validate(schema, fields)
         except ApiError as err:
             return Job(request_id, error=err)
-        return Job(request_id, operation, entry, req, compute.work_of(req))
+        work = compute.work_of(req)
+        if track is not None:
+            operation = self.tracks.frame(*track)
+            work = max(work, compute.DEFAULT_MAX_ITERATIONS)  # a track's frame is always refined
+        return Job(request_id, operation, entry, req, work)
+
+
+def _no_track(op: str, fields: dict) -> None:
+    if "track" in fields or "reset" in fields:
+        field = "track" if "track" in fields else "reset"
+        raise ApiError(422, "invalid_request", f"{field}: only a solve request can name a track, not {op}",
+                       [{"field": field, "message": f"only a solve request can name a track, not {op}"}])
 
 
 async def _answer_all(jobs: list[Job]) -> list[dict]:

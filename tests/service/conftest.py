@@ -226,8 +226,16 @@ def solvers() -> dict[str, Solver]:
 
 
 def _assert_same(got, expected, path: str = "answer") -> None:
-    """Equal structure, equal ints/bools/strings, floats equal to 1e-9 relative (JSON round trip)."""
+    """Equal structure, equal ints/bools/strings, floats equal to 1e-9 relative (JSON round trip).
+
+    ``warnings`` is the service's own addition to an answer (a target far outside the limb's
+    reach; the core knows nothing of it): where the core's answer has none, it may be present,
+    as a list of messages. tests/service/test_scale.py checks when it is.
+    """
     if isinstance(expected, dict):
+        if isinstance(got, dict) and "warnings" in got and "warnings" not in expected:
+            assert got["warnings"] and all(isinstance(w, str) and w for w in got["warnings"]), f"{path}.warnings"
+            got = {k: v for k, v in got.items() if k != "warnings"}
         assert isinstance(got, dict) and set(got) == set(expected), f"{path}: keys {sorted(got)} != {sorted(expected)}"
         for key in expected:
             _assert_same(got[key], expected[key], f"{path}.{key}")
