@@ -1,0 +1,272 @@
+// HTTP client for the iik pose service (System.Net.Http only, as Unity ships it).
+//
+//   using (var client = new IikClient("http://127.0.0.1:8000"))
+//   {
+//       Solution s = await client.SolveAsync("cmu/right_leg", new Vec3(1.5, -14.0, 2.0), new SolveOptions { Refine = true });
+//   }
+//
+// Every target and position is in the model's limb space; LimbSpace converts from world space.
+using System;
+using System.Collections.Generic;
+using System.Globalization;
+using System.Net.Http;
+using System.Text;
+using System.Threading;
+using System.Threading.Tasks;
+
+namespace Iik
+{
+    /// <summary>The service refused a request (<see cref="Status"/> is null on the WebSocket), or could not be reached.</summary>
+    public sealed class IikException : Exception
+    {
+        public readonly int? Status;
+        public readonly string Code;
+
+        public IikException(int? status, string code, string message)
+            : base(status.HasValue ? status + " " + code + ": " + message : code + ": " + message)
+        {
+            Status = status;
+            Code = code;
+        }
+
+        internal static IikException FromError(int? status, object errorBody, string fallback)
+        {
+            var body = errorBody as Dictionary<string, object>;
+            var error = body != null && body.ContainsKey("error") ? body["error"] as Dictionary<string, object> : body;
+            if (error != null && error.ContainsKey("code"))
+                return new IikException(status, Convert.ToString(error["code"]), Convert.ToString(error["message"]));
+            return new IikException(status, "http_error", fallback);
+        }
+    }
+
+    /// <summary>Optional fields of a compute request; null means "not sent" (the server's default).</summary>
+    public sealed class SolveOptions
+    {
+        public bool Refine;
+        public double? Tolerance;
+        public int? MaxIterations;
+        /// <summary>Wanted limb-space rotation of the end-effector frame (the last chain joint's global rotation).</summary>
+        public Quat? Orientation;
+        public double? OrientationWeight;
+        /// <summary>Limb-space point toward which the knee or elbow should lie (a pole target).</summary>
+        public Vec3? Hint;
+        public double? HintWeight;
+        /// <summary>Your character's limb length: targets and answers are then in your units.</summary>
+        public double? LimbLength;
+        /// <summary>The dofs of your last answer for this limb: the answer is then tracked (smooth).</summary>
+        public double[] Previous;
+
+        internal void WriteTo(Dictionary<string, object> body)
+        {
+            if (Refine) body["refine"] = true;
+            if (Tolerance.HasValue) body["tolerance"] = Tolerance.Value;
+            if (MaxIterations.HasValue) body["max_iterations"] = (double)MaxIterations.Value;
+            if (Orientation.HasValue) body["orientation"] = Orientation.Value.ToArray();
+            if (OrientationWeight.HasValue) body["orientation_weight"] = OrientationWeight.Value;
+            if (Hint.HasValue) body["hint"] = Hint.Value.ToArray();
+            if (HintWeight.HasValue) body["hint_weight"] = HintWeight.Value;
+            if (LimbLength.HasValue) body["limb_length"] = LimbLength.Value;
+            if (Previous != null) body["previous"] = Previous;
+        }
+    }
+
+    public sealed class JointAnswer
+    {
+        public string Name;
+        public string[] Channels;
+        public double[] RotationDeg;
+        /// <summary>The joint's local rotation (relative to its parent joint's frame), model axes.</summary>
+        public Quat Rotation;
+    }
+
+    /// <summary>One posture, as the contract's Solution object; <see cref="Raw"/> keeps every field.</summary>
+    public sealed class Solution
+    {
+        public double[] Dofs;
+        public JointAnswer[] Joints;
+        /// <summary>Limb-space positions: each chain joint, then the end effector.</summary>
+        public Vec3[] Positions;
+        public Vec3 EndEffector;
+        public double Error;
+        public bool Reachable;
+        public int? Neuron;
+        public bool Refined;
+        public int Iterations;
+        /// <summary>The end-effector frame's limb-space rotation (null from servers before v1.1).</summary>
+        public Quat? EndEffectorOrientation;
+        public double? OrientationErrorDeg;
+        public bool Tracked;
+        public string[] Warnings = new string[0];
+        public Dictionary<string, object> Raw;
+
+        public static Solution FromJson(object value)
+        {
+            var d = value as Dictionary<string, object>;
+            if (d == null) throw new IikJsonException("a Solution must be a JSON object");
+            var s = new Solution { Raw = d };
+            s.Dofs = Numbers(d["dofs"]);
+            var joints = (List<object>)d["joints"];
+            s.Joints = new JointAnswer[joints.Count];
+            for (int i = 0; i < joints.Count; i++)
+            {
+                var j = (Dictionary<string, object>)joints[i];
+                var channels = (List<object>)j["channels"];
+                s.Joints[i] = new JointAnswer
+                {
+                    Name = (string)j["name"],
+                    Channels = channels.ConvertAll(c => (string)c).ToArray(),
+                    RotationDeg = Numbers(j["rotation_deg"]),
+                    Rotation = ToQuat(j["quaternion_wxyz"]),
+                };
+            }
+            var positions = (List<object>)d["positions"];
+            s.Positions = new Vec3[positions.Count];
+            for (int i = 0; i < positions.Count; i++) s.Positions[i] = ToVec3(positions[i]);
+            s.EndEffector = ToVec3(d["end_effector"]);
+            s.Error = (double)d["error"];
+            s.Reachable = (bool)d["reachable"];
+            s.Neuron = d["neuron"] == null ? (int?)null : (int)(double)d["neuron"];
+            s.Refined = (bool)d["refined"];
+            s.Iterations = (int)(double)d["iterations"];
+            object v;
+            if (d.TryGetValue("end_effector_orientation_wxyz", out v) && v != null) s.EndEffectorOrientation = ToQuat(v);
+            if (d.TryGetValue("orientation_error_deg", out v) && v != null) s.OrientationErrorDeg = (double)v;
+            if (d.TryGetValue("tracked", out v) && v is bool) s.Tracked = (bool)v;
+            if (d.TryGetValue("warnings", out v) && v is List<object>) s.Warnings = ((List<object>)v).ConvertAll(w => Convert.ToString(w)).ToArray();
+            return s;
+        }
+
+        internal static double[] Numbers(object value)
+        {
+            var list = (List<object>)value;
+            var out_ = new double[list.Count];
+            for (int i = 0; i < list.Count; i++) out_[i] = (double)list[i];
+            return out_;
+        }
+
+        internal static Vec3 ToVec3(object value)
+        {
+            var n = Numbers(value);
+            if (n.Length != 3) throw new IikJsonException("expected 3 numbers, got " + n.Length);
+            return new Vec3(n[0], n[1], n[2]);
+        }
+
+        internal static Quat ToQuat(object value)
+        {
+            var n = Numbers(value);
+            if (n.Length != 4) throw new IikJsonException("expected 4 numbers (w, x, y, z), got " + n.Length);
+            return new Quat(n[0], n[1], n[2], n[3]);
+        }
+    }
+
+    public sealed class IikClient : IDisposable
+    {
+        readonly HttpClient http;
+        public readonly string BaseUrl;
+
+        /// <param name="baseUrl">e.g. "http://127.0.0.1:8000" (scheme required).</param>
+        public IikClient(string baseUrl, TimeSpan? timeout = null)
+        {
+            BaseUrl = CheckUrl(baseUrl);
+            http = new HttpClient { Timeout = timeout ?? TimeSpan.FromSeconds(30) };
+        }
+
+        internal static string CheckUrl(string baseUrl)
+        {
+            Uri uri;
+            if (baseUrl == null || !Uri.TryCreate(baseUrl.TrimEnd('/'), UriKind.Absolute, out uri) || (uri.Scheme != "http" && uri.Scheme != "https"))
+                throw new ArgumentException("base URL must start with http:// or https:// (e.g. http://127.0.0.1:8000), got '" + baseUrl + "'");
+            return baseUrl.TrimEnd('/');
+        }
+
+        internal static string ModelPath(string model)
+        {
+            var parts = (model ?? "").Split('/');
+            if (parts.Length != 2 || parts[0].Length == 0 || parts[1].Length == 0)
+                throw new ArgumentException("model id must be SKELETON/LIMB (e.g. cmu/right_leg), got '" + model + "'");
+            return "/v1/models/" + Uri.EscapeDataString(parts[0]) + "/" + Uri.EscapeDataString(parts[1]);
+        }
+
+        public async Task<List<Dictionary<string, object>>> ModelsAsync(CancellationToken cancel = default(CancellationToken))
+        {
+            var body = (Dictionary<string, object>)await SendAsync(HttpMethod.Get, "/v1/models", null, cancel);
+            return ((List<object>)body["models"]).ConvertAll(m => (Dictionary<string, object>)m);
+        }
+
+        /// <summary>The model detail: joints, channels, DOF ranges, limb length, training.</summary>
+        public async Task<Dictionary<string, object>> ModelAsync(string model, CancellationToken cancel = default(CancellationToken))
+        {
+            return (Dictionary<string, object>)await SendAsync(HttpMethod.Get, ModelPath(model), null, cancel);
+        }
+
+        public async Task<Solution> SolveAsync(string model, Vec3 target, SolveOptions options = null, CancellationToken cancel = default(CancellationToken))
+        {
+            var body = new Dictionary<string, object> { { "target", target.ToArray() } };
+            if (options != null) options.WriteTo(body);
+            return Solution.FromJson(await SendAsync(HttpMethod.Post, ModelPath(model) + "/solve", body, cancel));
+        }
+
+        /// <summary>Many targets at once; <paramref name="sequence"/>: they are consecutive frames of one motion (one track).</summary>
+        public async Task<List<Solution>> SolveBatchAsync(string model, IList<Vec3> targets, SolveOptions options = null,
+                                                          bool sequence = false, CancellationToken cancel = default(CancellationToken))
+        {
+            var list = new List<object>();
+            foreach (var t in targets) list.Add(t.ToArray());
+            var body = new Dictionary<string, object> { { "targets", list } };
+            if (options != null)
+            {
+                if (options.Orientation.HasValue || options.Hint.HasValue)
+                    throw new ArgumentException("a batch takes one orientation or hint per target: use SolveBatchAsync's orientations/hints lists");
+                options.WriteTo(body);
+            }
+            if (sequence) body["sequence"] = true;
+            var answer = (Dictionary<string, object>)await SendAsync(HttpMethod.Post, ModelPath(model) + "/solve/batch", body, cancel);
+            return ((List<object>)answer["solutions"]).ConvertAll(Solution.FromJson);
+        }
+
+        public async Task<List<Solution>> CandidatesAsync(string model, Vec3 target, int maxCandidates = 8, double? maxDistance = null,
+                                                          SolveOptions options = null, CancellationToken cancel = default(CancellationToken))
+        {
+            var body = new Dictionary<string, object> { { "target", target.ToArray() }, { "max_candidates", (double)maxCandidates } };
+            if (maxDistance.HasValue) body["max_distance"] = maxDistance.Value;
+            if (options != null) options.WriteTo(body);
+            body.Remove("refine");
+            var answer = (Dictionary<string, object>)await SendAsync(HttpMethod.Post, ModelPath(model) + "/candidates", body, cancel);
+            return ((List<object>)answer["candidates"]).ConvertAll(Solution.FromJson);
+        }
+
+        /// <summary>Refinement started from the given posture (e.g. the previous frame's dofs).</summary>
+        public async Task<Solution> RefineAsync(string model, Vec3 target, double[] dofs, SolveOptions options = null,
+                                                CancellationToken cancel = default(CancellationToken))
+        {
+            var body = new Dictionary<string, object> { { "target", target.ToArray() }, { "dofs", dofs } };
+            if (options != null) options.WriteTo(body);
+            body.Remove("refine");
+            return Solution.FromJson(await SendAsync(HttpMethod.Post, ModelPath(model) + "/refine", body, cancel));
+        }
+
+        async Task<object> SendAsync(HttpMethod method, string path, Dictionary<string, object> body, CancellationToken cancel)
+        {
+            var request = new HttpRequestMessage(method, BaseUrl + path);
+            if (body != null) request.Content = new StringContent(IikJson.Write(body), Encoding.UTF8, "application/json");
+            HttpResponseMessage response;
+            try
+            {
+                response = await http.SendAsync(request, cancel).ConfigureAwait(false);
+            }
+            catch (HttpRequestException err)
+            {
+                throw new IikException(null, "connection_error", "cannot reach " + BaseUrl + ": " + err.Message);
+            }
+            string text = await response.Content.ReadAsStringAsync().ConfigureAwait(false);
+            object parsed = null;
+            try { parsed = IikJson.Parse(text); } catch (IikJsonException) { }
+            int status = (int)response.StatusCode;
+            if (status >= 400) throw IikException.FromError(status, parsed, "HTTP " + status.ToString(CultureInfo.InvariantCulture));
+            if (parsed == null) throw new IikException(status, "invalid_answer", "the server's answer is not JSON");
+            return parsed;
+        }
+
+        public void Dispose() { http.Dispose(); }
+    }
+}

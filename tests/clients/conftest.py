@@ -1,0 +1,45 @@
+"""Fixtures for the engine clients' tests: a real ``iik serve`` on loopback and the plan file (see support.py)."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # support.py and checks.py
+
+from support import make_plan, service_helpers  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def server(tmp_path_factory, request):
+    helpers = service_helpers()
+    root = tmp_path_factory.mktemp("clients")
+    started = helpers.start_server(helpers.make_models_dir(root), root / "server.log")
+    try:
+        yield started
+    finally:
+        helpers.stop_server(started)
+    if request.session.testsfailed:
+        sys.stderr.write(f"\n----- iik serve log ({started.log_path}) -----\n{started.log()}\n")
+
+
+@pytest.fixture(scope="session")
+def http(server):
+    import httpx
+
+    with httpx.Client(base_url=server.url, timeout=60) as client:
+        yield client
+
+
+@pytest.fixture(scope="session")
+def plan(server) -> dict:
+    return make_plan(server.url, server.ws_url)
+
+
+@pytest.fixture(scope="session")
+def plan_file(plan, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("plan") / "plan.json"
+    path.write_text(json.dumps(plan))
+    return path

@@ -1,0 +1,141 @@
+// Drives the C# client against a running server as the plan file says, and prints one JSON
+// line per answer; tests/clients/test_csharp.py compares them with the server's own answers.
+using System;
+using System.Collections.Generic;
+using System.IO;
+using System.Threading.Tasks;
+using Iik;
+
+static class ClientCheck
+{
+    static Dictionary<string, object> plan;
+
+    static int Main(string[] args)
+    {
+        try
+        {
+            plan = (Dictionary<string, object>)IikJson.Parse(File.ReadAllText(args[0]));
+            Run().Wait();
+            return 0;
+        }
+        catch (Exception err)
+        {
+            Console.Error.WriteLine("ClientCheck failed: " + err);
+            return 1;
+        }
+    }
+
+    static void Emit(string kind, Dictionary<string, object> fields)
+    {
+        fields["kind"] = kind;
+        Console.WriteLine(IikJson.Write(fields));
+    }
+
+    static Vec3 V(object o) { var l = (List<object>)o; return new Vec3((double)l[0], (double)l[1], (double)l[2]); }
+    static Quat Q(object o) { var l = (List<object>)o; return new Quat((double)l[0], (double)l[1], (double)l[2], (double)l[3]); }
+    static List<Vec3> Vs(object o) { return ((List<object>)o).ConvertAll(V); }
+
+    static object Typed(Solution s)
+    {
+        var positions = new List<object>();
+        foreach (var p in s.Positions) positions.Add(p.ToArray());
+        var quats = new List<object>();
+        foreach (var j in s.Joints) quats.Add(j.Rotation.ToArray());
+        return new Dictionary<string, object> {
+            { "dofs", s.Dofs }, { "positions", positions }, { "end_effector", s.EndEffector.ToArray() },
+            { "error", s.Error }, { "reachable", s.Reachable }, { "neuron", s.Neuron.HasValue ? (object)(double)s.Neuron.Value : null },
+            { "refined", s.Refined }, { "iterations", (double)s.Iterations }, { "quaternions", quats },
+            { "tracked", s.Tracked },
+            { "end_effector_orientation_wxyz", s.EndEffectorOrientation.HasValue ? s.EndEffectorOrientation.Value.ToArray() : null },
+            { "orientation_error_deg", s.OrientationErrorDeg.HasValue ? (object)s.OrientationErrorDeg.Value : null },
+        };
+    }
+
+    static async Task Run()
+    {
+        string url = (string)plan["url"], model = (string)plan["model"];
+        var targets = Vs(plan["targets"]);
+        using (var client = new IikClient(url))
+        {
+            for (int i = 0; i < targets.Count; i++)
+            {
+                var s = await client.SolveAsync(model, targets[i]);
+                Emit("http_solve", new Dictionary<string, object> { { "i", (double)i }, { "answer", s.Raw }, { "typed", Typed(s) } });
+                var r = await client.SolveAsync(model, targets[i], new SolveOptions { Refine = true });
+                Emit("http_refine", new Dictionary<string, object> { { "i", (double)i }, { "answer", r.Raw } });
+            }
+            var batch = await client.SolveBatchAsync(model, targets);
+            Emit("http_batch", new Dictionary<string, object> { { "answers", batch.ConvertAll(b => (object)b.Raw) } });
+            var cands = await client.CandidatesAsync(model, targets[0], 4);
+            Emit("http_candidates", new Dictionary<string, object> { { "answers", cands.ConvertAll(b => (object)b.Raw) } });
+            var detail = await client.ModelAsync(model);
+            Emit("http_detail", new Dictionary<string, object> { { "answer", detail } });
+            try { await client.SolveAsync("cmu/no_such_limb", targets[0]); }
+            catch (IikException err) { Emit("error", new Dictionary<string, object> { { "what", "unknown_model" }, { "status", (double)err.Status }, { "code", err.Code } }); }
+            try { await client.SolveAsync(model, targets[0], new SolveOptions { Orientation = new Quat(1, 1, 1, 1) }); }
+            catch (IikException err) { Emit("error", new Dictionary<string, object> { { "what", "non_unit_orientation" }, { "status", (double)err.Status }, { "code", err.Code }, { "message", err.Message } }); }
+            var oc = plan["orientation_case"] as Dictionary<string, object>;
+            if (oc != null)
+            {
+                var o = await client.SolveAsync(model, V(oc["target"]), new SolveOptions { Refine = true, Orientation = Q(oc["orientation"]) });
+                Emit("http_orientation", new Dictionary<string, object> { { "answer", o.Raw }, { "typed", Typed(o) } });
+            }
+        }
+        try { new IikClient("localhost:8000"); }
+        catch (ArgumentException err) { Emit("error", new Dictionary<string, object> { { "what", "bad_url" }, { "message", err.Message } }); }
+
+        using (var stream = await IikStream.ConnectAsync(url))
+        {
+            for (int i = 0; i < targets.Count; i++)
+            {
+                var s = await stream.SolveAsync(model, targets[i]);
+                Emit("ws_solve", new Dictionary<string, object> { { "i", (double)i }, { "answer", s.Raw } });
+            }
+            var requests = new List<StreamRequest>();
+            foreach (var t in targets) requests.Add(new StreamRequest { Model = model, Target = t, Options = new SolveOptions { Refine = true } });
+            var many = await stream.ManyAsync(requests);
+            Emit("ws_many", new Dictionary<string, object> { { "answers", new List<object>(many) } });
+            try { await stream.SolveAsync("cmu/no_such_limb", targets[0]); }
+            catch (IikException err) { Emit("error", new Dictionary<string, object> { { "what", "ws_unknown_model" }, { "code", err.Code } }); }
+
+            var path = Vs(plan["track_path"]);
+            var track = stream.Track(model, "check-track");
+            for (int i = 0; i < path.Count; i++)
+            {
+                var s = await track.SolveAsync(path[i]);
+                Emit("ws_track", new Dictionary<string, object> { { "i", (double)i }, { "answer", s.Raw } });
+            }
+            track.Reset();
+            var fresh = await track.SolveAsync(path[0]);
+            Emit("ws_track_reset", new Dictionary<string, object> { { "answer", fresh.Raw } });
+        }
+
+        var cases = (List<object>)plan["conversions"];
+        for (int k = 0; k < cases.Count; k++)
+        {
+            var c = (Dictionary<string, object>)cases[k];
+            var space = new LimbSpace(Q(c["parent_wxyz"]), V(c["origin"]), Named((string)c["engine"]), Named((string)c["model_axes"]));
+            var rest = Q(c["rest_wxyz"]);
+            var toLimb = new List<object>(); var back = new List<object>();
+            foreach (var p in Vs(c["points"])) { var l = space.ToLimb(p); toLimb.Add(l.ToArray()); back.Add(space.ToWorld(l).ToArray()); }
+            var rotLimb = new List<object>(); var rotBack = new List<object>();
+            foreach (var o in ((List<object>)c["rotations"]).ConvertAll(Q))
+            {
+                var l = space.RotationToLimb(o, rest); rotLimb.Add(l.ToArray()); rotBack.Add(space.RotationToWorld(l, rest).ToArray());
+            }
+            Emit("conversion", new Dictionary<string, object> { { "case", (double)k }, { "to_limb", toLimb }, { "round_trip", back },
+                                                                { "rot_to_limb", rotLimb }, { "rot_round_trip", rotBack } });
+        }
+    }
+
+    static Axes Named(string name)
+    {
+        switch (name)
+        {
+            case "unity": return Axes.Unity;
+            case "godot": return Axes.Godot;
+            case "unreal": return Axes.Unreal;
+            default: return Axes.ForSkeleton(name);
+        }
+    }
+}

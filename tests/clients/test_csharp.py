@@ -1,0 +1,48 @@
+"""The C# client (clients/csharp/), compiled with Mono's mcs, run with mono against a real server."""
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+
+import checks
+from support import PROJECT, require_tool
+
+SOURCES = sorted((PROJECT / "clients" / "csharp").glob("*.cs"))
+PROGRAM = PROJECT / "tests" / "clients" / "csharp" / "ClientCheck.cs"
+
+
+@pytest.fixture(scope="module")
+def lines(plan_file, tmp_path_factory):
+    mcs, mono = require_tool("mcs"), require_tool("mono")
+    exe = tmp_path_factory.mktemp("csharp") / "ClientCheck.exe"
+    build = subprocess.run([mcs, "-warnaserror+", "-out:" + str(exe), "-r:System.Net.Http.dll", *map(str, SOURCES), str(PROGRAM)],
+                           capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stdout + build.stderr
+    run = subprocess.run([mono, str(exe), str(plan_file)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    return checks.parse_lines(run.stdout)
+
+
+def test_http_answers_equal_the_servers(lines, plan, http):
+    checks.check_http(lines, plan, http)
+
+
+def test_errors_name_the_problem(lines):
+    checks.check_errors(lines)
+
+
+def test_stream_answers_equal_http(lines, plan, http):
+    checks.check_stream(lines, plan, http)
+
+
+def test_tracks_answer_from_the_previous_frame(lines, plan, http):
+    checks.check_tracks(lines, plan, http)
+
+
+def test_orientation_target(lines, plan, http):
+    checks.check_orientation(lines, plan, http)
+
+
+def test_world_limb_conversion(lines, plan):
+    checks.check_conversions(lines, plan)
