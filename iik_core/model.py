@@ -21,14 +21,23 @@ from .workspace import Workspace
 
 @dataclass(frozen=True)
 class FKTable:
-    """Every neuron's limb-space joint positions (end effector last) and local joint quaternions."""
+    """Every neuron's limb-space joint positions (end effector last), local joint quaternions and
+    end-effector orientation.
+
+    The end-effector frame is the last chain joint's limb-space rotation (the product of every
+    chain joint's local rotation): the foot of a leg ending at the toe, the hand of a chain
+    ending past the wrist, the forearm of an arm ending at the wrist.
+    """
 
     positions: np.ndarray  # (n_neurons, n_joints + 1, 3)
     quaternions: np.ndarray  # (n_neurons, n_joints, 4) w, x, y, z
+    orientations: np.ndarray  # (n_neurons, 4) w, x, y, z, w >= 0
 
     @classmethod
     def of(cls, limb: Limb, postures: np.ndarray) -> "FKTable":
-        return cls(limb.forward(postures), matrix_to_quaternion_wxyz(limb.local_rotations(postures)))
+        local = limb.local_rotations(postures)
+        return cls(limb.forward(postures), matrix_to_quaternion_wxyz(local),
+                   matrix_to_quaternion_wxyz(limb.end_frames(postures)))
 
     @property
     def end_effectors(self) -> np.ndarray:
@@ -46,6 +55,47 @@ class ClipInfo:
 
 
 @dataclass(frozen=True)
+class MotionRates:
+    """How fast the training motion moves, frame to frame (for tracking, :mod:`.tracking`).
+
+    ``dof_step``: per DOF, the 99th percentile of its change between consecutive training frames
+    (degrees); ``end_effector_step``: the median end-effector travel between consecutive frames
+    (model units). Their ratio, joint change per unit of end-effector travel, does not depend on
+    the capture's frame rate. ``inner_step``: the 99th percentile of the largest inner-joint
+    (knee, elbow, ...) travel between consecutive frames (model units).
+    """
+
+    dof_step: np.ndarray  # (dof,)
+    end_effector_step: float
+    inner_step: float
+
+    @classmethod
+    def of(cls, limb: Limb, postures: np.ndarray, clip_frames: list[int]) -> "MotionRates":
+        steps, travel, inner, start = [], [], [], 0
+        for frames in clip_frames:
+            clip = postures[start : start + frames]
+            start += frames
+            if len(clip) < 2:
+                continue
+            steps.append(np.abs(np.diff(clip, axis=0)))
+            moved = np.linalg.norm(np.diff(limb.forward(clip), axis=0), axis=-1)  # (frames - 1, joints + 1)
+            travel.append(moved[:, -1])
+            inner.append(moved[:, 1:-1].max(axis=1) if limb.n_joints > 1 else moved[:, -1])
+        if not steps:
+            return cls.fallback(limb, 10.0)
+        dof_step = np.percentile(np.vstack(steps), 99, axis=0)
+        floor = 1e-4 * limb.limb_length
+        ee = float(np.median(np.concatenate(travel)))
+        return cls(np.maximum(dof_step, 0.05), max(ee, floor), max(float(np.percentile(np.concatenate(inner), 99)), floor))
+
+    @classmethod
+    def fallback(cls, limb: Limb, radius: float) -> "MotionRates":
+        """For models trained before the rates were stored: a quarter of the map radius per
+        frame for a travel of 1 % of the limb."""
+        return cls(np.full(limb.dof, radius / 4.0), 0.01 * limb.limb_length, 0.02 * limb.limb_length)
+
+
+@dataclass(frozen=True)
 class IKModel:
     skeleton: str
     limb_name: str
@@ -56,6 +106,11 @@ class IKModel:
     workspace: Workspace
     clips: tuple[ClipInfo, ...]
     audit: dict = field(default_factory=dict)
+    motion: MotionRates | None = None
+
+    @property
+    def motion_rates(self) -> MotionRates:
+        return self.motion or MotionRates.fallback(self.limb, self.posture_map.params.radius)
 
     @property
     def model_id(self) -> str:
@@ -129,6 +184,7 @@ def train_model(
         workspace=Workspace.build(data.limb, ranges, data.postures, seed=params.seed),
         clips=data.clips,
         audit=audit(posture_map, data.postures),
+        motion=MotionRates.of(data.limb, data.postures, [c.frames for c in data.clips]),
     )
 
 

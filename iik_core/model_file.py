@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from .limits import DofRanges
-from .model import ClipInfo, FKTable, IKModel
+from .model import ClipInfo, FKTable, IKModel, MotionRates
 from .posture_map import PostureMap, UPMParams
+from .rotations import matrix_to_quaternion_wxyz
 from .skeleton import Limb
 from .workspace import Workspace
 
@@ -162,6 +163,11 @@ def _arrays_of(model: IKModel) -> dict[str, np.ndarray]:
         "dof_hi": model.ranges.hi,
         "fk_positions": model.fk_table.positions,
         "fk_quaternions": model.fk_table.quaternions,
+        "fk_orientations": model.fk_table.orientations,
+        **({} if model.motion is None else {
+            "motion_dof_step": model.motion.dof_step,
+            "motion_steps": np.array([model.motion.end_effector_step, model.motion.inner_step]),
+        }),
         "workspace_origin": model.workspace.origin,
         "workspace_bits": np.packbits(model.workspace.occupied.ravel()),
         "workspace_shape": np.array(model.workspace.occupied.shape, dtype=np.int64),
@@ -187,8 +193,27 @@ def _model_of(meta: dict, a: dict[str, np.ndarray]) -> IKModel:
         limb=limb,
         posture_map=PostureMap(a["weights"], a["graph_indptr"], a["graph_indices"], UPMParams(**meta["parameters"])),
         ranges=DofRanges(a["dof_lo"], a["dof_hi"], meta["dof_ranges_source"]),
-        fk_table=FKTable(a["fk_positions"], a["fk_quaternions"]),
+        fk_table=FKTable(a["fk_positions"], a["fk_quaternions"], _orientations(limb, a)),
         workspace=Workspace(a["workspace_origin"], float(meta["workspace_cell"]), occupied),
         clips=tuple(ClipInfo(**c) for c in meta["clips"]),
         audit=meta["audit"],
+        motion=_motion(limb, a),
     )
+
+
+def _orientations(limb: Limb, a: dict[str, np.ndarray]) -> np.ndarray:
+    """The FK table's end-effector orientations; files written before they were stored get them
+    computed from the neurons' postures."""
+    if "fk_orientations" in a:
+        if a["fk_orientations"].shape != (a["weights"].shape[0], 4):
+            raise ModelFileError("array shapes do not match the limb")
+        return a["fk_orientations"]
+    return matrix_to_quaternion_wxyz(limb.end_frames(a["weights"]))
+
+
+def _motion(limb: Limb, a: dict[str, np.ndarray]) -> MotionRates | None:
+    if "motion_dof_step" not in a:
+        return None
+    if a["motion_dof_step"].shape != (limb.dof,) or a["motion_steps"].shape != (2,):
+        raise ModelFileError("array shapes do not match the limb")
+    return MotionRates(a["motion_dof_step"], float(a["motion_steps"][0]), float(a["motion_steps"][1]))

@@ -70,12 +70,45 @@ class RefineResult:
 
 
 def prepare_start(kin: Kinematics, limb: Limb, dofs: np.ndarray) -> np.ndarray:
-    """A user's start posture in the branch nearest the table's middle, clipped into the table."""
-    dofs = np.array(dofs, dtype=np.float64)
-    middle = 0.5 * (kin.lo + kin.hi)
-    for s in limb.dof_slices:
-        dofs[s] = nearest_euler(dofs[s], middle[s])
-    return np.clip(dofs, kin.lo, kin.hi)
+    """A user's start posture in the branch nearest the table's middle, clipped into the table
+    (as :func:`~iik_core.rotations.nearest_euler` per joint, compiled: it runs every tracked frame)."""
+    q = np.array(dofs, dtype=np.float64)
+    _prepare(q, kin.joint_start, kin.lo, kin.hi)
+    return q
+
+
+@numba.njit(cache=True)
+def _prepare(q, starts, lo, hi):
+    for j in range(starts.shape[0] - 1):
+        first, last = starts[j], starts[j + 1]
+        one = np.empty(last - first)
+        for c in range(first, last):
+            middle = 0.5 * (lo[c] + hi[c])
+            one[c - first] = q[c] + 360.0 * np.round((middle - q[c]) / 360.0)
+        if last - first == 3:
+            other = np.empty(3)
+            other[0] = q[first] + 180.0
+            other[1] = 180.0 - q[first + 1]
+            other[2] = q[first + 2] + 180.0
+            d_one, d_other = 0.0, 0.0
+            for n in range(3):
+                middle = 0.5 * (lo[first + n] + hi[first + n])
+                other[n] += 360.0 * np.round((middle - other[n]) / 360.0)
+                d_one += (one[n] - middle) ** 2
+                d_other += (other[n] - middle) ** 2
+            if d_other < d_one:
+                one = other
+        for c in range(first, last):
+            q[c] = min(hi[c], max(lo[c], one[c - first]))
+
+
+def forward_positions(kin: Kinematics, dofs: np.ndarray) -> np.ndarray:
+    """Limb-space positions ``(n_joints + 1, 3)`` of one posture (compiled; see ``Limb.forward``)."""
+    positions = np.empty((kin.offsets.shape[0] + 1, 3))
+    parents = np.empty((kin.offsets.shape[0], 3, 3))
+    _forward(np.asarray(dofs, dtype=np.float64), kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start,
+             positions, parents)
+    return positions
 
 
 def refine_ccd(
@@ -432,3 +465,301 @@ def _quaternions(q, axes, starts):
             w, x, y, z = -w, -x, -y, -z
         out[j, 0], out[j, 1], out[j, 2], out[j, 3] = w, x, y, z
     return out
+
+
+# --- damped least squares with an orientation goal ---------------------------------------------
+#
+# :func:`refine_dls` is the second refinement of this module. Where CCD turns one joint at a time
+# (distal joints first, so it bends the ankle or wrist most), damped least squares moves every
+# DOF at once by the smallest step that reduces the error, so a posture that starts natural stays
+# close to where it started. It takes an optional orientation goal for the end-effector frame
+# (the last chain joint's limb-space rotation).
+#
+# Each iteration solves ``(JᵀJ + λ·d·I) Δq = Jᵀe`` over the DOFs that are free (a DOF at a bound
+# of the table whose step would push it outward is held), clips the step into the table and
+# keeps it only if the error fell; otherwise λ grows tenfold and the step is tried again
+# (Levenberg-Marquardt). ``e`` stacks the position error in units of the limb length and, with
+# an orientation goal, the rotation vector from the end-effector frame to the goal (radians)
+# times ``√weight``. Position has priority: when both cannot be met inside the table, a second
+# phase polishes the position alone from the compromise, so the answer reaches the target and
+# the orientation is as close as the table then allows.
+
+ORIENTATION_TOLERANCE_DEG = 0.05
+ORIENTATION_SCALE = 0.5  # 1 rad of orientation error weighs as much as half a limb length
+MAX_STEP_DEG = 30.0
+
+
+def refine_dls(
+    kin: Kinematics,
+    start: np.ndarray,
+    target: np.ndarray,
+    tolerance: float,
+    max_iterations: int,
+    scale: float,
+    orientation: np.ndarray | None = None,
+    orientation_weight: float = 1.0,
+) -> RefineResult:
+    """Refine ``start`` (inside the table) onto ``target`` and, if given, the end-effector
+    orientation ``orientation`` (a 3×3 limb-space rotation matrix); see the notes above.
+
+    ``scale`` is the limb length (position errors are measured in it).
+    """
+    q = np.array(start, dtype=np.float64)
+    t = np.asarray(target, dtype=np.float64)
+    goal = np.eye(3) if orientation is None else np.ascontiguousarray(orientation, dtype=np.float64)
+    weight = 0.0 if orientation is None else (ORIENTATION_SCALE * float(orientation_weight)) ** 2
+    positions = np.empty((kin.offsets.shape[0] + 1, 3))
+    error, iterations = _refine_dls(
+        kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi, q, t, goal,
+        weight, float(tolerance), np.radians(ORIENTATION_TOLERANCE_DEG), int(max_iterations), float(scale),
+        positions,
+    )
+    return RefineResult(q, positions, float(error), int(iterations))
+
+
+def end_frames(kin: Kinematics, dofs: np.ndarray) -> np.ndarray:
+    """The end-effector frame (last chain joint's limb-space rotation) ``(3, 3)`` of a posture."""
+    q = np.asarray(dofs, dtype=np.float64)
+    positions = np.empty((kin.offsets.shape[0] + 1, 3))
+    axes_out = np.empty((q.shape[0], 3))
+    frame = np.empty((3, 3))
+    _forward_axes(q, kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, positions, axes_out, frame)
+    return frame
+
+
+@numba.njit(cache=True)
+def _forward_axes(q, offsets, end_offset, axes, starts, positions, u, end_frame):
+    """Positions, each channel's limb-space rotation axis ``u[c]`` and the last joint's frame."""
+    n = offsets.shape[0]
+    frame = _identity()
+    for j in range(n):
+        if j == 0:
+            positions[0, :] = 0.0
+        else:
+            positions[j] = positions[j - 1] + _mv(frame, offsets[j])
+        for c in range(starts[j], starts[j + 1]):
+            # The channel turns about its axis as seen after the channels before it.
+            u[c, 0] = frame[0, axes[c]]
+            u[c, 1] = frame[1, axes[c]]
+            u[c, 2] = frame[2, axes[c]]
+            _turn(frame, axes[c], np.radians(q[c]))
+    positions[n] = positions[n - 1] + _mv(frame, end_offset)
+    end_frame[:, :] = frame
+
+
+@numba.njit(cache=True)
+def rotation_vector(m):
+    """The rotation vector (axis × angle, radians) of a 3×3 rotation matrix."""
+    c = min(1.0, max(-1.0, (m[0, 0] + m[1, 1] + m[2, 2] - 1.0) * 0.5))
+    angle = np.arccos(c)
+    v = np.empty(3)
+    v[0] = m[2, 1] - m[1, 2]
+    v[1] = m[0, 2] - m[2, 0]
+    v[2] = m[1, 0] - m[0, 1]
+    if angle < 1e-7:
+        return 0.5 * v
+    if np.pi - angle > 1e-4:
+        return v * (angle / (2.0 * np.sin(angle)))
+    # Near half a turn the skew part vanishes: the axis is the dominant column of (m + I) / 2.
+    k = 0
+    for i in range(1, 3):
+        if m[i, i] > m[k, k]:
+            k = i
+    axis = np.empty(3)
+    for i in range(3):
+        axis[i] = 0.5 * (m[i, k] + (1.0 if i == k else 0.0))
+    axis /= np.sqrt(max(axis[k], 1e-300))
+    if _dot(axis, v) < 0:
+        axis = -axis
+    return axis * angle
+
+
+@numba.njit(cache=True)
+def _residual(positions, frame, t, goal, root_weight, scale, e):
+    """Stacked error: position (limb lengths), then weighted orientation (radians)."""
+    n = positions.shape[0] - 1
+    for i in range(3):
+        e[i] = (t[i] - positions[n, i]) / scale
+    if root_weight > 0.0:
+        r = rotation_vector(_mm(goal, frame.T))
+        for i in range(3):
+            e[3 + i] = root_weight * r[i]
+    else:
+        e[3] = 0.0
+        e[4] = 0.0
+        e[5] = 0.0
+    return _dot(e[:3], e[:3]) + _dot(e[3:], e[3:])
+
+
+@numba.njit(cache=True)
+def _cholesky_solve(m, b):
+    """``m⁻¹ b`` for a small symmetric positive definite ``m`` (overwritten)."""
+    n = b.shape[0]
+    for j in range(n):
+        s = m[j, j]
+        for k in range(j):
+            s -= m[j, k] * m[j, k]
+        d = np.sqrt(max(s, 1e-300))
+        m[j, j] = d
+        for i in range(j + 1, n):
+            s = m[i, j]
+            for k in range(j):
+                s -= m[i, k] * m[j, k]
+            m[i, j] = s / d
+    x = b.copy()
+    for i in range(n):
+        s = x[i]
+        for k in range(i):
+            s -= m[i, k] * x[k]
+        x[i] = s / m[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= m[k, i] * x[k]
+        x[i] = s / m[i, i]
+    return x
+
+
+@numba.njit(cache=True)
+def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, tolerance, orient_tolerance,
+               max_iterations, scale, positions, u, frame, joint_of):
+    """Levenberg-Marquardt iterations until both goals are met or no step helps; returns the count."""
+    dof = q.shape[0]
+    n = offsets.shape[0]
+    root_weight = np.sqrt(weight)
+    e = np.empty(6)
+    _forward_axes(q, offsets, end_offset, axes, starts, positions, u, frame)
+    cost = _residual(positions, frame, t, goal, root_weight, scale, e)
+    jac = np.zeros((6, dof))
+    trial = np.empty(dof)
+    e_new = np.empty(6)
+    lam = 1e-3
+    per_degree = np.pi / 180.0
+    iterations = 0
+    while iterations < max_iterations:
+        position_error = np.sqrt(_dot(e[:3], e[:3])) * scale
+        met = position_error <= tolerance
+        if met and weight > 0.0:
+            met = np.sqrt(_dot(e[3:], e[3:])) / root_weight <= orient_tolerance
+        if met:
+            break
+        iterations += 1
+        for c in range(dof):
+            lever = positions[n] - positions[joint_of[c]]
+            col = _cross(u[c], lever)
+            for i in range(3):
+                jac[i, c] = col[i] * per_degree / scale
+                jac[3 + i, c] = root_weight * u[c, i] * per_degree if weight > 0.0 else 0.0
+        gradient = jac.T @ e
+        normal = jac.T @ jac
+        free = np.ones(dof, dtype=np.bool_)
+        for c in range(dof):
+            if (q[c] <= lo[c] + 1e-9 and gradient[c] < 0) or (q[c] >= hi[c] - 1e-9 and gradient[c] > 0):
+                free[c] = False
+        diag = 0.0
+        for c in range(dof):
+            diag += normal[c, c]
+        diag = max(diag / dof, 1e-300)
+        improved = False
+        for _ in range(12):
+            m = normal.copy()
+            rhs = gradient.copy()
+            for c in range(dof):
+                m[c, c] += lam * diag
+                if not free[c]:
+                    for k in range(dof):
+                        m[c, k] = 0.0
+                        m[k, c] = 0.0
+                    m[c, c] = 1.0
+                    rhs[c] = 0.0
+            step = _cholesky_solve(m, rhs)
+            biggest = np.max(np.abs(step))
+            if biggest > MAX_STEP_DEG:
+                step *= MAX_STEP_DEG / biggest
+            for c in range(dof):
+                trial[c] = min(hi[c], max(lo[c], q[c] + step[c]))
+            _forward_axes(trial, offsets, end_offset, axes, starts, positions, u, frame)
+            new_cost = _residual(positions, frame, t, goal, root_weight, scale, e_new)
+            if new_cost < cost:
+                gain = cost - new_cost
+                q[:] = trial
+                e[:] = e_new
+                cost = new_cost
+                lam = max(lam / 3.0, 1e-9)
+                improved = gain > 1e-14 * max(cost, 1e-300) or gain > 1e-24
+                break
+            lam *= 10.0
+        if not improved:
+            break
+    _forward_axes(q, offsets, end_offset, axes, starts, positions, u, frame)
+    return iterations
+
+
+@numba.njit(cache=True)
+def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, tolerance, orient_tolerance,
+                max_iterations, scale, positions):
+    dof = q.shape[0]
+    n = offsets.shape[0]
+    joint_of = np.empty(dof, dtype=np.int64)
+    for j in range(n):
+        for c in range(starts[j], starts[j + 1]):
+            joint_of[c] = j
+    u = np.empty((dof, 3))
+    frame = np.empty((3, 3))
+    iterations = _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, tolerance,
+                            orient_tolerance, max_iterations, scale, positions, u, frame, joint_of)
+    if weight > 0.0 and _distance(positions[n], t) > tolerance and iterations < max_iterations:
+        # Position wins: from the compromise, reach the target and let the orientation give.
+        iterations += _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, 0.0, tolerance,
+                                 orient_tolerance, max_iterations - iterations, scale, positions, u, frame,
+                                 joint_of)
+    return _distance(positions[n], t), iterations
+
+
+def frame_quaternion(m: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(w, x, y, z)``, ``w >= 0``, of one 3×3 rotation matrix."""
+    return _frame_quaternion(np.ascontiguousarray(m, dtype=np.float64))
+
+
+@numba.njit(cache=True)
+def _frame_quaternion(m):
+    # Shepperd's method: divide by the largest of the four candidate denominators.
+    out = np.empty(4)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0.0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        out[0] = 0.25 * s
+        out[1] = (m[2, 1] - m[1, 2]) / s
+        out[2] = (m[0, 2] - m[2, 0]) / s
+        out[3] = (m[1, 0] - m[0, 1]) / s
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
+        out[0] = (m[2, 1] - m[1, 2]) / s
+        out[1] = 0.25 * s
+        out[2] = (m[0, 1] + m[1, 0]) / s
+        out[3] = (m[0, 2] + m[2, 0]) / s
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
+        out[0] = (m[0, 2] - m[2, 0]) / s
+        out[1] = (m[0, 1] + m[1, 0]) / s
+        out[2] = 0.25 * s
+        out[3] = (m[1, 2] + m[2, 1]) / s
+    else:
+        s = 2.0 * np.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
+        out[0] = (m[1, 0] - m[0, 1]) / s
+        out[1] = (m[0, 2] + m[2, 0]) / s
+        out[2] = (m[1, 2] + m[2, 1]) / s
+        out[3] = 0.25 * s
+    if out[0] < 0.0:
+        out *= -1.0
+    return out / np.sqrt(_dot(out[1:], out[1:]) + out[0] * out[0])
+
+
+def quaternion_frame(q: np.ndarray) -> np.ndarray:
+    """The 3×3 rotation matrix of a unit quaternion ``(w, x, y, z)``."""
+    w, x, y, z = (float(v) for v in q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])

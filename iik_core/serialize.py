@@ -20,6 +20,9 @@ def solution_to_dict(limb: Limb, solution: Solution) -> dict:
         solution.neuron,
         solution.refined,
         int(solution.iterations),
+        solution.orientation.tolist(),
+        solution.orientation_error_deg,
+        solution.tracked,
     )
 
 
@@ -33,17 +36,26 @@ def batch_to_dicts(limb: Limb, batch: BatchSolution) -> list[dict]:
         ]
         for j, (name, channels, s) in enumerate(zip(limb.joint_names, limb.channels, limb.dof_slices))
     ]
-    refined = batch.refined
+    refined, tracked = batch.refined, batch.tracked
+    n = len(batch)
+    orientations = [None] * n if batch.orientations is None else batch.orientations.tolist()
+    orientation_errors = [None] * n if batch.orientation_errors is None else \
+        [None if e != e else e for e in batch.orientation_errors.tolist()]  # NaN: none asked
+    neurons = [None if n < 0 else n for n in batch.neurons.tolist()]
     return [
         {"dofs": dofs, "joints": list(joints), "positions": positions, "end_effector": positions[-1],
-         "error": error, "reachable": reachable, "neuron": neuron, "refined": refined, "iterations": iterations}
-        for dofs, joints, positions, error, reachable, neuron, iterations in zip(
+         "error": error, "reachable": reachable, "neuron": neuron, "refined": refined, "iterations": iterations,
+         "end_effector_orientation_wxyz": orientation, "orientation_error_deg": orientation_error,
+         "tracked": tracked}
+        for dofs, joints, positions, error, reachable, neuron, iterations, orientation, orientation_error in zip(
             batch.dofs.tolist(), zip(*joint_columns), batch.positions.tolist(), batch.errors.tolist(),
-            batch.reachable.tolist(), batch.neurons.tolist(), batch.iterations.tolist())
+            batch.reachable.tolist(), neurons, batch.iterations.tolist(), orientations,
+            orientation_errors)
     ]
 
 
-def _assemble(limb, dofs, positions, quats, error, reachable, neuron, refined, iterations) -> dict:
+def _assemble(limb, dofs, positions, quats, error, reachable, neuron, refined, iterations, orientation,
+              orientation_error, tracked) -> dict:
     joints = [
         {"name": name, "channels": list(channels), "rotation_deg": dofs[s.start : s.stop], "quaternion_wxyz": quat}
         for name, channels, s, quat in zip(limb.joint_names, limb.channels, limb.dof_slices, quats)
@@ -58,6 +70,9 @@ def _assemble(limb, dofs, positions, quats, error, reachable, neuron, refined, i
         "neuron": None if neuron is None else int(neuron),
         "refined": refined,
         "iterations": iterations,
+        "end_effector_orientation_wxyz": orientation,
+        "orientation_error_deg": None if orientation_error is None else float(orientation_error),
+        "tracked": bool(tracked),
     }
 
 

@@ -110,6 +110,14 @@ class Limb:
         mats = [euler_to_matrix(dofs[..., s], ax) for s, ax in zip(self.dof_slices, self.axes)]
         return np.stack(mats, axis=-3)
 
+    def end_frames(self, dofs: np.ndarray) -> np.ndarray:
+        """The end-effector frame ``(..., 3, 3)``: the last chain joint's limb-space rotation."""
+        local = self.local_rotations(dofs)
+        frame = local[..., 0, :, :]
+        for i in range(1, self.n_joints):
+            frame = frame @ local[..., i, :, :]
+        return frame
+
     def forward(self, dofs: np.ndarray) -> np.ndarray:
         """Limb-space positions ``(..., n_joints + 1, 3)``: chain joints, then the end effector."""
         local = self.local_rotations(dofs)

@@ -13,9 +13,25 @@
 
 ``reachable``: for a refined answer, whether the end effector came within the tolerance; for
 an unrefined one, whether the target lies in the limb's reach grid (:mod:`.workspace`).
+
+**6-DOF targets and hints.** Every operation also takes an ``orientation`` for the end-effector
+frame (a unit quaternion ``w, x, y, z``, limb space; the frame is the last chain joint's
+rotation) and a ``hint``, a point toward which the first inner joint (knee, elbow) should lie,
+each with a weight in [0, 1]. With either, the neuron is chosen by one combined cost over the
+whole map (:func:`goal_costs`): end-effector distance in units of ``POSITION_SCALE`` limb
+lengths, plus the orientation's angle in units of ``ORIENTATION_SCALE_DEG``, plus the hint's
+angle about the first joint → target axis in units of ``HINT_SCALE_DEG``, each squared and
+weighted. Refinement is then damped least squares (:func:`~iik_core.refine.refine_dls`), which
+meets position and orientation together inside the table and moves the chosen posture as little
+as it can, so the knee stays on the hint's side; where both cannot be met, position wins and the
+answer reports both errors (``error``, ``orientation_error_deg``).
+
+**Tracking.** ``solve(..., previous=dofs)`` answers one frame of a moving target from the
+caller's last answer; see :mod:`.tracking`.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -24,10 +40,18 @@ import numba
 
 from .model import IKModel
 from .nearest import NearestIndex, nearest_in
-from .refine import Kinematics, joint_quaternions, prepare_start, refine_ccd
+from .refine import (
+    Kinematics, end_frames, frame_quaternion, joint_quaternions, prepare_start, quaternion_frame, refine_ccd,
+    refine_dls, rotation_vector,
+)
+from .tracking import TrackStep, track_step
 from .workspace import contains_in
 
 DEFAULT_MAX_ITERATIONS = 100
+POSITION_SCALE = 0.05  # limb lengths: the candidates' default radius
+ORIENTATION_SCALE_DEG = 10.0
+HINT_SCALE_DEG = 20.0
+UNIT_QUATERNION_SLACK = 1e-3
 
 
 @dataclass(frozen=True)
@@ -40,10 +64,41 @@ class Solution:
     neuron: int | None
     refined: bool
     iterations: int
+    orientation: np.ndarray  # (4,) end-effector frame, w x y z, limb space
+    orientation_error_deg: float | None = None  # None when no orientation was asked
+    tracked: bool = False
 
     @property
     def end_effector(self) -> np.ndarray:
         return self.positions[-1]
+
+
+@dataclass(frozen=True)
+class Goal:
+    """What one target asks for besides its position (all optional)."""
+
+    frame: np.ndarray | None = None  # (3, 3) wanted end-effector frame
+    quaternion: np.ndarray | None = None  # (4,) the same, as given
+    orientation_weight: float = 1.0
+    hint: np.ndarray | None = None  # (3,)
+    hint_weight: float = 1.0
+
+    @property
+    def plain(self) -> bool:
+        return self.frame is None and self.hint is None
+
+    @classmethod
+    def of(cls, orientation=None, orientation_weight=1.0, hint=None, hint_weight=1.0,
+           name: str = "orientation", hint_name: str = "hint") -> "Goal":
+        quaternion = None if orientation is None else unit_quaternion(orientation, name)
+        weights = (_weight(orientation_weight, f"{name}_weight"), _weight(hint_weight, f"{hint_name}_weight"))
+        return cls(
+            None if quaternion is None else quaternion_frame(quaternion), quaternion, weights[0],
+            None if hint is None else _vector3(hint, hint_name), weights[1],
+        )
+
+
+NO_GOAL = Goal()
 
 
 @dataclass(frozen=True)
@@ -58,14 +113,37 @@ class BatchSolution:
     neurons: np.ndarray
     refined: bool
     iterations: np.ndarray
+    orientations: np.ndarray | None = None  # (n, 4); every solver answer fills it
+    orientation_errors: np.ndarray | None = None  # (n,) degrees, NaN where no orientation was asked
+    tracked: bool = False
 
     def __len__(self) -> int:
         return self.dofs.shape[0]
 
     def __getitem__(self, i: int) -> Solution:
+        error = np.nan if self.orientation_errors is None else float(self.orientation_errors[i])
         return Solution(
             self.dofs[i], self.positions[i], self.quaternions[i], float(self.errors[i]),
             bool(self.reachable[i]), int(self.neurons[i]), self.refined, int(self.iterations[i]),
+            None if self.orientations is None else self.orientations[i], None if np.isnan(error) else error,
+            self.tracked,
+        )
+
+    @classmethod
+    def stack(cls, solutions: list[Solution], dof: int, joints: int, refined: bool, tracked: bool) -> "BatchSolution":
+        n = len(solutions)  # explicit shapes: an empty batch stacks too
+        return cls(
+            np.array([s.dofs for s in solutions]).reshape(n, dof),
+            np.array([s.positions for s in solutions]).reshape(n, joints + 1, 3),
+            np.array([s.quaternions for s in solutions]).reshape(n, joints, 4),
+            np.array([s.error for s in solutions], dtype=np.float64),
+            np.array([s.reachable for s in solutions], dtype=bool),
+            np.array([-1 if s.neuron is None else s.neuron for s in solutions], dtype=np.int64),
+            refined, np.array([s.iterations for s in solutions], dtype=np.int64),
+            np.array([s.orientation for s in solutions]).reshape(n, 4),
+            np.array([np.nan if s.orientation_error_deg is None else s.orientation_error_deg for s in solutions],
+                     dtype=np.float64),
+            tracked,
         )
 
 
@@ -82,17 +160,35 @@ class Solver:
         ws = model.workspace
         # One compiled call answers a single target: search and reach test together.
         self._lookup_args = (*self._index.arrays, self._index.order, ws.origin, ws.cell, ws.occupied)
+        self._scan_args = (
+            np.ascontiguousarray(self._table.end_effectors), np.ascontiguousarray(self._table.orientations),
+            np.ascontiguousarray(self._table.positions[:, min(1, self.limb.n_joints), :]),
+            np.ascontiguousarray(self._weights),
+        )
 
     # --- solve -------------------------------------------------------------------------
     def solve(
-        self, target, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None
+        self, target, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
+        *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0, previous=None,
     ) -> Solution:
         target = _vector3(target)
-        neuron, distance, reachable = self._lookup(target)
+        goal = NO_GOAL if orientation is None and hint is None else \
+            Goal.of(orientation, orientation_weight, hint, hint_weight)
+        if previous is not None:
+            return self.track(target, self.check_dofs(previous, "previous"), goal, tolerance, max_iterations)
+        return self._solve(target, goal, refine, tolerance, max_iterations)
+
+    def _solve(self, target: np.ndarray, goal: Goal, refine: bool, tolerance, max_iterations) -> Solution:
+        if goal.plain:
+            neuron, distance, reachable = self._lookup(target)
+        else:
+            neuron = self.best_neuron(target, goal)
+            distance = float(np.linalg.norm(self._table.end_effectors[neuron] - target))
+            reachable = bool(self.model.workspace.contains(target[None])[0])
         if refine:
             start = np.clip(self._weights[neuron], self.kinematics.lo, self.kinematics.hi)
-            return self._refined(start, target, tolerance, max_iterations, neuron)
-        return self._neuron_solution(neuron, distance, reachable)
+            return self._refined(start, target, goal, tolerance, max_iterations, neuron)
+        return self._neuron_solution(neuron, distance, reachable, goal)
 
     def lookup(self, target) -> tuple[int, float, bool]:
         """The unrefined answer in brief: ``(neuron, end-effector distance, reachable)``.
@@ -105,85 +201,241 @@ class Solver:
     def _lookup(self, target: np.ndarray) -> tuple[int, float, bool]:
         return _lookup_kernel(*self._lookup_args, target)
 
+    def costs(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None = None,
+              continuity: float = 0.0) -> np.ndarray:
+        """Every neuron's combined cost for ``target`` and ``goal`` (see the module notes);
+        with ``previous``, plus ``continuity`` × the squared posture distance to it in units of
+        the map radius."""
+        goal_q = np.zeros(4) if goal.quaternion is None else goal.quaternion
+        hint = np.zeros(3) if goal.hint is None else goal.hint
+        w_o = 0.0 if goal.quaternion is None else goal.orientation_weight
+        w_h = 0.0 if goal.hint is None or self.limb.n_joints < 2 else goal.hint_weight
+        prev = np.zeros(self.limb.dof) if previous is None else previous
+        w_c = 0.0 if previous is None else continuity
+        return goal_costs(*self._scan_args, target, goal_q, w_o, hint, w_h, prev, w_c,
+                          POSITION_SCALE * self.limb.limb_length, np.radians(ORIENTATION_SCALE_DEG),
+                          np.radians(HINT_SCALE_DEG), self.model.posture_map.params.radius)
+
+    def best_neuron(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None = None,
+                    continuity: float = 0.0) -> int:
+        return int(np.argmin(self.costs(target, goal, previous, continuity)))
+
     def solve_batch(
         self, targets, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
+        *, orientations=None, hints=None, orientation_weight: float = 1.0, hint_weight: float = 1.0,
+        sequence: bool = False, previous=None,
     ) -> BatchSolution:
         targets = np.asarray(targets, dtype=np.float64)
         if targets.ndim != 2 or targets.shape[1] != 3:
             raise ValueError(f"targets must have shape (n, 3), got {targets.shape}")
         if not np.all(np.isfinite(targets)):
             raise ValueError("targets must hold finite numbers")
-        distances, neurons = self._index.query_batch(targets)
-        if not refine:
+        goals = self._goals(len(targets), orientations, hints, orientation_weight, hint_weight)
+        if sequence or previous is not None:
+            return self._sequence(targets, goals, tolerance, max_iterations,
+                                  None if previous is None else self.check_dofs(previous, "previous"))
+        if goals is None and not refine:
+            distances, neurons = self._index.query_batch(targets)
             return BatchSolution(
                 self._weights[neurons], self._table.positions[neurons], self._table.quaternions[neurons],
                 np.asarray(distances, dtype=np.float64), self.model.workspace.contains(targets), neurons,
-                False, np.zeros(len(neurons), dtype=np.int64),
+                False, np.zeros(len(neurons), dtype=np.int64), self._table.orientations[neurons],
+                np.full(len(neurons), np.nan),
             )
-        solved = [
-            self._refined(np.clip(self._weights[n], self.kinematics.lo, self.kinematics.hi), t,
-                          tolerance, max_iterations, int(n))
-            for n, t in zip(neurons, targets)
+        goals = goals or [NO_GOAL] * len(targets)
+        solved = [self._solve(t, g, refine, tolerance, max_iterations) for t, g in zip(targets, goals)]
+        return BatchSolution.stack(solved, self.limb.dof, self.limb.n_joints, refine, False)
+
+    def _sequence(self, targets, goals, tolerance, max_iterations, previous) -> BatchSolution:
+        """Consecutive frames of one motion, answered as one track."""
+        goals = goals or [NO_GOAL] * len(targets)
+        solved = []
+        for t, g in zip(targets, goals):
+            answer = self._solve(t, g, True, tolerance, max_iterations) if previous is None else \
+                self.track(t, previous, g, tolerance, max_iterations)
+            previous = answer.dofs
+            solved.append(answer)
+        return BatchSolution.stack(solved, self.limb.dof, self.limb.n_joints, True, True)
+
+    def _goals(self, n, orientations, hints, orientation_weight, hint_weight) -> list[Goal] | None:
+        if orientations is None and hints is None:
+            return None
+        for name, values in (("orientations", orientations), ("hints", hints)):
+            if values is not None and len(values) != n:
+                raise ValueError(f"{name} must hold one entry per target ({n}), got {len(values)}")
+        return [
+            Goal.of(None if orientations is None else orientations[i], orientation_weight,
+                    None if hints is None else hints[i], hint_weight,
+                    name=f"orientations[{i}]", hint_name=f"hints[{i}]")
+            for i in range(n)
         ]
-        n, joints = len(solved), self.limb.n_joints  # explicit shapes: an empty batch stacks too
-        return BatchSolution(
-            np.array([s.dofs for s in solved]).reshape(n, self.limb.dof),
-            np.array([s.positions for s in solved]).reshape(n, joints + 1, 3),
-            np.array([s.quaternions for s in solved]).reshape(n, joints, 4),
-            np.array([s.error for s in solved], dtype=np.float64),
-            np.array([s.reachable for s in solved], dtype=bool),
-            neurons, True, np.array([s.iterations for s in solved], dtype=np.int64),
-        )
+
+    # --- tracking ----------------------------------------------------------------------
+    def track(self, target, previous, goal: Goal = NO_GOAL, tolerance: float | None = None,
+              max_iterations: int | None = None) -> Solution:
+        """One frame of a track: ``target`` answered from the caller's last answer ``previous``."""
+        tolerance, max_iterations = self._limits(tolerance, max_iterations)
+        step: TrackStep | None = track_step(self, _vector3(target), np.asarray(previous, dtype=np.float64),
+                                            goal, tolerance, max_iterations)
+        if step is None:  # first frame after a jump: the stateless answer, tracked from here on
+            answer = self._solve(_vector3(target), goal, True, tolerance, max_iterations)
+            return dataclasses.replace(answer, tracked=True)
+        return self._assemble(step.dofs, step.positions, _vector3(target), goal, tolerance, step.neuron,
+                              step.iterations, tracked=True)
+
+    def check_dofs(self, dofs, name: str = "dofs") -> np.ndarray:
+        dofs = np.asarray(dofs, dtype=np.float64)
+        if dofs.shape != (self.limb.dof,):
+            raise ValueError(f"{name} must hold {self.limb.dof} values, got {dofs.size}")
+        if not np.isfinite(dofs).all():
+            raise ValueError(f"{name} must hold finite numbers")
+        return dofs
 
     # --- candidates --------------------------------------------------------------------
     def candidates(
-        self, target, max_candidates: int = 8, max_distance: float | None = None, separation: float | None = None
+        self, target, max_candidates: int = 8, max_distance: float | None = None, separation: float | None = None,
+        *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0,
     ) -> list[Solution]:
         target = _vector3(target)
         if max_candidates < 1:
             raise ValueError("max_candidates must be at least 1")
+        goal = NO_GOAL if orientation is None and hint is None else \
+            Goal.of(orientation, orientation_weight, hint, hint_weight)
         radius = self.model.default_max_distance if max_distance is None else float(max_distance)
         separation = 2.0 * self.model.posture_map.params.radius if separation is None else float(separation)
         nearest, _, reachable = self._lookup(target)
         near = self._index.query_radius(target, radius)
         if near.size == 0:
-            near = np.array([nearest])
+            near = np.array([nearest if goal.plain else self.best_neuron(target, goal)])
         distance = np.linalg.norm(self._table.end_effectors[near] - target, axis=1)
+        rank = distance if goal.plain else self.costs(target, goal)[near]
         chosen: list[int] = []  # positions in near, best first
-        for i in np.lexsort((near, distance)):
+        for i in np.lexsort((near, rank)):
             posture = self._weights[near[i]]
             if all(np.linalg.norm(posture - self._weights[near[c]]) > separation for c in chosen):
                 chosen.append(int(i))
                 if len(chosen) == max_candidates:
                     break
-        return [self._neuron_solution(int(near[i]), float(distance[i]), reachable) for i in chosen]
+        return [self._neuron_solution(int(near[i]), float(distance[i]), reachable, goal) for i in chosen]
 
     # --- refine ------------------------------------------------------------------------
-    def refine(self, target, dofs, tolerance: float | None = None, max_iterations: int | None = None) -> Solution:
+    def refine(
+        self, target, dofs, tolerance: float | None = None, max_iterations: int | None = None,
+        *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0,
+    ) -> Solution:
         target = _vector3(target)
-        dofs = np.asarray(dofs, dtype=np.float64)
-        if dofs.shape != (self.limb.dof,):
-            raise ValueError(f"dofs must hold {self.limb.dof} values, got {dofs.size}")
+        dofs = self.check_dofs(dofs)
+        goal = NO_GOAL if orientation is None and hint is None else \
+            Goal.of(orientation, orientation_weight, hint, hint_weight)
         start = prepare_start(self.kinematics, self.limb, dofs)
-        return self._refined(start, target, tolerance, max_iterations, None)
+        return self._refined(start, target, goal, tolerance, max_iterations, None)
 
     # --- helpers -----------------------------------------------------------------------
-    def _neuron_solution(self, neuron: int, distance: float, reachable: bool) -> Solution:
+    def _neuron_solution(self, neuron: int, distance: float, reachable: bool, goal: Goal = NO_GOAL) -> Solution:
+        orientation = self._table.orientations[neuron]
         return Solution(
             self._weights[neuron], self._table.positions[neuron], self._table.quaternions[neuron],
-            distance, reachable, neuron, False, 0,
+            distance, reachable, neuron, False, 0, orientation, orientation_error(goal, orientation),
         )
 
-    def _refined(self, start, target, tolerance, max_iterations, neuron) -> Solution:
+    def _limits(self, tolerance, max_iterations) -> tuple[float, int]:
         tolerance = self.model.default_tolerance if tolerance is None else float(tolerance)
         max_iterations = DEFAULT_MAX_ITERATIONS if max_iterations is None else int(max_iterations)
         if tolerance < 0 or max_iterations < 0:
             raise ValueError("tolerance and max_iterations must not be negative")
-        result = refine_ccd(self.kinematics, start, target, tolerance, max_iterations)
+        return tolerance, max_iterations
+
+    def _refined(self, start, target, goal: Goal, tolerance, max_iterations, neuron) -> Solution:
+        tolerance, max_iterations = self._limits(tolerance, max_iterations)
+        if goal.plain:
+            result = refine_ccd(self.kinematics, start, target, tolerance, max_iterations)
+        else:
+            result = refine_dls(self.kinematics, start, target, tolerance, max_iterations, self.limb.limb_length,
+                                goal.frame, goal.orientation_weight)
+        return self._assemble(result.dofs, result.positions, target, goal, tolerance, neuron, result.iterations)
+
+    def _assemble(self, dofs, positions, target, goal: Goal, tolerance, neuron, iterations,
+                  tracked: bool = False) -> Solution:
+        error = float(np.linalg.norm(positions[-1] - target))
+        orientation = frame_quaternion(end_frames(self.kinematics, dofs))
         return Solution(
-            result.dofs, result.positions, joint_quaternions(self.kinematics, result.dofs),
-            result.error, result.error <= tolerance, neuron, True, result.iterations,
+            dofs, positions, joint_quaternions(self.kinematics, dofs), error, error <= tolerance, neuron, True,
+            int(iterations), orientation, orientation_error(goal, orientation), tracked,
         )
+
+
+def orientation_error(goal: Goal, orientation: np.ndarray) -> float | None:
+    """Degrees between the wanted and the given end-effector orientation (None: none wanted)."""
+    if goal.quaternion is None:
+        return None
+    dot = min(1.0, abs(float(np.dot(goal.quaternion, orientation))))
+    return float(np.degrees(2.0 * np.arccos(dot)))
+
+
+def unit_quaternion(value, name: str = "orientation") -> np.ndarray:
+    """A checked unit quaternion ``(w, x, y, z)``, renormalised; ValueError naming ``name``."""
+    try:
+        q = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be 4 numbers [w, x, y, z]") from None
+    if q.shape != (4,):
+        raise ValueError(f"{name} must be 4 numbers [w, x, y, z], got shape {q.shape}")
+    if not np.isfinite(q).all():
+        raise ValueError(f"{name} must hold finite numbers")
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > UNIT_QUATERNION_SLACK:
+        raise ValueError(f"{name} must be a unit quaternion (its norm is {norm:.6g})")
+    return q / norm
+
+
+def _weight(value, name: str) -> float:
+    try:
+        weight = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number in [0, 1]") from None
+    if not (0.0 <= weight <= 1.0):
+        raise ValueError(f"{name} must lie in [0, 1], got {weight:g}")
+    return weight
+
+
+@numba.njit(cache=True)
+def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
+               position_scale, orientation_scale, hint_scale, radius):
+    """Per neuron: squared, scaled, weighted end-effector distance + orientation angle + hint
+    angle (+ posture distance to ``previous``)."""
+    n = ee.shape[0]
+    out = np.empty(n)
+    # The hint is judged about the axis from the first joint (the origin) to the target.
+    axis_norm = np.sqrt(target[0] ** 2 + target[1] ** 2 + target[2] ** 2)
+    use_hint = w_h > 0.0 and axis_norm > 1e-12
+    a = target / max(axis_norm, 1e-300)
+    h = hint - (hint[0] * a[0] + hint[1] * a[1] + hint[2] * a[2]) * a
+    h_norm = np.sqrt(h[0] ** 2 + h[1] ** 2 + h[2] ** 2)
+    use_hint = use_hint and h_norm > 1e-12
+    for i in range(n):
+        d2 = (ee[i, 0] - target[0]) ** 2 + (ee[i, 1] - target[1]) ** 2 + (ee[i, 2] - target[2]) ** 2
+        cost = d2 / (position_scale * position_scale)
+        if w_o > 0.0:
+            dot = abs(orientations[i, 0] * goal_q[0] + orientations[i, 1] * goal_q[1]
+                      + orientations[i, 2] * goal_q[2] + orientations[i, 3] * goal_q[3])
+            angle = 2.0 * np.arccos(min(1.0, dot))
+            cost += w_o * (angle / orientation_scale) ** 2
+        if use_hint:
+            k0, k1, k2 = inner[i, 0], inner[i, 1], inner[i, 2]
+            along = k0 * a[0] + k1 * a[1] + k2 * a[2]
+            k0, k1, k2 = k0 - along * a[0], k1 - along * a[1], k2 - along * a[2]
+            k_norm = np.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
+            if k_norm > 1e-12:
+                c = (k0 * h[0] + k1 * h[1] + k2 * h[2]) / (k_norm * h_norm)
+                angle = np.arccos(min(1.0, max(-1.0, c)))
+                cost += w_h * (angle / hint_scale) ** 2
+        if w_c > 0.0:
+            p2 = 0.0
+            for c in range(weights.shape[1]):
+                p2 += (weights[i, c] - previous[c]) ** 2
+            cost += w_c * p2 / (radius * radius)
+        out[i] = cost
+    return out
 
 
 @numba.njit(cache=True)
@@ -192,20 +444,23 @@ def _lookup_kernel(points, dim, split, left, right, start, end, order, origin, c
     return order[i], np.sqrt(d2), contains_in(origin, cell, occupied, target)
 
 
-def _vector3(value) -> np.ndarray:
+def _vector3(value, name: str = "a target") -> np.ndarray:
     if type(value) in (list, tuple) and len(value) == 3:
         # Plain Python checks: for a 3-list they cost a fraction of numpy's per-call overhead,
         # and this runs on every single-target request.
         try:
             finite = math.isfinite(value[0]) and math.isfinite(value[1]) and math.isfinite(value[2])
         except TypeError:
-            raise ValueError("a target must hold 3 numbers") from None
+            raise ValueError(f"{name} must hold 3 numbers") from None
         if not finite:
-            raise ValueError("a target must hold finite numbers")
+            raise ValueError(f"{name} must hold finite numbers")
         return np.array(value, dtype=np.float64)
-    target = np.asarray(value, dtype=np.float64)
+    try:
+        target = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must hold 3 numbers") from None
     if target.shape != (3,):
-        raise ValueError(f"a target needs 3 coordinates, got shape {target.shape}")
+        raise ValueError(f"{name} needs 3 coordinates, got shape {target.shape}")
     if not np.isfinite(target).all():
-        raise ValueError("a target must hold finite numbers")
+        raise ValueError(f"{name} must hold finite numbers")
     return target

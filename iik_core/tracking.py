@@ -1,0 +1,123 @@
+"""Tracking: answering a moving target frame after frame, natural, smooth and exact at once.
+
+A stateless answer (:meth:`~iik_core.solver.Solver.solve` with ``refine``) is natural and exact
+but each frame is chosen alone, so consecutive answers can come from neurons far apart in
+posture space and the limb pops. Refining from the previous answer is smooth and exact but
+drifts: nothing pulls it back to the postures people take. A tracked frame does both:
+
+1. **Re-seed on a jump.** When the target lies farther than ``TELEPORT`` limb lengths from the
+   previous answer's end effector (a teleport, a tracker coming back), the frame gets the
+   stateless answer: crawling toward it from a posture that no longer applies would be worse.
+2. **The natural goal.** The neuron with the least combined cost (end-effector distance, the
+   orientation and hint when given, and ``CONTINUITY`` × the squared posture distance to the
+   previous answer in units of the map radius), refined exactly onto the target (and
+   orientation) by damped least squares. Continuity makes the goal itself stay on one family of
+   postures while that family still serves.
+3. **A rate-limited step toward it.** From the previous answer, every DOF moves a share
+   ``PULL`` of the way to the goal, but by no more than its rate cap: the training motion's
+   99th-percentile change per frame (:class:`~iik_core.model.MotionRates`), scaled by how far
+   the target moved against the training motion's median end-effector travel per frame (never
+   below one frame's worth). The cap is thus the joint speed the motion itself asks for, and it
+   does not depend on the caller's frame rate.
+4. **Exact again.** Damped least squares from that stepped posture onto the target, inside the
+   DOF table. It moves every DOF at once by the smallest step that reaches the target, so a
+   correction is spread over the chain rather than taken at the last joint, and near a straight
+   knee (a singular posture) the damping keeps a small move of the target a small move of the
+   limb.
+
+The answer therefore reaches the target as refine does (step 4), changes no faster than the
+motion asks (steps 3 and 4 start from the previous answer and change it minimally), and is
+pulled back to the posture map's manifold a little every frame (step 3's goal is a natural
+posture). With an orientation, steps 2 and 4 meet it too (position first); with a hint, step 2
+prefers goals with the knee or elbow toward it and step 4 keeps it there.
+
+A track holds no state here: the caller (or the service's WebSocket track) passes the previous
+answer's DOFs with each frame.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .refine import forward_positions, prepare_start, refine_dls
+
+if TYPE_CHECKING:  # the solver imports this module
+    from .solver import Goal, Solver
+
+TELEPORT = 0.4  # limb lengths between the previous end effector and the target
+CONTINUITY = 3.0  # weight of the posture distance to the previous answer in the goal's cost
+PULL = 0.25  # share of the way to the natural goal taken per frame, before the rate cap
+INNER_TRAVEL = 1.2  # an inner joint may travel this many times the target's travel in one frame
+
+
+@dataclass(frozen=True)
+class TrackStep:
+    dofs: np.ndarray
+    positions: np.ndarray
+    neuron: int
+    iterations: int
+
+
+def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal: "Goal",
+               tolerance: float, max_iterations: int) -> TrackStep | None:
+    """One tracked frame (see the module notes); None when the target jumped (re-seed)."""
+    kin, limb, model = solver.kinematics, solver.limb, solver.model
+    length = limb.limb_length
+    last = prepare_start(kin, limb, previous)
+    travel = float(np.linalg.norm(target - forward_positions(kin, last)[-1]))
+    if travel > TELEPORT * length:
+        return None
+    neuron = solver.best_neuron(target, goal, last, CONTINUITY)
+    start = np.clip(model.posture_map.weights[neuron], kin.lo, kin.hi)
+    natural = refine_dls(kin, start, target, tolerance, max_iterations, length, goal.frame,
+                         goal.orientation_weight).dofs
+    rates = model.motion_rates
+    cap = rates.dof_step * max(1.0, travel / rates.end_effector_step)
+    stepped = np.clip(last + np.clip(PULL * (natural - last), -cap, cap), kin.lo, kin.hi)
+    result = refine_dls(kin, stepped, target, tolerance, max_iterations, length, goal.frame, goal.orientation_weight)
+    limit = max(rates.inner_step, INNER_TRAVEL * travel)
+    dofs, positions = _limit_inner_travel(kin, last, result.dofs, result.positions, limit)
+    if dofs is not result.dofs:
+        dofs, positions = _reach_with_last_joint(kin, dofs, target, goal, tolerance, max_iterations, length)
+    return TrackStep(dofs, positions, neuron, result.iterations)
+
+
+def _limit_inner_travel(kin, last: np.ndarray, dofs: np.ndarray, positions: np.ndarray, limit: float):
+    """The posture moved back toward ``last`` until no inner joint travels farther than ``limit``.
+
+    Where the table stops a joint, reaching the next target can ask the others to re-route at
+    once: the knee or elbow then swings by several times the end effector's own travel. Such a
+    frame takes part of the way now and the rest over the next frames (the end effector lags a
+    little there) rather than popping.
+    """
+    before = forward_positions(kin, last)
+
+    def within(p: np.ndarray) -> bool:
+        return np.linalg.norm(p[1:-1] - before[1:-1], axis=1).max() <= limit
+
+    if kin.offsets.shape[0] < 2 or within(positions):
+        return dofs, positions
+    low, high = 0.0, 1.0  # share of the way from last to dofs: low satisfies the limit
+    for _ in range(16):
+        mid = 0.5 * (low + high)
+        if within(forward_positions(kin, last + mid * (dofs - last))):
+            low = mid
+        else:
+            high = mid
+    kept = last + low * (dofs - last)
+    return kept, forward_positions(kin, kept)
+
+
+def _reach_with_last_joint(kin, dofs: np.ndarray, target: np.ndarray, goal: "Goal", tolerance: float,
+                           max_iterations: int, length: float):
+    """Close what a limited frame left of the gap with the last joint alone, which moves no inner
+    joint: its other DOFs are frozen by giving them an empty range."""
+    first = int(kin.joint_start[-2])
+    lo, hi = dofs.copy(), dofs.copy()
+    lo[first:], hi[first:] = kin.lo[first:], kin.hi[first:]
+    frozen = dataclasses.replace(kin, lo=lo, hi=hi)
+    result = refine_dls(frozen, dofs, target, tolerance, max_iterations, length, goal.frame, goal.orientation_weight)
+    return result.dofs, result.positions
