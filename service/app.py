@@ -19,7 +19,7 @@ from starlette.requests import Request
 from . import __version__
 from .errors import ApiError, field_path
 from .registry import ModelRegistry
-from .routes import health, models, solve, stream
+from .routes import docs, health, models, solve, stream, viewer
 from .settings import Settings
 
 log = logging.getLogger("iik.service")
@@ -35,11 +35,13 @@ def create_app(settings: Settings, registry: ModelRegistry | None = None) -> Fas
     """The service for ``settings``; loads the models unless a ``registry`` is given."""
     if registry is None:
         registry = ModelRegistry.load(settings.models_dir)
-    app = FastAPI(title="iik pose service", version=__version__, description=DESCRIPTION)
+    # FastAPI's own /docs and /redoc load their scripts from a CDN: ours are served offline.
+    app = FastAPI(title="iik pose service", version=__version__, description=DESCRIPTION,
+                  docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.registry = registry
     # The compute routes first: routes are matched in order, and they are the hot path.
-    for router in (solve.router, stream.router, models.router, health.router):
+    for router in (solve.router, stream.router, models.router, health.router, viewer.router, docs.router):
         app.include_router(router)
     _install_error_handlers(app)
     if settings.cors_origins:

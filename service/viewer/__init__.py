@@ -1,0 +1,1 @@
+"""The browser viewer: its page and vendored assets (``static/``) and the clips it can play."""

@@ -1,0 +1,91 @@
+// The public API as any client speaks it: REST for the models and the reach grid, the
+// WebSocket /v1/stream for everything interactive. URLs are relative to the page, so the
+// viewer also works behind a proxy that mounts the service under a prefix.
+
+export class ApiError extends Error {
+  constructor(code, message) { super(message); this.code = code; }
+}
+
+async function readJson(response, what) {
+  let body = null;
+  try { body = await response.json(); } catch { /* not JSON: reported below */ }
+  if (!response.ok) {
+    const err = body && body.error;
+    throw new ApiError(err ? err.code : `http_${response.status}`, err ? err.message : `${what}: HTTP ${response.status}`);
+  }
+  if (body === null) throw new ApiError("invalid_answer", `${what}: the answer is not JSON`);
+  return body;
+}
+
+export async function getJson(path) {
+  return readJson(await fetch(new URL(path, document.baseURI)), `GET ${path}`);
+}
+
+export async function postJson(path, body) {
+  const response = await fetch(new URL(path, document.baseURI), {
+    method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+  return readJson(response, `POST ${path}`);
+}
+
+// One WebSocket; `send(request)` resolves with { answer, rtt } where `answer` is the server's
+// answer object (or array of them) and `rtt` the milliseconds from send to answer.
+export class Stream {
+  constructor(onStatus) {
+    this.onStatus = onStatus;
+    this.nextId = 1;
+    this.waiting = new Map();
+    this.sent = 0;
+    this.opened = this._open();
+  }
+
+  _open() {
+    const url = new URL("v1/stream", document.baseURI);
+    url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
+    this.socket = new WebSocket(url);
+    return new Promise((resolve, reject) => {
+      this.socket.onopen = () => { this.onStatus("connected"); resolve(); };
+      this.socket.onerror = () => reject(new ApiError("ws_error", `cannot open ${url}`));
+      this.socket.onclose = () => {
+        this.onStatus("disconnected");
+        for (const { reject: fail } of this.waiting.values()) fail(new ApiError("ws_closed", "the connection closed"));
+        this.waiting.clear();
+      };
+      this.socket.onmessage = (event) => this._receive(event.data);
+    });
+  }
+
+  async send(request) {
+    if (this.socket.readyState > WebSocket.OPEN) this.opened = this._open();
+    await this.opened;
+    const items = Array.isArray(request) ? request : [request];
+    const key = this.nextId++;
+    items.forEach((item, i) => { item.id = `${key}.${i}`; });
+    return new Promise((resolve, reject) => {
+      const started = performance.now();
+      this.waiting.set(`${key}.0`, { resolve, reject, started, many: Array.isArray(request) });
+      this.socket.send(JSON.stringify(request));
+      this.sent += 1;
+    });
+  }
+
+  _receive(text) {
+    const now = performance.now();
+    const answer = JSON.parse(text);
+    const first = Array.isArray(answer) ? answer[0] : answer;
+    let key = first && first.id;
+    if (!this.waiting.has(key)) {
+      // An error the server could not tie to an id (id null): it answers the oldest request.
+      if (key !== null || this.waiting.size === 0) return;
+      key = this.waiting.keys().next().value;
+    }
+    const entry = this.waiting.get(key);
+    this.waiting.delete(key);
+    entry.resolve({ answer, rtt: now - entry.started });
+  }
+}
+
+// A request's answer, or the ApiError it carries.
+export function resultOf(answer) {
+  if (answer.error) throw new ApiError(answer.error.code, answer.error.message);
+  return answer.result;
+}

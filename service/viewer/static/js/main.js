@@ -1,0 +1,422 @@
+// The viewer: choose a model, drag the target, see the natural posture, pick among candidates,
+// play a clip. Every posture comes from the service's public API; `window.iikViewer` exposes
+// what is drawn and the measured times, for the browser tests and for the curious.
+import { getJson, postJson, resultOf, Stream } from "./api.js";
+import { formatNumber, LimbScene, THREE } from "./scene.js";
+import { ChangePlot, largestRotationChange } from "./plot.js";
+
+const $ = (id) => document.getElementById(id);
+const REACH_STEPS = 15;      // reach grid: 15 × 15 × 15 targets over the limb's bounding cube
+const MAX_FRAMES_PER_MESSAGE = 32;
+const KEPT_TIMES = 200;
+
+const state = {
+  model: null,         // the model's detail
+  answer: null,        // the Solution drawn
+  candidates: [],
+  picked: null,
+  supports: { tracking: false, orientation: false },
+  inFlight: false,
+  pending: null,       // the newest target not yet sent: { target, at }
+  clip: null,
+  trackEpoch: 0,
+};
+const stats = { rtt: [], redraw: [], solves: 0 };
+const view = new LimbScene($("view"));
+const plot = new ChangePlot($("plot"), $("plot-legend"));
+const stream = new Stream((s) => setConnection(s));
+
+window.iikViewer = {
+  ready: false,
+  state, stats,
+  get requestsSent() { return stream.sent; },
+  drawnLimb: () => view.limb && view.limb.drawn(),
+  drawnGhosts: () => view.drawnGhosts(),
+  drawnCaptured: () => view.captured && view.captured.drawn(),
+  targetScreen: () => view.toScreen(view.targetPosition()),
+  pointScreen: (p) => view.toScreen(p),
+  plotPoints: () => plot.points,
+};
+
+// --- status line -------------------------------------------------------------------------------
+function setStatus(text, kind = "info") {
+  const el = $("status");
+  el.textContent = text;
+  el.className = `status ${kind}`;
+}
+
+function setConnection(s) { $("connection").textContent = s; $("connection").className = `pill ${s}`; }
+
+function showError(err) { setStatus(err.message || String(err), "error"); }
+
+function keep(list, value) { list.push(value); if (list.length > KEPT_TIMES) list.shift(); }
+
+function median(values) {
+  if (!values.length) return null;
+  const s = [...values].sort((a, b) => a - b);
+  return s[Math.floor(s.length / 2)];
+}
+
+// --- models ------------------------------------------------------------------------------------
+async function loadModels() {
+  const { models } = await getJson("v1/models");
+  const select = $("model");
+  select.replaceChildren(...models.map((m) => new Option(`${m.id}  (${m.joints.length} joints, ${m.dof} DOF)`, m.id)));
+  if (!models.length) throw new Error("the service has no model loaded");
+  const wanted = new URLSearchParams(location.search).get("model");
+  // The paper's limb (a right leg) when there is one, else the first model.
+  const leg = models.find((m) => m.limb === "right_leg");
+  select.value = models.some((m) => m.id === wanted) ? wanted : (leg || models[0]).id;
+  await chooseModel(select.value);
+}
+
+async function chooseModel(id) {
+  stopClip();
+  setStatus(`loading ${id}…`);
+  const detail = await getJson(`v1/models/${id}`);
+  state.model = detail;
+  state.answer = null;
+  state.candidates = [];
+  state.picked = null;
+  state.trackEpoch += 1;
+  const L = detail.limb_length;
+  view.setModel(L);
+  $("model-info").textContent =
+    `${detail.joints.join(" → ")} → ${detail.end_effector_joint} · ${detail.neurons} neurons · limb length ${formatNumber(L)} units`;
+  $("units").textContent = `limb space, model units · grid cell ${formatNumber(view.gridStep)} units · limb length ${formatNumber(L)}`;
+  $("candidate-list").replaceChildren();
+  $("refine-here").disabled = true;
+  await probeSupport(id);
+  selectClipFor(id);
+  // Start straight below the first joint, at 70 % of the limb's length (a bent limb).
+  const start = [0, -0.7 * L, 0.15 * L];
+  setTarget(start, performance.now());
+  loadReach(id, L).catch(showError);
+}
+
+// Tracking and 6-DOF targets came with the contract's v1.1: enable their toggles only when the
+// server answers with them.
+async function probeSupport(id) {
+  const track = `viewer-probe-${state.trackEpoch}`;
+  const target = [0, -0.7 * state.model.limb_length, 0];
+  let result = null;
+  try {
+    const { answer } = await stream.send({ op: "solve", model: id, target, track, reset: true });
+    result = answer.result || null;
+  } catch { /* treated as no support */ }
+  state.supports.tracking = !!(result && result.tracked === true);
+  state.supports.orientation = !!(result && "end_effector_orientation_wxyz" in result);
+  for (const [box, ok] of [["track", state.supports.tracking], ["orient", state.supports.orientation], ["use-hint", state.supports.orientation]]) {
+    $(box).disabled = !ok;
+    if (!ok) $(box).checked = false;
+    $(box).closest("label").title = ok ? "" : "this server does not support it yet (contract v1.1)";
+  }
+  updateOptionInputs();
+}
+
+async function loadReach(id, L) {
+  const targets = [];
+  for (let i = 0; i < REACH_STEPS; i++) for (let j = 0; j < REACH_STEPS; j++) for (let k = 0; k < REACH_STEPS; k++) {
+    const f = (n) => -L + (2 * L * n) / (REACH_STEPS - 1);
+    targets.push([f(i), f(j), f(k)]);
+  }
+  const { solutions } = await postJson(`v1/models/${id}/solve/batch`, { targets });
+  if (state.model.id !== id) return;
+  view.setReach(targets.filter((_, n) => solutions[n].reachable));
+}
+
+// --- the target and the solve loop -------------------------------------------------------------
+function setTarget(target, at) {
+  view.setTarget(target);
+  showTargetInputs(target);
+  state.pending = { target, at };
+  if (!state.inFlight) pump();
+}
+
+function showTargetInputs(target) {
+  ["tx", "ty", "tz"].forEach((id, i) => { if (document.activeElement !== $(id)) $(id).value = target[i].toFixed(3); });
+}
+
+function solveOptions() {
+  const out = {};
+  if ($("refine").checked) out.refine = true;
+  if ($("track").checked) {
+    out.track = `viewer-drag-${state.trackEpoch}`;
+    if (state.resetTrack) { out.reset = true; state.resetTrack = false; }
+  }
+  if ($("orient").checked) out.orientation = readVector(["ow", "ox", "oy", "oz"]);
+  if ($("use-hint").checked) out.hint = readVector(["hx", "hy", "hz"]);
+  return out;
+}
+
+function readVector(ids) { return ids.map((id) => Number($(id).value)); }
+
+// One request in flight at a time; while it is out, only the newest target waits. A fast drag
+// therefore never queues stale targets behind the one being answered.
+async function pump() {
+  const job = state.pending;
+  if (!job || !state.model) return;
+  state.pending = null;
+  state.inFlight = true;
+  const model = state.model.id;
+  try {
+    const { answer, rtt } = await stream.send({ op: "solve", model, target: job.target, ...solveOptions() });
+    if (state.model.id === model) {
+      const result = resultOf(answer);
+      draw(result, { rtt, at: job.at });
+      if ($("auto-candidates").checked && !state.dragging) showCandidates().catch(showError);
+    }
+  } catch (err) {
+    showError(err);
+  } finally {
+    state.inFlight = false;
+  }
+  if (state.pending) pump();
+}
+
+function draw(result, { rtt, at, label = "solve" }) {
+  state.answer = result;
+  view.setLimb(result.positions);
+  view.render();
+  const redraw = performance.now() - at;
+  stats.solves += 1;
+  keep(stats.rtt, rtt);
+  keep(stats.redraw, redraw);
+  stats.lastRtt = rtt;
+  stats.lastRedraw = redraw;
+  showNumbers(result, label);
+  $("refine-here").disabled = false;
+}
+
+function showNumbers(r, label) {
+  const units = " units";
+  $("n-error").textContent = formatNumber(r.error) + units;
+  $("n-reachable").textContent = r.reachable ? "yes" : "no: closest posture shown";
+  $("n-reachable").className = r.reachable ? "ok" : "warn";
+  $("n-iterations").textContent = String(r.iterations);
+  $("n-neuron").textContent = r.neuron === null ? "—" : String(r.neuron);
+  $("n-kind").textContent = `${label}${r.refined ? ", refined" : ""}${r.tracked ? ", tracked" : ""}`;
+  $("n-orientation").textContent = r.orientation_error_deg == null ? "—" : `${r.orientation_error_deg.toFixed(2)}°`;
+  $("n-rtt").textContent = `${stats.lastRtt.toFixed(2)} ms · median ${median(stats.rtt).toFixed(2)}`;
+  $("n-redraw").textContent = `${stats.lastRedraw.toFixed(2)} ms · median ${median(stats.redraw).toFixed(2)}`;
+  if (!state.clip) setStatus(r.reachable ? "" : "the target is out of reach: the closest natural posture is shown", r.reachable ? "info" : "warn");
+}
+
+// --- dragging the target on a plane facing the camera -------------------------------------------
+function installDrag() {
+  const canvas = view.renderer.domElement;
+  let plane = null;
+  canvas.addEventListener("pointerdown", (event) => {
+    if (event.button !== 0 || !state.model) return;
+    const ray = view.rayAt(event);
+    if (!ray.intersectObject(view.target).length) return;  // not on the target: the camera orbits
+    event.preventDefault();
+    event.stopImmediatePropagation();
+    view.controls.enabled = false;
+    state.dragging = true;
+    plane = new THREE.Plane().setFromNormalAndCoplanarPoint(view.cameraDirection(), view.target.position);
+    canvas.setPointerCapture(event.pointerId);
+    canvas.classList.add("dragging");
+  }, { capture: true });
+  canvas.addEventListener("pointermove", (event) => {
+    if (!plane) {
+      canvas.classList.toggle("over-target", !!(state.model && view.rayAt(event).intersectObject(view.target).length));
+      return;
+    }
+    const hit = view.rayAt(event).ray.intersectPlane(plane, new THREE.Vector3());
+    if (hit) setTarget(hit.toArray(), event.timeStamp);
+  });
+  const end = (event) => {
+    if (!plane) return;
+    plane = null;
+    state.dragging = false;
+    view.controls.enabled = true;
+    canvas.classList.remove("dragging");
+    if (canvas.hasPointerCapture(event.pointerId)) canvas.releasePointerCapture(event.pointerId);
+    if ($("auto-candidates").checked) showCandidates().catch(showError);
+  };
+  canvas.addEventListener("pointerup", end);
+  canvas.addEventListener("pointercancel", end);
+}
+
+// --- candidates ---------------------------------------------------------------------------------
+async function showCandidates() {
+  if (!state.model) return;
+  const target = view.targetPosition();
+  const max = Math.max(1, Math.min(32, Number($("max-candidates").value) || 6));
+  const { answer, rtt } = await stream.send({ op: "candidates", model: state.model.id, target, max_candidates: max });
+  const { candidates } = resultOf(answer);
+  state.candidates = candidates;
+  state.picked = null;
+  view.setGhosts(candidates, " units", pickCandidate);
+  const list = $("candidate-list");
+  list.replaceChildren(...candidates.map((c, i) => {
+    const button = document.createElement("button");
+    button.type = "button";
+    button.dataset.candidate = String(i);
+    button.textContent = `#${i + 1}  error ${formatNumber(c.error)} · neuron ${c.neuron ?? "—"}`;
+    button.addEventListener("click", () => pickCandidate(i));
+    return button;
+  }));
+  view.render();
+  setStatus(`${candidates.length} candidate posture${candidates.length === 1 ? "" : "s"} (round trip ${rtt.toFixed(2)} ms): click one to pick it`);
+}
+
+function pickCandidate(i) {
+  const c = state.candidates[i];
+  if (!c) return;
+  const at = performance.now();
+  state.picked = i;
+  view.markPicked(i);
+  [...$("candidate-list").children].forEach((b, n) => b.classList.toggle("picked", n === i));
+  draw(c, { rtt: 0, at, label: `candidate #${i + 1}` });
+  setStatus(`candidate #${i + 1} picked: "refine from here" refines it onto the target`);
+}
+
+async function refineFromHere() {
+  if (!state.answer || !state.model) return;
+  const at = performance.now();
+  const request = { op: "refine", model: state.model.id, target: view.targetPosition(), dofs: state.answer.dofs };
+  if ($("orient").checked) request.orientation = readVector(["ow", "ox", "oy", "oz"]);
+  if ($("use-hint").checked) request.hint = readVector(["hx", "hy", "hz"]);
+  const { answer, rtt } = await stream.send(request);
+  draw(resultOf(answer), { rtt, at, label: "refined from the picked posture" });
+}
+
+// --- clips --------------------------------------------------------------------------------------
+async function loadClips() {
+  const { clips } = await getJson("viewer/clips");
+  const select = $("clip");
+  select.replaceChildren(...clips.map((c) => new Option(c.name, c.name)));
+  $("play").disabled = !clips.length;
+  if (!clips.length) $("clip-info").textContent = "no clip is configured (IIK_VIEWER_CLIPS)";
+  if (state.model) selectClipFor(state.model.id);
+}
+
+// Prefer a clip of the model's own skeleton (clips in a folder named like it).
+function selectClipFor(modelId) {
+  const skeleton = modelId.split("/")[0];
+  const option = [...$("clip").options].find((o) => o.value.startsWith(`${skeleton}/`));
+  if (option) $("clip").value = option.value;
+}
+
+async function playClip() {
+  stopClip();
+  const name = $("clip").value;
+  if (!name || !state.model) return;
+  setStatus(`loading clip ${name}…`);
+  const clip = await getJson(`viewer/clips/${name.split("/").map(encodeURIComponent).join("/")}?model=${encodeURIComponent(state.model.id)}`);
+  const tracked = $("track").checked;
+  state.clip = { ...clip, startedAt: performance.now(), next: 0, shown: -1, previous: null, tracked,
+    track: `viewer-clip-${++state.trackEpoch}`, model: state.model.id };
+  view.clearGhosts();
+  view.setPath(clip.targets);
+  plot.start(tracked ? "tracked" : "stateless", clip.frames);
+  $("stop").disabled = false;
+  setStatus(`playing ${name}: ${clip.frames} frames at ${(1 / clip.frame_time).toFixed(0)} fps, ${tracked ? "tracked" : "stateless"}`);
+  requestAnimationFrame(clipTick);
+}
+
+function stopClip() {
+  if (!state.clip) return;
+  state.clip = null;
+  $("stop").disabled = true;
+  view.setCaptured(null);
+  view.setPath(null);
+  view.requestRender();
+  setStatus("clip stopped");
+}
+
+// Each animation frame sends every clip frame that is due, as one array message, in order.
+function clipTick() {
+  const clip = state.clip;
+  if (!clip) return;
+  const due = Math.min(clip.frames - 1, Math.floor((performance.now() - clip.startedAt) / 1000 / clip.frame_time));
+  if (!state.inFlight && clip.next <= due) {
+    const first = clip.next;
+    const last = Math.min(due, first + MAX_FRAMES_PER_MESSAGE - 1);
+    clip.next = last + 1;
+    sendClipFrames(clip, first, last);
+  }
+  if (clip.next >= clip.frames && !state.inFlight) {
+    if ($("loop").checked) { clip.startedAt = performance.now(); clip.next = 0; clip.previous = null; clip.restart = true; }
+    else { $("clip-info").textContent = `${clip.clip}: done, ${clip.frames} frames`; state.clip = null; $("stop").disabled = true; return; }
+  }
+  requestAnimationFrame(clipTick);
+}
+
+async function sendClipFrames(clip, first, last) {
+  const requests = [];
+  for (let f = first; f <= last; f++) {
+    const r = { op: "solve", model: clip.model, target: clip.targets[f] };
+    if ($("refine").checked) r.refine = true;
+    if (clip.tracked) { r.track = clip.track; if (f === 0) r.reset = true; }
+    requests.push(r);
+  }
+  state.inFlight = true;
+  const at = performance.now();
+  try {
+    const { answer, rtt } = await stream.send(requests);
+    if (state.clip !== clip) return;
+    answer.forEach((a, n) => {
+      const result = resultOf(a);
+      if (clip.previous) plot.push(largestRotationChange(clip.previous, result));
+      clip.previous = result;
+      if (n === answer.length - 1) {
+        clip.shown = first + n;
+        view.setTarget(clip.targets[clip.shown]);
+        view.setCaptured(clip.positions[clip.shown]);
+        draw(result, { rtt, at, label: `clip frame ${clip.shown + 1}` });
+      }
+    });
+    plot.draw();
+    $("clip-info").textContent = `${clip.clip}: frame ${clip.shown + 1} / ${clip.frames} · ${answer.length} per message`;
+  } catch (err) {
+    showError(err);
+    stopClip();
+  } finally {
+    state.inFlight = false;
+    if (state.pending) pump();
+  }
+}
+
+// --- the panel's controls ----------------------------------------------------------------------
+function updateOptionInputs() {
+  for (const id of ["ow", "ox", "oy", "oz"]) $(id).disabled = !$("orient").checked;
+  for (const id of ["hx", "hy", "hz"]) $(id).disabled = !$("use-hint").checked;
+  view.setHint($("use-hint").checked ? readVector(["hx", "hy", "hz"]) : null);
+}
+
+function resolveAgain() { setTarget(view.targetPosition(), performance.now()); }
+
+function installControls() {
+  $("model").addEventListener("change", (e) => chooseModel(e.target.value).catch(showError));
+  $("target-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    const t = readVector(["tx", "ty", "tz"]);
+    if (t.some((v) => !Number.isFinite(v))) { setStatus("each coordinate must be a number", "error"); return; }
+    setTarget(t, performance.now());
+  });
+  for (const id of ["refine", "orient", "use-hint"]) $(id).addEventListener("change", () => { updateOptionInputs(); resolveAgain(); });
+  $("track").addEventListener("change", () => { state.resetTrack = true; resolveAgain(); });
+  for (const id of ["ow", "ox", "oy", "oz", "hx", "hy", "hz"]) $(id).addEventListener("change", () => { updateOptionInputs(); resolveAgain(); });
+  $("orient-current").addEventListener("click", () => {
+    const q = state.answer && state.answer.end_effector_orientation_wxyz;
+    if (q) ["ow", "ox", "oy", "oz"].forEach((id, i) => { $(id).value = q[i].toFixed(4); });
+  });
+  $("candidates").addEventListener("click", () => showCandidates().catch(showError));
+  $("refine-here").addEventListener("click", () => refineFromHere().catch(showError));
+  $("play").addEventListener("click", () => playClip().catch((err) => { showError(err); stopClip(); }));
+  $("stop").addEventListener("click", stopClip);
+}
+
+async function start() {
+  if (!window.WebGLRenderingContext) throw new Error("this browser has no WebGL: the 3-D view cannot be drawn");
+  installControls();
+  installDrag();
+  await loadModels();
+  await loadClips();
+  window.iikViewer.ready = true;
+}
+
+start().catch(showError);
