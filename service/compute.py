@@ -95,6 +95,10 @@ def solve_batch(entry: ModelEntry, req: BatchRequest) -> dict:
         hint_weight=req.hint_weight, sequence=req.sequence, previous=previous,
     )
     solutions = batch_to_dicts(entry.limb, batch)
+    if req.sequence and previous is None:
+        # The contract's "first frame untracked": it is the stateless answer (the batch's one
+        # tracked flag covers the frames after it).
+        solutions[0]["tracked"] = False
     scale.answers(solutions)
     far = np.flatnonzero(np.einsum("ij,ij->i", targets, targets) > entry.far_squared)
     for i in far.tolist():
