@@ -1,0 +1,149 @@
+extends SceneTree
+# Drives the Godot addon against a running server as the plan (IIK_PLAN) says, and prints one
+# JSON line per answer; tests/clients/test_godot.py compares them with the server's own answers.
+
+const Json = preload("res://addons/iik/iik_json.gd")
+const LimbSpace = preload("res://addons/iik/limb_space.gd")
+const Client = preload("res://addons/iik/iik_client.gd")
+const Stream = preload("res://addons/iik/iik_stream.gd")
+
+var plan: Dictionary
+var client
+var stream
+var failed := false
+var elapsed := 0.0
+
+
+func _initialize() -> void:
+	var f = File.new()
+	if f.open(OS.get_environment("IIK_PLAN"), File.READ) != OK:
+		printerr("ClientCheck: cannot read the plan file")
+		quit(1)
+		return
+	plan = Json.parse(f.get_as_text())["value"]
+	f.close()
+	client = Client.new()
+	client.base_url = plan["url"]
+	root.add_child(client)
+	stream = Stream.new()
+	root.add_child(stream)
+	run()
+
+
+func _idle(delta: float) -> bool:
+	elapsed += delta
+	if elapsed > 120.0:  # a safety net: never hang the test suite
+		printerr("ClientCheck: timed out")
+		quit(1)
+	return false
+
+
+func emit(kind: String, fields: Dictionary) -> void:
+	fields["kind"] = kind
+	print(Json.write(fields))
+
+
+# Waits for the answer with this id: [id, result, error].
+func wait(node, id: int):
+	while true:
+		var args = yield(node, "answered")
+		if args[0] == id:
+			return args
+
+
+func answer_of(node, id: int):
+	var args = yield(wait(node, id), "completed")
+	if args[2] != null:
+		printerr("ClientCheck: request %d failed: %s" % [id, args[2]])
+		failed = true
+	return args[1]
+
+
+func run() -> void:
+	yield(get_tree_idle(), "completed")
+	var model = plan["model"]
+	var targets = plan["targets"]
+	for i in range(targets.size()):
+		var s = yield(answer_of(client, client.solve(model, targets[i])), "completed")
+		emit("http_solve", {"i": i, "answer": s})
+		var r = yield(answer_of(client, client.solve(model, targets[i], {"refine": true})), "completed")
+		emit("http_refine", {"i": i, "answer": r})
+	var batch = yield(answer_of(client, client.solve_batch(model, targets)), "completed")
+	emit("http_batch", {"answers": batch["solutions"]})
+	var cands = yield(answer_of(client, client.candidates(model, targets[0], 4)), "completed")
+	emit("http_candidates", {"answers": cands["candidates"]})
+	var detail = yield(answer_of(client, client.model_detail(model)), "completed")
+	emit("http_detail", {"answer": detail})
+	var unknown = yield(wait(client, client.solve("cmu/no_such_limb", targets[0])), "completed")
+	emit("error", {"what": "unknown_model", "status": unknown[2]["status"], "code": unknown[2]["code"]})
+	var bad = yield(wait(client, client.solve(model, targets[0], {"orientation": [1, 1, 1, 1]})), "completed")
+	emit("error", {"what": "non_unit_orientation", "status": bad[2]["status"], "code": bad[2]["code"], "message": bad[2]["message"]})
+	var oc = plan["orientation_case"]
+	var o = yield(answer_of(client, client.solve(model, oc["target"], {"refine": true, "orientation": oc["orientation"]})), "completed")
+	emit("http_orientation", {"answer": o})
+	client.base_url = "localhost:8000"
+	var no_scheme = yield(wait(client, client.solve(model, targets[0])), "completed")
+	emit("error", {"what": "bad_url", "message": no_scheme[2]["message"]})
+
+	stream.open(plan["url"])
+	yield(stream, "opened")
+	for i in range(targets.size()):
+		var s = yield(answer_of(stream, stream.solve(model, targets[i])), "completed")
+		emit("ws_solve", {"i": i, "answer": s})
+	var requests = []
+	for t in targets:
+		requests.append({"op": "solve", "model": model, "target": t, "refine": true})
+	var ids = stream.send_many(requests)
+	var many = []
+	for id in ids:
+		many.append(yield(answer_of(stream, id), "completed"))
+	emit("ws_many", {"answers": many})
+	var ws_unknown = yield(wait(stream, stream.solve("cmu/no_such_limb", targets[0])), "completed")
+	emit("error", {"what": "ws_unknown_model", "code": ws_unknown[2]["code"]})
+	var track = stream.track(model, "check-track")
+	var path = plan["track_path"]
+	for i in range(path.size()):
+		var s = yield(answer_of(stream, track.solve(path[i])), "completed")
+		emit("ws_track", {"i": i, "answer": s})
+	track.reset()
+	var fresh = yield(answer_of(stream, track.solve(path[0])), "completed")
+	emit("ws_track_reset", {"answer": fresh})
+	stream.close()
+
+	for k in range(plan["conversions"].size()):
+		conversion(k, plan["conversions"][k])
+	aim_check()
+	quit(1 if failed else 0)
+
+
+func get_tree_idle():
+	yield(self, "idle_frame")
+
+
+func conversion(k: int, c: Dictionary) -> void:
+	var axes = {"godot": LimbSpace.GODOT, "unity": LimbSpace.UNITY, "unreal": LimbSpace.UNREAL,
+		"cmu": LimbSpace.CMU, "deepmimic": LimbSpace.DEEPMIMIC}
+	var space = LimbSpace.new(LimbSpace.quat_from_wxyz(c["parent_wxyz"]), LimbSpace._vec(c["origin"]), axes[c["engine"]], axes[c["model_axes"]])
+	var rest = LimbSpace.quat_from_wxyz(c["rest_wxyz"])
+	var to_limb = []
+	var back = []
+	for p in c["points"]:
+		var l = space.to_limb(LimbSpace._vec(p))
+		to_limb.append(l)
+		back.append(space.to_world(l))
+	var rot_limb = []
+	var rot_back = []
+	for wxyz in c["rotations"]:
+		var l = space.rotation_to_limb(LimbSpace.quat_from_wxyz(wxyz), rest)
+		rot_limb.append(LimbSpace.wxyz(l))
+		rot_back.append(LimbSpace.wxyz(space.rotation_to_world(LimbSpace.wxyz(l), rest)))
+	emit("conversion", {"case": k, "to_limb": to_limb, "round_trip": back, "rot_to_limb": rot_limb, "rot_round_trip": rot_back})
+
+
+# Aiming: a bone turned by aim() points its +Y axis at the target.
+func aim_check() -> void:
+	var current = Basis(Vector3(1, 0.5, -0.2).normalized(), 0.7)
+	var target = Vector3(3, -2, 1)
+	var aimed = LimbSpace.aim(current, Vector3(1, 1, 1), target)
+	emit("aim", {"axis": aimed.xform(Vector3(0, 1, 0)), "wanted": (target - Vector3(1, 1, 1)).normalized(),
+		"determinant": aimed.determinant()})

@@ -1,0 +1,69 @@
+"""The Godot addon (clients/godot/addons/iik/), run headless by Debian's godot3-server against a real server.
+
+The test makes a throw-away Godot project holding the addon and tests/clients/godot/client_check.gd,
+runs it with ``godot3-server --no-window -s``, and compares the JSON lines it prints with the
+server's own answers. Godot 3's Vector3 and Basis hold 32-bit floats: the world <-> limb
+conversion is checked to 1e-4 units (answers themselves stay 64-bit: JSON numbers are doubles).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+import checks
+from support import HERE, PROJECT, require_tool
+
+ADDON = PROJECT / "clients" / "godot" / "addons" / "iik"
+SCRIPT = HERE / "godot" / "client_check.gd"
+
+
+@pytest.fixture(scope="module")
+def lines(plan_file, tmp_path_factory):
+    godot = require_tool("godot3-server")
+    project = tmp_path_factory.mktemp("godot")
+    shutil.copytree(ADDON, project / "addons" / "iik")
+    shutil.copy(SCRIPT, project / "client_check.gd")
+    (project / "project.godot").write_text("config_version=4\n")
+    env = {**os.environ, "HOME": str(project), "IIK_PLAN": str(plan_file)}  # Godot writes its settings under HOME
+    run = subprocess.run([godot, "--no-window", "--path", str(project), "-s", "res://client_check.gd"],
+                         capture_output=True, text=True, timeout=300, env=env)
+    # Godot exits 0 even when a script does not compile: the script errors are on stderr.
+    script_errors = [line for line in run.stderr.splitlines() if "SCRIPT ERROR" in line or line.startswith("ClientCheck")]
+    assert run.returncode == 0 and not script_errors, run.stdout[-3000:] + run.stderr[-3000:]
+    parsed = checks.parse_lines(run.stdout)
+    assert parsed["aim"], "the script did not run to its end:\n" + run.stdout[-3000:] + run.stderr[-3000:]
+    return parsed
+
+
+def test_http_answers_equal_the_servers(lines, plan, http):
+    checks.check_http(lines, plan, http)
+
+
+def test_errors_name_the_problem(lines):
+    checks.check_errors(lines)
+
+
+def test_stream_answers_equal_http(lines, plan, http):
+    checks.check_stream(lines, plan, http)
+
+
+def test_tracks_answer_from_the_previous_frame(lines, plan, http):
+    checks.check_tracks(lines, plan, http)
+
+
+def test_orientation_target(lines, plan, http):
+    checks.check_orientation(lines, plan, http)
+
+
+def test_world_limb_conversion(lines, plan):
+    checks.check_conversions(lines, plan, atol=1e-4, rotation_atol=1e-5)
+
+
+def test_aim_points_the_bone_at_the_target(lines):
+    [aim] = lines["aim"]
+    np.testing.assert_allclose(aim["axis"], aim["wanted"], atol=1e-5)
+    assert abs(aim["determinant"] - 1) < 1e-5  # a rotation, no scale or mirror
