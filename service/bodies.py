@@ -9,6 +9,7 @@ The codec parses (it refuses NaN, Infinity and overflowing numbers outright), py
 from __future__ import annotations
 
 import math
+import re
 
 from pydantic import BaseModel, ValidationError
 from starlette.requests import Request
@@ -52,9 +53,28 @@ def decode(raw: bytes | str, what: str = "the body"):
         return codec.loads(raw)
     except codec.JSONDecodeError as err:
         if _non_finite_at(raw, err.pos):
-            raise ApiError(422, "invalid_json", f"{what} holds NaN or Infinity, which are not JSON numbers; "
-                                                "send finite numbers") from None
+            raise _non_finite(what, _key_before(raw, err.pos)) from None
         raise invalid_json(err, what) from None
+
+
+def _non_finite(what: str, field: str | None) -> ApiError:
+    where = f" (in {field})" if field else ""
+    message = f"{what} holds NaN or Infinity{where}, which are not JSON numbers; send finite numbers"
+    fields = [{"field": field, "message": "must hold finite numbers (got NaN or Infinity)"}] if field else None
+    return ApiError(422, "invalid_json", message, fields)
+
+
+_KEY = re.compile(r'"((?:[^"\\]|\\.){1,100})"\s*:')
+
+
+def _key_before(raw: bytes | str, pos: int) -> str | None:
+    """The last object key before ``pos``: the field a NaN literal was sent in (the parse
+    stopped there, so no parsed value can tell). Only on this error path."""
+    window = raw[max(0, pos - 4096) : pos]
+    if isinstance(window, bytes):
+        window = window.decode("utf-8", "replace")
+    keys = _KEY.findall(window)
+    return keys[-1] if keys else None
 
 
 def _non_finite_at(raw: bytes | str, pos: int) -> bool:
