@@ -14,9 +14,11 @@ Measured:
   raw asyncio keep-alive client), solve vs the no-op, at 1 and 8 connections; rounds alternate
   between the two servers and the median round is reported, so background load hits both;
 * WebSocket round trip (sequential, one message in flight): one solve vs the echo of the
-  same message, plus the four limbs of one VR frame in one array message; for reference, a
-  bare endpoint in the echo's process that parses, calls the core and encodes (what the
-  answer costs without any of the service's code);
+  same message, plus the four limbs of one VR frame in one array message; a tracked solve (a
+  ``track`` following a smoothly moving target, frame after frame) and a 6-DOF solve
+  (position and orientation, refined), each against the echo floor of the same run; for
+  reference, a bare endpoint in the echo's process that parses, calls the core and encodes
+  (what the answer costs without any of the service's code);
 * a batch of 1,000 targets: the ``Server-Timing`` solve time and the whole HTTP answer
   (request sent to last byte received).
 
@@ -262,15 +264,18 @@ def _median_round(loads: list[Load]) -> Load:
 
 # --- WebSocket round trips ---------------------------------------------------------------------
 
-def ws_round_trips(url: str, message: str, count: int, warm_up: int = 300) -> tuple[float, float]:
+def ws_round_trips(url: str, messages: str | list[str], count: int, warm_up: int = 300) -> tuple[float, float]:
+    """p50 and p99 (ms) of ``count`` sequential round trips; a list of messages is sent in turn."""
     from websockets.sync.client import connect
 
+    cycle = [messages] if isinstance(messages, str) else messages
     with connect(url, compression=None, max_size=None) as ws:
-        for _ in range(warm_up):
-            ws.send(message)
+        for i in range(warm_up):
+            ws.send(cycle[i % len(cycle)])
             ws.recv()
         times = []
-        for _ in range(count):
+        for i in range(count):
+            message = cycle[(warm_up + i) % len(cycle)]
             start_time = time.perf_counter()
             ws.send(message)
             answer = ws.recv()
@@ -281,18 +286,46 @@ def ws_round_trips(url: str, message: str, count: int, warm_up: int = 300) -> tu
     return times[len(times) // 2], times[int(len(times) * 0.99)]
 
 
+def tracked_messages(frames: int = 240) -> list[str]:
+    """One track's frames: the target goes round a circle of 1.5 units (about a tenth of the
+    leg) in ``frames`` steps, so every frame moves on from the last answer."""
+    import math
+
+    out = []
+    for i in range(frames):
+        angle = 2.0 * math.pi * i / frames
+        target = [TARGET[0] + 1.5 * math.cos(angle), TARGET[1], TARGET[2] + 1.5 * math.sin(angle)]
+        out.append(json.dumps({"id": i, "op": "solve", "model": MODEL, "target": target, "track": "bench"}))
+    return out
+
+
+def six_dof_message() -> str:
+    """A refined solve for a neuron's end-effector orientation, its position moved 1 % of the limb."""
+    from iik_core.model_file import load_model
+
+    skeleton, limb = MODEL.split("/")
+    model = load_model(PROJECT / "models" / skeleton / f"{limb}.iikm")
+    table, neuron = model.fk_table, 100
+    target = (table.end_effectors[neuron] + 0.01 * model.limb.limb_length).tolist()
+    return json.dumps({"id": 1, "op": "solve", "model": MODEL, "target": target,
+                       "orientation": table.orientations[neuron].tolist(), "refine": True})
+
+
 def ws_rounds(echo: Process, service: Process, count: int, rounds: int) -> dict:
     echo_url = "ws" + echo.url.removeprefix("http") + "/echo"
     stream_url = "ws" + service.url.removeprefix("http") + "/v1/stream"
     single = json.dumps({"id": 1, "op": "solve", "model": MODEL, "target": TARGET})
     frame = json.dumps([{"id": i, "op": "solve", "model": m, "target": TARGET} for i, m in enumerate(FRAME_MODELS)])
+    tracked, six_dof = tracked_messages(), six_dof_message()
     core_url = "ws" + echo.url.removeprefix("http") + "/core"
-    runs: dict[str, list] = {"echo": [], "core": [], "solve": [], "frame": []}
+    runs: dict[str, list] = {"echo": [], "core": [], "solve": [], "frame": [], "tracked": [], "6dof": []}
     for _ in range(rounds):
         runs["echo"].append(ws_round_trips(echo_url, single, count))
         runs["core"].append(ws_round_trips(core_url, single, count))
         runs["solve"].append(ws_round_trips(stream_url, single, count))
         runs["frame"].append(ws_round_trips(stream_url, frame, count // 2))
+        runs["tracked"].append(ws_round_trips(stream_url, tracked, count))
+        runs["6dof"].append(ws_round_trips(stream_url, six_dof, count // 2))
     return {name: sorted(found)[len(found) // 2] for name, found in runs.items()}  # the median run by p50
 
 
@@ -343,6 +376,8 @@ def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[s
                  f"| {ws['core'][0]:.3f} | {ws['core'][1]:.3f} |")
     lines.append(f"| solve (one request) | {ws['solve'][0]:.3f} | {ws['solve'][1]:.3f} |")
     lines.append(f"| four limbs in one array message | {ws['frame'][0]:.3f} | {ws['frame'][1]:.3f} |")
+    lines.append(f"| tracked solve (a track following a moving target) | {ws['tracked'][0]:.3f} | {ws['tracked'][1]:.3f} |")
+    lines.append(f"| 6-DOF solve (position and orientation, refined) | {ws['6dof'][0]:.3f} | {ws['6dof'][1]:.3f} |")
     lines += ["", "| batch of 1,000 targets | p50 ms | p90 ms |", "| --- | ---: | ---: |"]
     lines.append(f"| Server-Timing solve | {batch['solve'][0]:.2f} | {batch['solve'][1]:.2f} |")
     lines.append(f"| whole HTTP answer ({batch['bytes'] / 1e6:.1f} MB) | {batch['whole'][0]:.2f} | {batch['whole'][1]:.2f} |")
@@ -355,6 +390,10 @@ def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[s
     lines.append(f"- WebSocket round trip p50 / echo p50: {ws_ratio:.2f} (target <= {WS_RATIO_MAX}): "
                  f"{verdict(ws_ratio <= WS_RATIO_MAX)}; the bare core endpoint alone: "
                  f"{ws['core'][0] / ws['echo'][0]:.2f}, the service layer adds {1000 * (ws['solve'][0] - ws['core'][0]):.0f} µs")
+    for name, label in (("tracked", "tracked solve"), ("6dof", "6-DOF solve")):
+        lines.append(f"- WebSocket {label} / echo, same run: p50 {ws[name][0] / ws['echo'][0]:.2f}, "
+                     f"p99 {ws[name][1] / ws['echo'][1]:.2f} ({ws[name][0]:.3f} / {ws['echo'][0]:.3f} ms, "
+                     f"{ws[name][1]:.3f} / {ws['echo'][1]:.3f} ms)")
     lines.append(f"- batch of 1,000, Server-Timing p50: {batch['solve'][0]:.2f} ms (target <= {BATCH_SOLVE_MS_MAX:.0f}): "
                  f"{verdict(batch['solve'][0] <= BATCH_SOLVE_MS_MAX)}")
     lines.append(f"- batch of 1,000, whole answer p50: {batch['whole'][0]:.2f} ms (target <= {BATCH_WHOLE_MS_MAX:.0f}): "
