@@ -22,6 +22,19 @@ ASSETS = {
     "favicon.png": "image/png",
 }
 PREFIX = "/docs/assets"
+
+# ReDoc's sidebar footer always loads Redocly's logo from their CDN (no option turns it off):
+# offline that is a request to the network and a console error. The bundle is served with
+# that one address replaced by an empty inline picture; nothing else in it changes.
+_REDOC_LOGO = b'"https://cdn.redoc.ly/redoc/logo-mini.svg"'
+_NO_LOGO = b'"data:image/svg+xml,%3Csvg xmlns=%27http://www.w3.org/2000/svg%27/%3E"'
+
+
+def _redoc_bundle() -> bytes:
+    return (ASSET_DIR / "redoc.standalone.js").read_bytes().replace(_REDOC_LOGO, _NO_LOGO)
+
+
+_REDOC_BUNDLE = _redoc_bundle()
 OAUTH2_REDIRECT = "/docs/oauth2-redirect"
 
 router = APIRouter(include_in_schema=False)
@@ -63,5 +76,7 @@ async def asset(name: str) -> Response:
     media = ASSETS.get(name)
     if media is None:
         raise ApiError(404, "not_found", f"the API docs have no asset {name[:200]!r}")
-    with_file = ASSET_DIR / name
-    return FileResponse(str(with_file), media_type=media, headers={"Cache-Control": "public, max-age=86400"})
+    headers = {"Cache-Control": "public, max-age=86400"}
+    if name == "redoc.standalone.js":
+        return Response(_REDOC_BUNDLE, media_type=media, headers=headers)
+    return FileResponse(str(ASSET_DIR / name), media_type=media, headers=headers)

@@ -21,7 +21,7 @@ const state = {
   clip: null,
   trackEpoch: 0,
 };
-const stats = { rtt: [], redraw: [], solves: 0 };
+const stats = { rtt: [], redraw: [], render: [], solves: 0 };
 const view = new LimbScene($("view"));
 const plot = new ChangePlot($("plot"), $("plot-legend"));
 const stream = new Stream((s) => setConnection(s));
@@ -177,8 +177,11 @@ async function pump() {
 function draw(result, { rtt, at, label = "solve" }) {
   state.answer = result;
   view.setLimb(result.positions);
+  const before = performance.now();
   view.render();
-  const redraw = performance.now() - at;
+  const now = performance.now();
+  const redraw = now - at;
+  keep(stats.render, now - before);
   stats.solves += 1;
   keep(stats.rtt, rtt);
   keep(stats.redraw, redraw);

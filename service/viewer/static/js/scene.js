@@ -7,7 +7,7 @@ import { CSS2DObject, CSS2DRenderer } from "three/addons/renderers/CSS2DRenderer
 
 const COLORS = {
   limb: 0x2f6fdf, joint: 0x1d3f7a, effector: 0xf2a900, target: 0xe0343a, hint: 0x8a3fd1,
-  ghost: 0x6c7a89, picked: 0x1a9e5a, captured: 0x8a8a8a, reach: 0x4a90c2, path: 0xb0b0b0,
+  ghost: 0x6c7a89, picked: 0x1a9e5a, captured: 0x6f7f8f, reach: 0x4a90c2, path: 0xb0b0b0,
 };
 
 // A figure of a limb: a sphere per joint and a cylinder per bone, rebuilt in place per answer.
@@ -41,7 +41,7 @@ class LimbFigure {
     return this.joints.slice(0, this.positions.length).map((m) => m.position.toArray());
   }
 
-  hide() { this.group.visible = false; }
+  hide() { this.group.visible = false; }  // CSS2D labels in the group hide with it
 
   dispose(scene) {
     scene.remove(this.group);
@@ -137,7 +137,13 @@ export class LimbScene {
     if (this.limb) this.limb.dispose(this.world);
     if (this.captured) this.captured.dispose(this.world);
     this.limb = new LimbFigure(this.world, { color: COLORS.limb, radius });
-    this.captured = new LimbFigure(this.world, { color: COLORS.captured, opacity: 0.35, radius: radius * 0.9 });
+    this.captured = new LimbFigure(this.world, { color: COLORS.captured, opacity: 0.5, radius: radius * 0.9 });
+    // The captured limb stands beside the answer (drawn over it, a close answer would hide it).
+    this.captured.group.position.set(-1.0 * L, 0, 0);
+    const capturedLabel = this._label("captured", "origin-label");
+    capturedLabel.position.set(0, 0.06 * L, 0);
+    this.captured.group.add(capturedLabel);
+    this.capturedLabel = capturedLabel;
     this.limb.hide();
     this.captured.hide();
     this.target = new THREE.Mesh(new THREE.SphereGeometry(0.045 * L, 24, 16),
@@ -201,8 +207,11 @@ export class LimbScene {
       const label = this._label(`#${i + 1} · error ${formatNumber(s.error)}${units}`, "ghost-label");
       label.element.dataset.candidate = String(i);
       label.element.addEventListener("pointerdown", (e) => { e.stopPropagation(); onPick(i); });
-      label.position.fromArray(s.positions[s.positions.length - 1]);
-      label.center.set(-0.08, 0.5 + 1.4 * (i % 2 === 0 ? 1 : -1) * 0.5);
+      // At the first inner joint (knee, elbow): candidates differ there, their end effectors
+      // all sit on the target.
+      // Stacked by rank, so that labels of nearby joints do not cover each other.
+      label.position.fromArray(s.positions[Math.min(1, s.positions.length - 1)]);
+      label.center.set(-0.15, 0.5 - 1.3 * (i - (solutions.length - 1) / 2));
       this.world.add(label);
       this.ghosts.push({ figure, label });
     });

@@ -1,0 +1,95 @@
+"""``/viewer``, its assets and the clip routes over HTTP, against the real server.
+
+The clip list is the one the browser fixtures set: ``IIK_VIEWER_CLIPS`` names one CMU file
+(listed by its stem) and the DeepMimic folder (its files by their path inside it).
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from iik_core.bvh import read_bvh
+from iik_core.model_file import load_model
+from iik_core.skeleton import Limb
+
+from conftest import PROJECT
+
+STATIC = PROJECT / "service" / "viewer" / "static"
+
+
+def test_the_page_and_every_asset_are_served(http):
+    page = http.get("/viewer")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert http.get("/viewer/", follow_redirects=True).url.path == "/viewer"
+    for path in sorted(p for p in STATIC.rglob("*") if p.is_file()):
+        rel = path.relative_to(STATIC).as_posix()
+        answer = http.get(f"/viewer/static/{rel}")
+        assert answer.status_code == 200, rel
+        assert answer.content == path.read_bytes(), rel
+        if rel.endswith(".js"):
+            assert answer.headers["content-type"].startswith("text/javascript"), rel
+    assert (STATIC / "vendor" / "three" / "LICENSE").read_text().startswith("The MIT License")
+
+
+def test_the_page_loads_nothing_from_elsewhere():
+    # Our own files name no outside address (the vendored library is checked in the browser).
+    own = [STATIC / "index.html", STATIC / "viewer.css", *sorted((STATIC / "js").glob("*.js"))]
+    for path in own:
+        found = re.findall(r"(?:https?:)?//[a-z0-9.-]+\.[a-z]{2,}", path.read_text())
+        assert not found, f"{path.name} names {found}"
+
+
+def test_asset_names_are_a_list_not_a_path(http):
+    for name in ("../routes/viewer.py", "..%2F..%2Fapp.py", "nothing.js", "../../../../etc/passwd"):
+        answer = http.get(f"/viewer/static/{name}")
+        assert answer.status_code == 404, name
+        assert answer.json()["error"]["code"] in ("not_found",), name
+
+
+def test_clip_list_follows_the_setting(http, clip_files):
+    names = [c["name"] for c in http.get("/viewer/clips").json()["clips"]]
+    folder = sorted(p.relative_to(clip_files[1]).with_suffix("").as_posix() for p in clip_files[1].rglob("*.bvh"))
+    assert names == ["131_03", *folder]
+
+
+def test_a_clip_on_a_model_is_the_captured_motion(http, clip_files):
+    answer = http.get("/viewer/clips/131_03", params={"model": "cmu/right_leg"})
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    motion = read_bvh(clip_files[0])
+    model = load_model(PROJECT / "models" / "cmu" / "right_leg.iikm")
+    limb = Limb.from_motion(motion, model.limb.joint_names, model.limb.end_effector)
+    expected = limb.forward(limb.continuous_dofs(motion))
+    assert body["clip"] == "131_03" and body["model"] == "cmu/right_leg"
+    assert body["frames"] == motion.n_frames == len(body["positions"]) == len(body["targets"])
+    assert body["frame_time"] == motion.frame_time
+    np.testing.assert_allclose(body["positions"], expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(body["targets"], expected[:, -1, :], rtol=1e-12, atol=1e-12)
+    # The same frames as the raw channels give: continuity changes the numbers, not the pose.
+    np.testing.assert_allclose(body["positions"], limb.forward(limb.raw_dofs(motion)), atol=1e-9)
+
+
+def test_a_folder_clip_on_its_own_skeleton(http):
+    body = http.get("/viewer/clips/walk", params={"model": "deepmimic/right_leg"}).json()
+    assert body["frames"] == 39 and len(body["positions"][0]) == 4
+
+
+def test_clip_errors_name_the_problem(http):
+    cases = {
+        ("/viewer/clips/nothing", "cmu/right_leg"): (404, "unknown_clip", "nothing"),
+        ("/viewer/clips/../../etc/passwd", "cmu/right_leg"): (404, None, None),
+        ("/viewer/clips/%2E%2E%2Fcmu%2F131_01", "cmu/right_leg"): (404, "unknown_clip", "131_01"),
+        ("/viewer/clips/131_03", "cmu/no_such_limb"): (404, "unknown_model", "cmu/no_such_limb"),
+        ("/viewer/clips/walk", "cmu/right_leg"): (422, "clip_not_playable", "RightHip"),
+        ("/viewer/clips/131_03", "deepmimic/right_leg"): (422, "clip_not_playable", "right_hip"),
+    }
+    for (path, model), (status, code, named) in cases.items():
+        answer = http.get(path, params={"model": model})
+        assert answer.status_code == status, (path, model, answer.text)
+        if code:
+            error = answer.json()["error"]
+            assert error["code"] == code and named in error["message"], (path, error)
+            assert "/shared/" not in error["message"], "an error shows a path on the server"
+    missing = http.get("/viewer/clips/131_03")
+    assert missing.status_code == 422 and "model" in missing.json()["error"]["message"]
