@@ -50,9 +50,11 @@ LimbLength = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, le=M
 Dofs = list[Number]
 
 TARGET_EXAMPLE = [1.5, -14.0, 2.0]
-ORIENTATION_EXAMPLE = [0.9659, 0.0, 0.2588, 0.0]  # 30 degrees about y
-HINT_EXAMPLE = [0.0, -7.0, 6.0]  # knee forward (+z) of the cmu right leg
-PREVIOUS_EXAMPLE = [-4.1, 3.2, 18.5, 0.0, 0.0, 12.7, 1.9, -6.4, 3.3]
+# Taken from cmu/right_leg: its refined answer for TARGET_EXAMPLE (dofs and foot orientation);
+# the hint puts the knee forward (+z) of where that answer has it.
+ORIENTATION_EXAMPLE = [0.9681, 0.0357, -0.0811, 0.2343]
+HINT_EXAMPLE = [0.6, -6.8, 6.0]
+PREVIOUS_EXAMPLE = [26.3, -0.6, -20.4, -4.1, -12.3, 36.7, -0.7, 3.4, -14.0]
 _STRICT = ConfigDict(strict=True, extra="forbid")
 
 # Descriptions shared by every request that takes the field (OpenAPI at /docs).
@@ -76,9 +78,9 @@ class SolveRequest(BaseModel):
     model_config = ConfigDict(**_STRICT, json_schema_extra={"examples": [
         {"target": TARGET_EXAMPLE},
         {"target": TARGET_EXAMPLE, "refine": True},
-        {"target": TARGET_EXAMPLE, "previous": PREVIOUS_EXAMPLE},
+        {"target": [1.6, -14.0, 2.1], "previous": PREVIOUS_EXAMPLE},
         {"target": TARGET_EXAMPLE, "refine": True, "orientation": ORIENTATION_EXAMPLE, "hint": HINT_EXAMPLE},
-        {"target": [0.15, -1.4, 0.2], "limb_length": 1.72},
+        {"target": [0.083, -0.774, 0.111], "limb_length": 0.9},  # TARGET_EXAMPLE for a leg of 0.9 m
     ]})
 
     target: Vector3
@@ -97,6 +99,7 @@ class BatchRequest(BaseModel):
     model_config = ConfigDict(**_STRICT, json_schema_extra={"examples": [
         {"targets": [TARGET_EXAMPLE, [0.0, -15.0, 3.0]], "refine": False},
         {"targets": [TARGET_EXAMPLE, [1.6, -14.0, 2.1], [1.7, -13.9, 2.2]], "sequence": True},
+        {"targets": [[1.6, -14.0, 2.1], [1.7, -13.9, 2.2]], "sequence": True, "previous": PREVIOUS_EXAMPLE},
         {"targets": [TARGET_EXAMPLE, [0.0, -15.0, 3.0]], "refine": True,
          "orientations": [ORIENTATION_EXAMPLE, None], "hints": [None, HINT_EXAMPLE]},
     ]})

@@ -2,7 +2,8 @@
 
 Each answers with the core's dicts encoded directly (no response-model validation) and a
 ``Server-Timing: solve;dur=<ms>`` header covering the computation and the assembly of the
-answer's dicts.
+answer's dicts. What each body may hold (6-DOF targets, hints, ``previous``, ``sequence``,
+``limb_length``) is in :mod:`..schemas`; the work in :mod:`..compute`.
 """
 from __future__ import annotations
 
@@ -26,14 +27,20 @@ def timed_json(body: dict, seconds: float) -> Response:
 
 
 @router.post("/solve", response_model=Solution, responses=_ERRORS, openapi_extra=request_body_doc(SolveRequest),
-             summary="The natural posture reaching a target")
+             summary="The natural posture reaching a target",
+             description="With `orientation` a 6-DOF target, with `hint` a pole target for the knee or elbow, "
+                         "with `previous` (your last answer's dofs) a tracked answer moving smoothly from it, "
+                         "with `limb_length` in your character's units. A target far outside the limb's reach "
+                         "gets a `warnings` entry.")
 async def solve(call: SolveCall) -> Response:
     body, seconds = await compute.run(compute.solve, call.entry, call.req)
     return timed_json(body, seconds)
 
 
 @router.post("/solve/batch", response_model=Solutions, responses=_ERRORS,
-             openapi_extra=request_body_doc(BatchRequest), summary="Many targets, answers in order")
+             openapi_extra=request_body_doc(BatchRequest), summary="Many targets, answers in order",
+             description="`sequence: true` answers the targets as consecutive frames of one motion (one track); "
+                         "`orientations` and `hints` hold one entry (or null) per target.")
 async def solve_batch(call: BatchCall) -> Response:
     body, seconds = await compute.run(compute.solve_batch, call.entry, call.req)
     return timed_json(body, seconds)
