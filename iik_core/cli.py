@@ -23,6 +23,12 @@ from .model_file import EXTENSION, ModelFileError, load_model, model_path, read_
 from .posture_map import UPMParams
 
 MODEL_PART = re.compile(r"^[a-z0-9_-]{1,64}$")
+END_SITE = "end-site"
+# The models shipped with the project sit beside the packages (``<project>/models``).
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+MODELS_DIR_RULE = "$IIK_MODELS_DIR, else ./models if it exists, else the shipped models"
+# A target this many limb lengths from the first joint is almost surely in the wrong space or units.
+FAR_TARGET = 1.5
 
 
 class UsageError(ValueError):
@@ -30,18 +36,36 @@ class UsageError(ValueError):
 
 
 def default_models_dir() -> Path:
-    return Path(os.environ.get("IIK_MODELS_DIR") or "models")
+    """The one default every command (``iik serve`` included) uses: see ``MODELS_DIR_RULE``."""
+    env = os.environ.get("IIK_MODELS_DIR", "").strip()
+    return Path(env) if env else fallback_models_dir()
+
+
+def fallback_models_dir() -> Path:
+    """Without ``$IIK_MODELS_DIR``: ``./models`` when it exists (the contract's default), else the shipped models."""
+    local = Path("models")
+    if local.is_dir() or not SHIPPED_MODELS_DIR.is_dir():
+        return local
+    return SHIPPED_MODELS_DIR
 
 
 def add_models_dir(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--models-dir", type=Path, default=None,
-        help="models directory (default: $IIK_MODELS_DIR, else ./models)",
+        help=f"models directory (default: {MODELS_DIR_RULE})",
     )
 
 
 def models_dir_of(args: argparse.Namespace) -> Path:
     return args.models_dir if args.models_dir is not None else default_models_dir()
+
+
+def where(models_dir: Path, args: argparse.Namespace | None = None) -> str:
+    """How a message names the models directory: which one, and how to choose another."""
+    if args is not None and getattr(args, "models_dir", None) is not None:
+        return f"{models_dir} (from --models-dir)"
+    source = "$IIK_MODELS_DIR" if os.environ.get("IIK_MODELS_DIR", "").strip() else f"the default: {MODELS_DIR_RULE}"
+    return f"{models_dir} ({source}; choose another with --models-dir DIR)"
 
 
 def parse_model_id(text: str) -> tuple[str, str]:
@@ -51,23 +75,49 @@ def parse_model_id(text: str) -> tuple[str, str]:
     return parts[0], parts[1]
 
 
-def open_model(models_dir: Path, model_id: str):
+def open_model(models_dir: Path, model_id: str, args: argparse.Namespace | None = None):
     skeleton, limb = parse_model_id(model_id)
     path = model_path(models_dir, skeleton, limb)
     if not path.is_file():
+        if not Path(models_dir).is_dir():
+            raise UsageError(f"no model {model_id}: models directory {where(models_dir, args)} does not exist")
         known = ", ".join(sorted(m for m, _ in find_models(models_dir))) or "none"
-        raise UsageError(f"no model {model_id} in {models_dir} (available: {known})")
+        raise UsageError(f"no model {model_id} in {where(models_dir, args)}; available: {known}")
     return load_model(path)
 
 
 def find_models(models_dir: Path) -> list[tuple[str, Path]]:
     """``(model id, path)`` for every ``DIR/SKELETON/LIMB.iikm`` with valid id parts."""
-    found = []
-    for path in sorted(Path(models_dir).glob(f"*/*{EXTENSION}")):
-        skeleton, limb = path.parent.name, path.name[: -len(EXTENSION)]
+    return scan_models(models_dir)[0]
+
+
+def scan_models(models_dir: Path) -> tuple[list[tuple[str, Path]], list[tuple[Path, str]]]:
+    """The usable model files, and ``(path, reason)`` for every ``*.iikm`` that ``iik serve`` skips by its name or place."""
+    found, skipped = [], []
+    root = Path(models_dir)
+    for path in sorted(root.rglob(f"*{EXTENSION}")):
+        relative = path.relative_to(root)
+        if len(relative.parts) != 2:
+            skipped.append((path, f"not at SKELETON/LIMB{EXTENSION} under the models directory"))
+            continue
+        skeleton, limb = relative.parts[0], relative.name[: -len(EXTENSION)]
         if MODEL_PART.match(skeleton) and MODEL_PART.match(limb):
             found.append((f"{skeleton}/{limb}", path))
-    return found
+        else:
+            skipped.append((path, f"{skeleton}/{limb} is not a valid model id (each part must match [a-z0-9_-]{{1,64}})"))
+    return found, skipped
+
+
+def end_effector_of(name: str, chain: list[str]) -> str:
+    """``end-site``, a joint name, or the API's form ``LASTJOINT/end-site`` (checked against the chain)."""
+    head, slash, tail = name.rpartition("/")
+    if not slash:
+        return name
+    if tail.lower() != END_SITE:
+        raise UsageError(f"--end-effector {name!r}: give a joint name, {END_SITE}, or JOINT/{END_SITE}")
+    if chain and head != chain[-1]:
+        raise UsageError(f"--end-effector {name!r} names the End Site of {head}, but the chain ends at {chain[-1]}")
+    return END_SITE
 
 
 # --- train --------------------------------------------------------------------------------------
@@ -106,10 +156,21 @@ def _train(args) -> int:
         max_neurons=args.max_neurons, neighbour_decay=args.neighbour_decay,
         links_per_birth=args.links_per_birth, seed=args.seed,
     )
+    end_effector = end_effector_of(args.end_effector, chain)
     start = time.perf_counter()
-    data = load_training_data(args.files, chain, args.end_effector)
+    try:
+        data = load_training_data(args.files, chain, end_effector)
+    except BVHError as err:
+        if end_effector != END_SITE and "unknown joint" in str(err) and end_effector in str(err):
+            last = chain[-1] if chain else "JOINT"
+            raise UsageError(f"{err}; an End Site is named {END_SITE} (or {last}/{END_SITE}, as the API reports it)") from None
+        raise
     model = train_model(skeleton, limb, data, params, range_override=args.dof_ranges)
-    path = save_model(model, model_path(models_dir_of(args), skeleton, limb))
+    target = model_path(train_models_dir(args), skeleton, limb)
+    if target.exists():
+        # Say so: the default directory may be the shipped models, and a model is replaced whole.
+        print(f"iik train: replacing the existing model {target}", file=sys.stderr)
+    path = save_model(model, target)
     seconds = time.perf_counter() - start
     audit = model.audit
     validity = "all within R of a training posture" if audit["valid"] else (
@@ -120,6 +181,14 @@ def _train(args) -> int:
         f"{seconds:.2f} s -> {path}"
     )
     return 0
+
+
+def train_models_dir(args: argparse.Namespace) -> Path:
+    """Where ``iik train`` writes: the common default, except that it never writes into the
+    shipped models unless asked; with no ``./models`` it creates one."""
+    if args.models_dir is not None or os.environ.get("IIK_MODELS_DIR", "").strip():
+        return models_dir_of(args)
+    return Path("models")
 
 
 # --- solve --------------------------------------------------------------------------------------
@@ -134,6 +203,10 @@ def _add_solve(sub) -> None:
     p.add_argument("--max-distance", type=float, default=None, help="candidates: end-effector radius")
     p.add_argument("--tolerance", type=float, default=None)
     p.add_argument("--max-iterations", type=int, default=None)
+    p.add_argument("--orientation", type=float, nargs=4, default=None, metavar=("W", "X", "Y", "Z"),
+                   help="wanted limb-space rotation of the end-effector frame (unit quaternion)")
+    p.add_argument("--hint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="limb-space point toward which the knee or elbow should lie")
     add_models_dir(p)
     p.set_defaults(handler=_solve)
 
@@ -150,34 +223,53 @@ def _solve(args) -> int:
         raise UsageError("--candidates answers one target; it does not combine with --stdin")
     if args.candidates is not None and args.candidates < 1:
         raise UsageError("--candidates must be at least 1")
-    model = open_model(models_dir_of(args), args.model)
+    model = open_model(models_dir_of(args), args.model, args)
     solver = Solver(model)
+    goal = {}
+    if args.orientation is not None:
+        goal["orientation"] = args.orientation
+    if args.hint is not None:
+        goal["hint"] = args.hint
 
     def answer(target) -> dict:
         if args.candidates is not None:
-            found = solver.candidates(target, args.candidates, args.max_distance)
+            found = solver.candidates(target, args.candidates, args.max_distance, **goal)
             return {"candidates": [solution_to_dict(model.limb, s) for s in found]}
-        solution = solver.solve(target, args.refine, args.tolerance, args.max_iterations)
+        solution = solver.solve(target, args.refine, args.tolerance, args.max_iterations, **goal)
         return solution_to_dict(model.limb, solution)
 
     if not args.stdin:
-        print(json.dumps(answer(args.target)))
+        out = answer(args.target)
+        _warn_far(args.target, model.limb.limb_length)
+        print(json.dumps(out))
         return 0
-    return _solve_lines(answer)
+    return _solve_lines(answer, model.limb.limb_length)
 
 
-def _solve_lines(answer) -> int:
+def _warn_far(target, limb_length: float, line: int | None = None) -> None:
+    """A target far past the limb's reach is answered, with a hint about space and units on stderr."""
+    distance = sum(float(v) ** 2 for v in target) ** 0.5
+    if distance > FAR_TARGET * limb_length:
+        at = f"line {line}: " if line is not None else ""
+        print(f"iik solve: warning: {at}the target is {distance:.4g} from the first joint, {distance / limb_length:.1f} "
+              f"limb lengths ({limb_length:.4g}): far outside the limb's reach. Is it in limb space (the first joint "
+              f"at the origin) and in the model's units?", file=sys.stderr)
+
+
+def _solve_lines(answer, limb_length: float) -> int:
     """One answer per input line, in order; a bad line gets an error object, the rest go on."""
     failures = 0
     for number, line in enumerate(sys.stdin, start=1):
-        if not line.strip():
-            continue
         try:
+            if not line.strip():
+                # Still one answer per input line: pairing lines with answers must not shift.
+                raise ValueError("blank line; expected a JSON array of 3 numbers")
             target = json.loads(line)
             if not (isinstance(target, list) and len(target) == 3
                     and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in target)):
                 raise ValueError("expected a JSON array of 3 numbers")
             out = answer(target)
+            _warn_far(target, limb_length, number)
         except ValueError as err:
             failures += 1
             message = f"line {number}: {str(err).splitlines()[0][:200]}"
@@ -198,8 +290,11 @@ def _add_models(sub) -> None:
 
 def _models(args) -> int:
     models_dir = models_dir_of(args)
-    rows, problems = [], []
-    for model_id, path in find_models(models_dir):
+    if not Path(models_dir).is_dir():
+        raise UsageError(f"models directory {where(models_dir, args)} does not exist")
+    found, skipped = scan_models(models_dir)
+    rows, problems = [], [f"{path}: {reason}" for path, reason in skipped]
+    for model_id, path in found:
         try:
             meta = read_metadata(path)
         except (ModelFileError, OSError, ValueError) as err:
@@ -215,7 +310,7 @@ def _models(args) -> int:
     if args.json:
         print(json.dumps({"models": rows}))
     elif not rows:
-        print(f"no models in {models_dir}")
+        print(f"no models in {where(models_dir, args)}")
     else:
         print(f"{'model':<24} {'dof':>4} {'neurons':>8} {'limb length':>12}  joints -> end effector")
         for r in rows:
@@ -226,8 +321,15 @@ def _models(args) -> int:
 
 # --- entry point --------------------------------------------------------------------------------
 
+class Parser(argparse.ArgumentParser):
+    """Argument mistakes as one line naming the problem (not argparse's usage block)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="iik", description="Natural-posture inverse kinematics from motion capture.")
+    parser = Parser(prog="iik", description="Natural-posture inverse kinematics from motion capture.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_train(sub)
     _add_solve(sub)

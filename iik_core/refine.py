@@ -478,15 +478,23 @@ def _quaternions(q, axes, starts):
 # Each iteration solves ``(JᵀJ + λ·d·I) Δq = Jᵀe`` over the DOFs that are free (a DOF at a bound
 # of the table whose step would push it outward is held), clips the step into the table and
 # keeps it only if the error fell; otherwise λ grows tenfold and the step is tried again
-# (Levenberg-Marquardt). ``e`` stacks the position error in units of the limb length and, with
+# (Levenberg-Marquardt). ``e`` stacks the position error in units of the limb length; with
 # an orientation goal, the rotation vector from the end-effector frame to the goal (radians)
-# times ``√weight``. Position has priority: when both cannot be met inside the table, a second
-# phase polishes the position alone from the compromise, so the answer reaches the target and
-# the orientation is as close as the table then allows.
+# times ``√weight``; with a hint, the arc by which the first inner joint (knee, elbow) must swing
+# about the first joint → target axis to lie toward the hint, weighted lower still. Position has
+# priority: when it cannot be met together with the rest inside the table, a second phase
+# polishes the position alone from the compromise, so the answer reaches the target and the
+# orientation is as close as the table then allows.
 
 ORIENTATION_TOLERANCE_DEG = 0.05
 ORIENTATION_SCALE = 0.5  # 1 rad of orientation error weighs as much as half a limb length
+HINT_SCALE = 1.0  # the hint's arc, in limb lengths, weighs as the position error (the
+#                  second phase still puts position first)
+HINT_DISTANCE_WEIGHT = 1.0  # the knee's distance to the hint, relative to the hint's distance
 MAX_STEP_DEG = 30.0
+_ORIENTATION_TOLERANCE = float(np.radians(ORIENTATION_TOLERANCE_DEG))
+_EYE = np.eye(3)
+_ZERO3 = np.zeros(3)
 
 
 def refine_dls(
@@ -498,20 +506,25 @@ def refine_dls(
     scale: float,
     orientation: np.ndarray | None = None,
     orientation_weight: float = 1.0,
+    hint: np.ndarray | None = None,
+    hint_weight: float = 1.0,
 ) -> RefineResult:
     """Refine ``start`` (inside the table) onto ``target`` and, if given, the end-effector
-    orientation ``orientation`` (a 3×3 limb-space rotation matrix); see the notes above.
+    orientation ``orientation`` (a 3×3 limb-space rotation matrix), swinging the first inner
+    joint toward ``hint`` where that costs neither; see the notes above.
 
     ``scale`` is the limb length (position errors are measured in it).
     """
     q = np.array(start, dtype=np.float64)
     t = np.asarray(target, dtype=np.float64)
-    goal = np.eye(3) if orientation is None else np.ascontiguousarray(orientation, dtype=np.float64)
+    goal = _EYE if orientation is None else np.ascontiguousarray(orientation, dtype=np.float64)
     weight = 0.0 if orientation is None else (ORIENTATION_SCALE * float(orientation_weight)) ** 2
+    pole = _ZERO3 if hint is None else np.ascontiguousarray(hint, dtype=np.float64)
+    pull = 0.0 if hint is None else (HINT_SCALE * float(hint_weight)) ** 2
     positions = np.empty((kin.offsets.shape[0] + 1, 3))
     error, iterations = _refine_dls(
         kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi, q, t, goal,
-        weight, float(tolerance), np.radians(ORIENTATION_TOLERANCE_DEG), int(max_iterations), float(scale),
+        weight, pole, pull, float(tolerance), _ORIENTATION_TOLERANCE, int(max_iterations), float(scale),
         positions,
     )
     return RefineResult(q, positions, float(error), int(iterations))
@@ -575,20 +588,38 @@ def rotation_vector(m):
 
 
 @numba.njit(cache=True)
-def _residual(positions, frame, t, goal, root_weight, scale, e):
-    """Stacked error: position (limb lengths), then weighted orientation (radians)."""
+def _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, scale, e, tangent):
+    """Stacked error: position (limb lengths), weighted orientation (radians), then the weighted
+    hint error: the arc (limb lengths) by which the first inner joint must swing about the
+    first joint → target axis to lie in the half-plane toward the hint. ``tangent`` receives
+    the direction of that swing."""
     n = positions.shape[0] - 1
     for i in range(3):
         e[i] = (t[i] - positions[n, i]) / scale
+    e[3:] = 0.0
+    tangent[:] = 0.0
     if root_weight > 0.0:
         r = rotation_vector(_mm(goal, frame.T))
         for i in range(3):
             e[3 + i] = root_weight * r[i]
-    else:
-        e[3] = 0.0
-        e[4] = 0.0
-        e[5] = 0.0
-    return _dot(e[:3], e[:3]) + _dot(e[3:], e[3:])
+    if hint_root_weight > 0.0 and n >= 2:
+        axis_norm = np.sqrt(_dot(t, t))
+        if axis_norm > 1e-12:
+            a = t / axis_norm
+            k = positions[1] - _dot(positions[1], a) * a
+            h = hint - _dot(hint, a) * a
+            k_norm, h_norm = np.sqrt(_dot(k, k)), np.sqrt(_dot(h, h))
+            if k_norm > 1e-12 and h_norm > 1e-12:
+                swing = np.arctan2(_dot(a, _cross(k, h)), _dot(k, h))
+                direction = _cross(a, k) / k_norm
+                tangent[:] = direction
+                e[6] = hint_root_weight * swing * k_norm / scale
+        # and toward the hint itself, relative to its distance: strong for a hint where the knee
+        # can be, fading for a pole far out (as in the solver's cost)
+        reach = max(np.sqrt(_dot(hint, hint)), 1e-300)
+        for i in range(3):
+            e[7 + i] = hint_root_weight * HINT_DISTANCE_WEIGHT * (hint[i] - positions[1, i]) / reach
+    return _dot(e, e)
 
 
 @numba.njit(cache=True)
@@ -621,18 +652,23 @@ def _cholesky_solve(m, b):
 
 
 @numba.njit(cache=True)
-def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, tolerance, orient_tolerance,
-               max_iterations, scale, positions, u, frame, joint_of):
-    """Levenberg-Marquardt iterations until both goals are met or no step helps; returns the count."""
+def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight, tolerance,
+               orient_tolerance, max_iterations, scale, positions, u, frame, joint_of):
+    """Levenberg-Marquardt iterations until position and orientation are met or no step helps;
+    returns the count. The hint only shapes the steps: it is a preference, not a goal."""
     dof = q.shape[0]
     n = offsets.shape[0]
     root_weight = np.sqrt(weight)
-    e = np.empty(6)
+    hint_root_weight = np.sqrt(hint_weight)
+    e = np.empty(10)
+    tangent = np.zeros(3)
+    tangent_new = np.zeros(3)
     _forward_axes(q, offsets, end_offset, axes, starts, positions, u, frame)
-    cost = _residual(positions, frame, t, goal, root_weight, scale, e)
-    jac = np.zeros((6, dof))
+    cost = _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, scale, e, tangent)
+    jac = np.zeros((10, dof))
     trial = np.empty(dof)
-    e_new = np.empty(6)
+    e_new = np.empty(10)
+    reach = max(np.sqrt(_dot(hint, hint)), 1e-300)
     lam = 1e-3
     per_degree = np.pi / 180.0
     iterations = 0
@@ -640,7 +676,9 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, to
         position_error = np.sqrt(_dot(e[:3], e[:3])) * scale
         met = position_error <= tolerance
         if met and weight > 0.0:
-            met = np.sqrt(_dot(e[3:], e[3:])) / root_weight <= orient_tolerance
+            met = np.sqrt(_dot(e[3:6], e[3:6])) / root_weight <= orient_tolerance
+        if met and hint_weight > 0.0 and iterations > 0:
+            met = abs(e[6]) < 1e-3  # a few more steps toward the hint while they help
         if met:
             break
         iterations += 1
@@ -650,6 +688,12 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, to
             for i in range(3):
                 jac[i, c] = col[i] * per_degree / scale
                 jac[3 + i, c] = root_weight * u[c, i] * per_degree if weight > 0.0 else 0.0
+            jac[6:, c] = 0.0
+            if hint_weight > 0.0 and joint_of[c] == 0:  # only the first joint moves the first inner joint
+                swing = _cross(u[c], positions[1] - positions[0])
+                jac[6, c] = hint_root_weight * _dot(tangent, swing) * per_degree / scale
+                for i in range(3):
+                    jac[7 + i, c] = hint_root_weight * HINT_DISTANCE_WEIGHT * swing[i] * per_degree / reach
         gradient = jac.T @ e
         normal = jac.T @ jac
         free = np.ones(dof, dtype=np.bool_)
@@ -679,11 +723,13 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, to
             for c in range(dof):
                 trial[c] = min(hi[c], max(lo[c], q[c] + step[c]))
             _forward_axes(trial, offsets, end_offset, axes, starts, positions, u, frame)
-            new_cost = _residual(positions, frame, t, goal, root_weight, scale, e_new)
+            new_cost = _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, scale, e_new,
+                                 tangent_new)
             if new_cost < cost:
                 gain = cost - new_cost
                 q[:] = trial
                 e[:] = e_new
+                tangent[:] = tangent_new
                 cost = new_cost
                 lam = max(lam / 3.0, 1e-9)
                 improved = gain > 1e-14 * max(cost, 1e-300) or gain > 1e-24
@@ -696,8 +742,8 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, to
 
 
 @numba.njit(cache=True)
-def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, tolerance, orient_tolerance,
-                max_iterations, scale, positions):
+def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight, tolerance,
+                orient_tolerance, max_iterations, scale, positions):
     dof = q.shape[0]
     n = offsets.shape[0]
     joint_of = np.empty(dof, dtype=np.int64)
@@ -706,11 +752,11 @@ def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, t
             joint_of[c] = j
     u = np.empty((dof, 3))
     frame = np.empty((3, 3))
-    iterations = _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, tolerance,
-                            orient_tolerance, max_iterations, scale, positions, u, frame, joint_of)
-    if weight > 0.0 and _distance(positions[n], t) > tolerance and iterations < max_iterations:
-        # Position wins: from the compromise, reach the target and let the orientation give.
-        iterations += _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, 0.0, tolerance,
+    iterations = _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight,
+                            tolerance, orient_tolerance, max_iterations, scale, positions, u, frame, joint_of)
+    if (weight > 0.0 or hint_weight > 0.0) and _distance(positions[n], t) > tolerance and iterations < max_iterations:
+        # Position wins: from the compromise, reach the target and let orientation and hint give.
+        iterations += _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, 0.0, hint, 0.0, tolerance,
                                  orient_tolerance, max_iterations - iterations, scale, positions, u, frame,
                                  joint_of)
     return _distance(positions[n], t), iterations

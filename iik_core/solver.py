@@ -51,7 +51,10 @@ DEFAULT_MAX_ITERATIONS = 100
 POSITION_SCALE = 0.05  # limb lengths: the candidates' default radius
 ORIENTATION_SCALE_DEG = 10.0
 HINT_SCALE_DEG = 20.0
+HINT_DISTANCE_SCALE = 0.1  # share of the hint's distance from the first joint
 UNIT_QUATERNION_SLACK = 1e-3
+_ZERO3 = np.zeros(3)
+_ZERO4 = np.zeros(4)
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,9 @@ class Solver:
             np.ascontiguousarray(self._table.positions[:, min(1, self.limb.n_joints), :]),
             np.ascontiguousarray(self._weights),
         )
+        self._cost_scales = (POSITION_SCALE * self.limb.limb_length, float(np.radians(ORIENTATION_SCALE_DEG)),
+                             float(np.radians(HINT_SCALE_DEG)), float(model.posture_map.params.radius))
+        self._zero_dofs = np.zeros(self.limb.dof)
 
     # --- solve -------------------------------------------------------------------------
     def solve(
@@ -179,12 +185,7 @@ class Solver:
         return self._solve(target, goal, refine, tolerance, max_iterations)
 
     def _solve(self, target: np.ndarray, goal: Goal, refine: bool, tolerance, max_iterations) -> Solution:
-        if goal.plain:
-            neuron, distance, reachable = self._lookup(target)
-        else:
-            neuron = self.best_neuron(target, goal)
-            distance = float(np.linalg.norm(self._table.end_effectors[neuron] - target))
-            reachable = bool(self.model.workspace.contains(target[None])[0])
+        neuron, distance, reachable = self._lookup(target) if goal.plain else self.best(target, goal)
         if refine:
             start = np.clip(self._weights[neuron], self.kinematics.lo, self.kinematics.hi)
             return self._refined(start, target, goal, tolerance, max_iterations, neuron)
@@ -201,24 +202,31 @@ class Solver:
     def _lookup(self, target: np.ndarray) -> tuple[int, float, bool]:
         return _lookup_kernel(*self._lookup_args, target)
 
+    def _cost_args(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None, continuity: float) -> tuple:
+        goal_q = _ZERO4 if goal.quaternion is None else goal.quaternion
+        hint = _ZERO3 if goal.hint is None else goal.hint
+        w_o = 0.0 if goal.quaternion is None else goal.orientation_weight
+        w_h = 0.0 if goal.hint is None or self.limb.n_joints < 2 else goal.hint_weight
+        prev = self._zero_dofs if previous is None else previous
+        w_c = 0.0 if previous is None else continuity
+        return (*self._scan_args, target, goal_q, w_o, hint, w_h, prev, w_c, *self._cost_scales)
+
     def costs(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None = None,
               continuity: float = 0.0) -> np.ndarray:
         """Every neuron's combined cost for ``target`` and ``goal`` (see the module notes);
         with ``previous``, plus ``continuity`` × the squared posture distance to it in units of
         the map radius."""
-        goal_q = np.zeros(4) if goal.quaternion is None else goal.quaternion
-        hint = np.zeros(3) if goal.hint is None else goal.hint
-        w_o = 0.0 if goal.quaternion is None else goal.orientation_weight
-        w_h = 0.0 if goal.hint is None or self.limb.n_joints < 2 else goal.hint_weight
-        prev = np.zeros(self.limb.dof) if previous is None else previous
-        w_c = 0.0 if previous is None else continuity
-        return goal_costs(*self._scan_args, target, goal_q, w_o, hint, w_h, prev, w_c,
-                          POSITION_SCALE * self.limb.limb_length, np.radians(ORIENTATION_SCALE_DEG),
-                          np.radians(HINT_SCALE_DEG), self.model.posture_map.params.radius)
+        return goal_costs(*self._cost_args(target, goal, previous, continuity))
+
+    def best(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None = None,
+             continuity: float = 0.0) -> tuple[int, float, bool]:
+        """``(neuron, end-effector distance, reachable)`` for the least combined cost."""
+        ws = self.model.workspace
+        return best_of(*self._cost_args(target, goal, previous, continuity), ws.origin, ws.cell, ws.occupied)
 
     def best_neuron(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None = None,
                     continuity: float = 0.0) -> int:
-        return int(np.argmin(self.costs(target, goal, previous, continuity)))
+        return self.best(target, goal, previous, continuity)[0]
 
     def solve_batch(
         self, targets, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
@@ -351,12 +359,13 @@ class Solver:
             result = refine_ccd(self.kinematics, start, target, tolerance, max_iterations)
         else:
             result = refine_dls(self.kinematics, start, target, tolerance, max_iterations, self.limb.limb_length,
-                                goal.frame, goal.orientation_weight)
+                                goal.frame, goal.orientation_weight, goal.hint, goal.hint_weight)
         return self._assemble(result.dofs, result.positions, target, goal, tolerance, neuron, result.iterations)
 
     def _assemble(self, dofs, positions, target, goal: Goal, tolerance, neuron, iterations,
                   tracked: bool = False) -> Solution:
-        error = float(np.linalg.norm(positions[-1] - target))
+        gap = positions[-1] - target
+        error = math.sqrt(gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2])
         orientation = frame_quaternion(end_frames(self.kinematics, dofs))
         return Solution(
             dofs, positions, joint_quaternions(self.kinematics, dofs), error, error <= tolerance, neuron, True,
@@ -374,6 +383,14 @@ def orientation_error(goal: Goal, orientation: np.ndarray) -> float | None:
 
 def unit_quaternion(value, name: str = "orientation") -> np.ndarray:
     """A checked unit quaternion ``(w, x, y, z)``, renormalised; ValueError naming ``name``."""
+    if type(value) in (list, tuple) and len(value) == 4 and all(type(v) in (float, int) for v in value):
+        # Plain Python for the frequent case, as for targets: cheaper than numpy's checks.
+        norm = math.sqrt(sum(v * v for v in value))
+        if not math.isfinite(norm):
+            raise ValueError(f"{name} must hold finite numbers")
+        if abs(norm - 1.0) > UNIT_QUATERNION_SLACK:
+            raise ValueError(f"{name} must be a unit quaternion (its norm is {norm:.6g})")
+        return np.array(value, dtype=np.float64) / norm
     try:
         q = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -412,23 +429,30 @@ def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h,
     h = hint - (hint[0] * a[0] + hint[1] * a[1] + hint[2] * a[2]) * a
     h_norm = np.sqrt(h[0] ** 2 + h[1] ** 2 + h[2] ** 2)
     use_hint = use_hint and h_norm > 1e-12
+    hint_distance2 = max(hint[0] ** 2 + hint[1] ** 2 + hint[2] ** 2, 1e-300)
     for i in range(n):
         d2 = (ee[i, 0] - target[0]) ** 2 + (ee[i, 1] - target[1]) ** 2 + (ee[i, 2] - target[2]) ** 2
         cost = d2 / (position_scale * position_scale)
         if w_o > 0.0:
-            dot = abs(orientations[i, 0] * goal_q[0] + orientations[i, 1] * goal_q[1]
-                      + orientations[i, 2] * goal_q[2] + orientations[i, 3] * goal_q[3])
-            angle = 2.0 * np.arccos(min(1.0, dot))
-            cost += w_o * (angle / orientation_scale) ** 2
+            # 4 sin²(θ/2) = 4 (1 - cos²(θ/2)): the squared angle θ² for small angles, monotonic
+            # up to half a turn, and no arccos per neuron.
+            dot = (orientations[i, 0] * goal_q[0] + orientations[i, 1] * goal_q[1]
+                   + orientations[i, 2] * goal_q[2] + orientations[i, 3] * goal_q[3])
+            cost += w_o * 4.0 * (1.0 - min(1.0, dot * dot)) / (orientation_scale * orientation_scale)
         if use_hint:
             k0, k1, k2 = inner[i, 0], inner[i, 1], inner[i, 2]
             along = k0 * a[0] + k1 * a[1] + k2 * a[2]
             k0, k1, k2 = k0 - along * a[0], k1 - along * a[1], k2 - along * a[2]
             k_norm = np.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
             if k_norm > 1e-12:
+                # 2 (1 - cos φ): φ² for small angles, monotonic up to half a turn
                 c = (k0 * h[0] + k1 * h[1] + k2 * h[2]) / (k_norm * h_norm)
-                angle = np.arccos(min(1.0, max(-1.0, c)))
-                cost += w_h * (angle / hint_scale) ** 2
+                cost += w_h * 2.0 * (1.0 - c) / (hint_scale * hint_scale)
+            # The knee's distance to the hint relative to the hint's own distance: strong for a
+            # hint where the knee can be, fading for a pole far out (there only the side counts).
+            r2 = ((inner[i, 0] - hint[0]) ** 2 + (inner[i, 1] - hint[1]) ** 2
+                  + (inner[i, 2] - hint[2]) ** 2) / hint_distance2
+            cost += w_h * r2 / (HINT_DISTANCE_SCALE * HINT_DISTANCE_SCALE)
         if w_c > 0.0:
             p2 = 0.0
             for c in range(weights.shape[1]):
@@ -442,6 +466,18 @@ def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h,
 def _lookup_kernel(points, dim, split, left, right, start, end, order, origin, cell, occupied, target):
     d2, i = nearest_in(points, dim, split, left, right, start, end, target)
     return order[i], np.sqrt(d2), contains_in(origin, cell, occupied, target)
+
+
+@numba.njit(cache=True)
+def best_of(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
+            position_scale, orientation_scale, hint_scale, radius, origin, cell, occupied):
+    """The least-cost neuron of :func:`goal_costs`, its end-effector distance and the target's
+    reach test, in one compiled call."""
+    costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
+                       position_scale, orientation_scale, hint_scale, radius)
+    best = int(np.argmin(costs))
+    d = np.sqrt((ee[best, 0] - target[0]) ** 2 + (ee[best, 1] - target[1]) ** 2 + (ee[best, 2] - target[2]) ** 2)
+    return best, d, contains_in(origin, cell, occupied, target)
 
 
 def _vector3(value, name: str = "a target") -> np.ndarray:

@@ -37,9 +37,11 @@ answer's DOFs with each frame.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 
 from .refine import forward_positions, prepare_start, refine_dls
@@ -67,25 +69,54 @@ def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal:
     kin, limb, model = solver.kinematics, solver.limb, solver.model
     length = limb.limb_length
     last = prepare_start(kin, limb, previous)
-    travel = float(np.linalg.norm(target - forward_positions(kin, last)[-1]))
+    before = forward_positions(kin, last)
+    travel = _distance(target, before[-1])
     if travel > TELEPORT * length:
         return None
     neuron = solver.best_neuron(target, goal, last, CONTINUITY)
     start = np.clip(model.posture_map.weights[neuron], kin.lo, kin.hi)
     natural = refine_dls(kin, start, target, tolerance, max_iterations, length, goal.frame,
-                         goal.orientation_weight).dofs
+                         goal.orientation_weight, goal.hint, goal.hint_weight).dofs
     rates = model.motion_rates
-    cap = rates.dof_step * max(1.0, travel / rates.end_effector_step)
-    stepped = np.clip(last + np.clip(PULL * (natural - last), -cap, cap), kin.lo, kin.hi)
-    result = refine_dls(kin, stepped, target, tolerance, max_iterations, length, goal.frame, goal.orientation_weight)
+    scale = max(1.0, travel / rates.end_effector_step)
+    stepped = _step_toward(last, natural, PULL, rates.dof_step, scale, kin.lo, kin.hi)
+    result = refine_dls(kin, stepped, target, tolerance, max_iterations, length, goal.frame,
+                        goal.orientation_weight, goal.hint, goal.hint_weight)
     limit = max(rates.inner_step, INNER_TRAVEL * travel)
-    dofs, positions = _limit_inner_travel(kin, last, result.dofs, result.positions, limit)
+    dofs, positions = _limit_inner_travel(kin, last, before, result.dofs, result.positions, limit)
     if dofs is not result.dofs:
         dofs, positions = _reach_with_last_joint(kin, dofs, target, goal, tolerance, max_iterations, length)
     return TrackStep(dofs, positions, neuron, result.iterations)
 
 
-def _limit_inner_travel(kin, last: np.ndarray, dofs: np.ndarray, positions: np.ndarray, limit: float):
+@numba.njit(cache=True)
+def _step_toward(last, natural, pull, dof_step, scale, lo, hi):
+    """``last`` moved a share ``pull`` toward ``natural``, each DOF by at most ``dof_step × scale``."""
+    out = np.empty_like(last)
+    for c in range(last.shape[0]):
+        cap = dof_step[c] * scale
+        out[c] = min(hi[c], max(lo[c], last[c] + min(cap, max(-cap, pull * (natural[c] - last[c])))))
+    return out
+
+
+@numba.njit(cache=True)
+def _inner_travel(positions, before):
+    """The largest distance an inner joint moved between two postures' positions."""
+    most = 0.0
+    for j in range(1, positions.shape[0] - 1):
+        d = 0.0
+        for i in range(3):
+            d += (positions[j, i] - before[j, i]) ** 2
+        most = max(most, d)
+    return np.sqrt(most)
+
+
+def _distance(a: np.ndarray, b: np.ndarray) -> float:
+    return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
+
+
+def _limit_inner_travel(kin, last: np.ndarray, before: np.ndarray, dofs: np.ndarray, positions: np.ndarray,
+                        limit: float):
     """The posture moved back toward ``last`` until no inner joint travels farther than ``limit``.
 
     Where the table stops a joint, reaching the next target can ask the others to re-route at
@@ -93,10 +124,8 @@ def _limit_inner_travel(kin, last: np.ndarray, dofs: np.ndarray, positions: np.n
     frame takes part of the way now and the rest over the next frames (the end effector lags a
     little there) rather than popping.
     """
-    before = forward_positions(kin, last)
-
     def within(p: np.ndarray) -> bool:
-        return np.linalg.norm(p[1:-1] - before[1:-1], axis=1).max() <= limit
+        return _inner_travel(p, before) <= limit
 
     if kin.offsets.shape[0] < 2 or within(positions):
         return dofs, positions
@@ -119,5 +148,5 @@ def _reach_with_last_joint(kin, dofs: np.ndarray, target: np.ndarray, goal: "Goa
     lo, hi = dofs.copy(), dofs.copy()
     lo[first:], hi[first:] = kin.lo[first:], kin.hi[first:]
     frozen = dataclasses.replace(kin, lo=lo, hi=hi)
-    result = refine_dls(frozen, dofs, target, tolerance, max_iterations, length, goal.frame, goal.orientation_weight)
+    result = refine_dls(frozen, dofs, target, tolerance, max_iterations, length, goal.frame, goal.orientation_weight, goal.hint, goal.hint_weight)
     return result.dofs, result.positions
