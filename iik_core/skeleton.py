@@ -55,6 +55,12 @@ class Limb:
                 )
         last = motion.joints[indices[-1]]
         end_offset = _end_offset(motion, last, end_effector)
+        if float(np.linalg.norm(end_offset)) <= 1e-9:
+            label = f"{last.name}/{END_SITE}" if end_effector == END_SITE else end_effector
+            raise BVHError(
+                f"{motion.path}: end effector {label!r} sits on joint {last.name!r} (zero offset), so it has "
+                "no position or direction of its own; extend the chain to a joint or End Site a bone length away"
+            )
         offsets = [np.zeros(3)] + [_bone_offset(motion, i) for i in indices[1:]]
         channels = tuple(motion.joints[i].rotation_channels for i in indices)
         if sum(len(c) for c in channels) == 0:

@@ -2,6 +2,8 @@
 # Rebuilds every shipped default model from the motion capture in ../shared/mocap/.
 # Usage (from the project root): bash models/build.sh [MOCAP_DIR]
 set -euo pipefail
+# The iik command of the project's virtual environment when there is one, else the one on PATH.
+iik() { if [ -x "$here/../.venv/bin/iik" ]; then "$here/../.venv/bin/iik" "$@"; else command iik "$@"; fi; }
 here="$(cd "$(dirname "$0")" && pwd)"
 mocap="${1:-$here/../../shared/mocap}"
 out="$here"
@@ -14,5 +16,9 @@ iik train "${cmu[@]}" --skeleton cmu --limb right_leg --chain RightHip,RightKnee
 iik train "${cmu[@]}" --skeleton cmu --limb left_leg --chain LeftHip,LeftKnee,LeftAnkle --end-effector LeftToe --models-dir "$out"
 iik train "${cmu[@]}" --skeleton cmu --limb right_arm --chain RightShoulder,RightElbow --end-effector RightWrist --models-dir "$out"
 iik train "${cmu[@]}" --skeleton cmu --limb left_arm --chain LeftShoulder,LeftElbow --end-effector LeftWrist --models-dir "$out"
+# Hands: shoulder, elbow, wrist and rhand (which sits on the wrist with a zero offset) to the finger
+# joint a bone length away, so that the end-effector frame is the hand a VR controller holds.
+iik train "${cmu[@]}" --skeleton cmu --limb right_hand --chain RightShoulder,RightElbow,RightWrist,rhand --end-effector RFingers --models-dir "$out"
+iik train "${cmu[@]}" --skeleton cmu --limb left_hand --chain LeftShoulder,LeftElbow,LeftWrist,lhand --end-effector LFingers --models-dir "$out"
 iik train "${dm[@]}" --skeleton deepmimic --limb right_leg --chain right_hip,right_knee,right_ankle --end-effector end-site --models-dir "$out"
 iik train "${dm[@]}" --skeleton deepmimic --limb left_leg --chain left_hip,left_knee,left_ankle --end-effector end-site --models-dir "$out"
