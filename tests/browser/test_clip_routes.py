@@ -6,6 +6,7 @@ The clip list is the one the browser fixtures set: ``IIK_VIEWER_CLIPS`` names on
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 
@@ -13,8 +14,7 @@ from iik_core.bvh import read_bvh
 from iik_core.model_file import load_model
 from iik_core.skeleton import Limb
 
-from conftest import PROJECT
-
+PROJECT = Path(__file__).resolve().parents[2]
 STATIC = PROJECT / "service" / "viewer" / "static"
 
 

@@ -19,7 +19,7 @@ const state = {
   inFlight: false,
   pending: null,       // the newest target not yet sent: { target, at }
   clip: null,
-  trackEpoch: 0,
+  resetTrack: true,    // the next tracked drag request starts its track afresh
 };
 const stats = { rtt: [], redraw: [], render: [], solves: 0 };
 const view = new LimbScene($("view"));
@@ -36,6 +36,8 @@ window.iikViewer = {
   targetScreen: () => view.toScreen(view.targetPosition()),
   pointScreen: (p) => view.toScreen(p),
   plotPoints: () => plot.points,
+  plotSeries: () => ({ current: plot.current, previous: plot.previous }),
+  hintShown: () => (view.hint && view.hint.visible ? view.hint.position.toArray() : null),
 };
 
 // --- status line -------------------------------------------------------------------------------
@@ -78,7 +80,7 @@ async function chooseModel(id) {
   state.answer = null;
   state.candidates = [];
   state.picked = null;
-  state.trackEpoch += 1;
+  state.resetTrack = true;
   const L = detail.limb_length;
   view.setModel(L);
   $("model-info").textContent =
@@ -97,14 +99,16 @@ async function chooseModel(id) {
 // Tracking and 6-DOF targets came with the contract's v1.1: enable their toggles only when the
 // server answers with them.
 async function probeSupport(id) {
-  const track = `viewer-probe-${state.trackEpoch}`;
+  // Fixed track names, each started afresh with reset: a connection may hold at most 64 tracks.
+  const track = "viewer-probe";
   const target = [0, -0.7 * state.model.limb_length, 0];
   let result = null;
   try {
     const { answer } = await stream.send({ op: "solve", model: id, target, track, reset: true });
     result = answer.result || null;
   } catch { /* treated as no support */ }
-  state.supports.tracking = !!(result && result.tracked === true);
+  // A track's first answer is untracked (tracked: false); a server without tracking has no such field.
+  state.supports.tracking = !!(result && "tracked" in result);
   state.supports.orientation = !!(result && "end_effector_orientation_wxyz" in result);
   for (const [box, ok] of [["track", state.supports.tracking], ["orient", state.supports.orientation], ["use-hint", state.supports.orientation]]) {
     $(box).disabled = !ok;
@@ -141,7 +145,7 @@ function solveOptions() {
   const out = {};
   if ($("refine").checked) out.refine = true;
   if ($("track").checked) {
-    out.track = `viewer-drag-${state.trackEpoch}`;
+    out.track = "viewer-drag";
     if (state.resetTrack) { out.reset = true; state.resetTrack = false; }
   }
   if ($("orient").checked) out.orientation = readVector(["ow", "ox", "oy", "oz"]);
@@ -311,7 +315,7 @@ async function playClip() {
   const clip = await getJson(`viewer/clips/${name.split("/").map(encodeURIComponent).join("/")}?model=${encodeURIComponent(state.model.id)}`);
   const tracked = $("track").checked;
   state.clip = { ...clip, startedAt: performance.now(), next: 0, shown: -1, previous: null, tracked,
-    track: `viewer-clip-${++state.trackEpoch}`, model: state.model.id };
+    track: "viewer-clip", model: state.model.id };
   view.clearGhosts();
   view.setPath(clip.targets);
   plot.start(tracked ? "tracked" : "stateless", clip.frames);
@@ -323,6 +327,7 @@ async function playClip() {
 function stopClip() {
   if (!state.clip) return;
   state.clip = null;
+  state.resetTrack = true;  // dragging again starts from wherever the clip left the limb
   $("stop").disabled = true;
   view.setCaptured(null);
   view.setPath(null);

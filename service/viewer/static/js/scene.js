@@ -209,9 +209,8 @@ export class LimbScene {
       label.element.addEventListener("pointerdown", (e) => { e.stopPropagation(); onPick(i); });
       // At the first inner joint (knee, elbow): candidates differ there, their end effectors
       // all sit on the target.
-      // Stacked by rank, so that labels of nearby joints do not cover each other.
       label.position.fromArray(s.positions[Math.min(1, s.positions.length - 1)]);
-      label.center.set(-0.15, 0.5 - 1.3 * (i - (solutions.length - 1) / 2));
+      label.center.set(-0.15, 0.5);
       this.world.add(label);
       this.ghosts.push({ figure, label });
     });
@@ -266,7 +265,26 @@ export class LimbScene {
     this.renderPending = false;
     this.renderer.render(this.scene, this.camera);
     this.labels.render(this.scene, this.camera);
+    if (this.ghosts.length > 1) this._separateLabels();
     this.lastRender = performance.now();
+  }
+
+  // Candidates' inner joints are often close on screen: push overlapping labels down, in order
+  // of their height, so each stays readable and clickable next to its own joint.
+  _separateLabels() {
+    const items = this.ghosts.map((g) => g.label.element).filter((el) => el.style.display !== "none");
+    for (const el of items) el.style.marginTop = "0px";
+    const boxes = items.map((el) => ({ el, r: el.getBoundingClientRect() })).sort((a, b) => a.r.top - b.r.top);
+    const placed = [];
+    for (const box of boxes) {
+      let shift = 0;
+      for (const p of placed) {
+        const overlapX = box.r.left < p.right && p.left < box.r.right;
+        if (overlapX && box.r.top + shift < p.bottom + 1) shift = p.bottom + 1 - box.r.top;
+      }
+      box.el.style.marginTop = `${shift}px`;
+      placed.push({ left: box.r.left, right: box.r.right, bottom: box.r.bottom + shift });
+    }
   }
 
   resize() {
