@@ -16,12 +16,11 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from iik_core import cli
+
 ENV_PREFIX = "IIK_"
 MIB = 1024 * 1024
-
-# The models shipped with the project sit beside the packages (``<project>/models``); they
-# are the default when the current directory has no ``models/`` of its own.
-SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+SHIPPED_MODELS_DIR = cli.SHIPPED_MODELS_DIR
 
 LogLevel = Literal["critical", "error", "warning", "info", "debug"]
 
@@ -31,11 +30,9 @@ class SettingsError(ValueError):
 
 
 def default_models_dir() -> Path:
-    """``./models`` when it exists (the contract's default), else the shipped models."""
-    local = Path("models")
-    if local.is_dir() or not SHIPPED_MODELS_DIR.is_dir():
-        return local
-    return SHIPPED_MODELS_DIR
+    """``./models`` when it exists (the contract's default), else the shipped models: the same
+    default as every other ``iik`` command (one definition, in ``iik_core.cli``)."""
+    return cli.fallback_models_dir()
 
 
 class Settings(BaseModel):

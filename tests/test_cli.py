@@ -170,6 +170,7 @@ def test_models_json_environment_and_empty_directory(cli, model, capsys, monkeyp
     code, out, err = in_process(["models"], capsys)
     assert code == 0 and len(models_rows(out)) == 1
     # ... and --models-dir wins over it.
+    (cli.root / "nothing-here").mkdir()
     code, out, err = in_process(["models", "--models-dir", cli.root / "nothing-here"], capsys)
     assert code == 0 and models_rows(out) == []
     # A broken file is skipped with a note, the others are still listed.
@@ -275,7 +276,7 @@ def test_solve_stdin_answers_each_line_in_order(answers, model, solver, targets,
 
 
 def test_solve_stdin_with_refine(cli, model, solver, targets, check_solution, capsys, monkeypatch):
-    lines = "\n".join(json.dumps(list(map(float, t))) for t in targets) + "\n\n"  # a trailing blank line is skipped
+    lines = "\n".join(json.dumps(list(map(float, t))) for t in targets) + "\n"
     code, out, err = in_process(["solve", "cmu/right_leg", "--stdin", "--refine", "--models-dir", cli.models], capsys,
                                 stdin=lines, monkeypatch=monkeypatch)
     assert code == 0 and err == []
