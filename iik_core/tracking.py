@@ -76,17 +76,40 @@ def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal:
     neuron = solver.best_neuron(target, goal, last, CONTINUITY)
     start = np.clip(model.posture_map.weights[neuron], kin.lo, kin.hi)
     natural = refine_dls(kin, start, target, tolerance, max_iterations, length, goal.frame,
-                         goal.orientation_weight, goal.hint, goal.hint_weight).dofs
+                         goal.orientation_weight, goal.hint, goal.hint_weight)
     rates = model.motion_rates
     scale = max(1.0, travel / rates.end_effector_step)
-    stepped = _step_toward(last, natural, PULL, rates.dof_step, scale, kin.lo, kin.hi)
+    stepped = _step_toward(last, natural.dofs, PULL, rates.dof_step, scale, kin.lo, kin.hi)
     result = refine_dls(kin, stepped, target, tolerance, max_iterations, length, goal.frame,
                         goal.orientation_weight, goal.hint, goal.hint_weight)
-    limit = max(rates.inner_step, INNER_TRAVEL * travel)
-    dofs, positions = _limit_inner_travel(kin, last, before, result.dofs, result.positions, limit)
-    if dofs is not result.dofs:
-        dofs, positions = _reach_with_last_joint(kin, dofs, target, goal, tolerance, max_iterations, length)
+    if result.error > tolerance:
+        # The table walls the previous posture off from the target (a kick's knee, say): the
+        # motion asks for another posture family, so the frame takes the natural goal, or the
+        # stateless one when even that family cannot reach.
+        fresh = natural
+        if natural.error > tolerance:
+            neuron = solver.best_neuron(target, goal)
+            fresh = refine_dls(kin, np.clip(model.posture_map.weights[neuron], kin.lo, kin.hi), target, tolerance,
+                               max_iterations, length, goal.frame, goal.orientation_weight, goal.hint,
+                               goal.hint_weight)
+        if fresh.error <= tolerance:
+            return TrackStep(fresh.dofs, fresh.positions, neuron, fresh.iterations + result.iterations)
+    dofs, positions = result.dofs, result.positions
+    if _at_bound(result.dofs, kin.lo, kin.hi):
+        limit = max(rates.inner_step, INNER_TRAVEL * travel)
+        dofs, positions = _limit_inner_travel(kin, last, before, dofs, positions, limit)
+        if dofs is not result.dofs:
+            dofs, positions = _reach_with_last_joint(kin, dofs, target, goal, tolerance, max_iterations, length)
     return TrackStep(dofs, positions, neuron, result.iterations)
+
+
+@numba.njit(cache=True)
+def _at_bound(q, lo, hi):
+    """Whether a DOF with a range of its own sits on a bound of the table."""
+    for c in range(q.shape[0]):
+        if hi[c] > lo[c] and (q[c] <= lo[c] + 1e-6 or q[c] >= hi[c] - 1e-6):
+            return True
+    return False
 
 
 @numba.njit(cache=True)
