@@ -13,8 +13,8 @@ HTTP goes through httpx, the stream through the ``websockets`` package::
                 {"op": "solve", "model": "cmu/left_leg", "target": [-1.5, -14.0, 2.0]},
             ])
             foot = stream.track("cmu/right_leg", "right_foot")   # continuous postures, frame by frame
-            for target in path:
-                posture = foot.solve(target, hint=[0.0, -7.0, 6.0])
+            for x in (1.5, 1.6, 1.7, 1.8):                        # the foot moving along x
+                posture = foot.solve([x, -14.0, 2.0], hint=[0.6, -6.8, 6.0])   # knee toward +z
             foot.reset()                                          # the next frame starts afresh
 
 Every compute call also takes the 6-DOF keywords (``orientation`` [w, x, y, z], ``hint``

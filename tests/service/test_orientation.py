@@ -269,3 +269,44 @@ def test_openapi_has_examples_for_the_new_fields(http):
             assert name in fields, (path, name)
             assert fields[name].get("examples") or name == "sequence", (path, name)
     assert properties("solve")["previous"]["examples"]
+
+
+def test_the_client_passes_orientation_and_hint(server, solvers, poses, assert_same):
+    import asyncio
+
+    from service.client import AsyncClient, Client
+
+    solver = solvers[LEG]
+    target, orientation = poses[LEG][0][4], poses[LEG][1][4]  # numpy arrays are accepted
+    options = {"orientation": orientation, "orientation_weight": 0.8, "hint": np.array([0.6, -6.8, 6.0])}
+    core = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in options.items()}
+    dofs = np.zeros(solver.limb.dof)
+    expected = {
+        "solve": solution_to_dict(solver.limb, solver.solve(target, True, **core)),
+        "candidates": [solution_to_dict(solver.limb, s) for s in solver.candidates(target, 3, **core)],
+        "refine": solution_to_dict(solver.limb, solver.refine(target, dofs, **core)),
+        "batch": batch_to_dicts(solver.limb, solver.solve_batch(
+            [target, target], True, orientations=[core["orientation"], None], hints=[None, core["hint"]])),
+    }
+    with Client(server.url) as client:
+        assert_same(client.solve(LEG, target, refine=True, **options), expected["solve"])
+        assert_same(client.candidates(LEG, target, max_candidates=3, **options), expected["candidates"])
+        assert_same(client.refine(LEG, target, dofs, **options), expected["refine"])
+        assert_same(client.solve_batch(LEG, [target, target], refine=True, orientations=[orientation, None],
+                                       hints=[None, options["hint"]]), expected["batch"])
+        with pytest.raises(ValueError, match="one entry per target"):
+            client.solve_batch(LEG, [target, target], orientations=[orientation])
+        with client.stream() as stream:
+            assert_same(stream.solve(LEG, target, refine=True, **options), expected["solve"])
+            assert_same(stream.candidates(LEG, target, max_candidates=3, **options), expected["candidates"])
+            assert_same(stream.refine(LEG, target, dofs, **options), expected["refine"])
+
+    async def scenario():
+        async with AsyncClient(server.url) as client:
+            assert_same(await client.solve(LEG, target, refine=True, **options), expected["solve"])
+            assert_same(await client.candidates(LEG, target, max_candidates=3, **options), expected["candidates"])
+            assert_same(await client.refine(LEG, target, dofs, **options), expected["refine"])
+            async with client.stream() as stream:
+                assert_same(await stream.refine(LEG, target, dofs, **options), expected["refine"])
+
+    asyncio.run(scenario())
