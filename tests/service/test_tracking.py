@@ -20,6 +20,9 @@ LEG, ARM, DM = "cmu/right_leg", "cmu/left_arm", "deepmimic/right_leg"
 CLIPS = {LEG: ("cmu", "131_03.bvh", slice(200, 440, 4)), ARM: ("cmu", "131_03.bvh", slice(200, 440, 4)),
          DM: ("deepmimic", "walk.bvh", slice(0, None))}
 MAX_TRACKS = 64
+# Mean distance of the inner joints (knee and ankle, elbow) from the captured ones, % of the limb
+# length: the project's figure for refined answers on held-out motion (tests/test_naturalness.py).
+NATURAL_INNER_MAX = 7.0
 
 
 # --- helpers ---------------------------------------------------------------------------------
@@ -117,6 +120,16 @@ def test_tracked_answers_move_much_less_than_stateless_ones(ws, paths, captured,
     assert tracked.sum() <= 0.5 * fresh.sum(), (tracked.sum(), fresh.sum())
     assert tracked.max() < fresh.max() and tracked.max() <= 1.1 * motion.max(), (
         tracked.max(), fresh.max(), motion.max())
+
+
+@pytest.mark.parametrize("model_id", [LEG, ARM, DM])
+def test_tracked_answers_stay_natural(ws, solvers, captured, paths, model_id):
+    limb = solvers[model_id].limb
+    truth = limb.forward(captured[model_id])[:, 1:-1]  # the captured inner joints
+    answers = follow(ws, model_id, "limb", paths[model_id])
+    inner = np.array([a["positions"][1:-1] for a in answers])
+    mean = 100.0 * np.linalg.norm(inner - truth, axis=-1).mean() / limb.limb_length
+    assert mean <= NATURAL_INNER_MAX, f"inner joints {mean:.2f} % of the limb length from the captured ones"
 
 
 def test_first_frame_is_the_stateless_refined_answer_then_tracked_from_it(ws, solvers, paths, assert_same):
