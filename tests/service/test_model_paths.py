@@ -1,9 +1,13 @@
-"""Paths under /v1/models that name no loaded model: 404 ``unknown_model``, never 405."""
+"""Paths under /v1/models: a path naming no loaded model is 404 ``unknown_model`` (never 405), and the
+model detail says what limb space is (units, axes, rest positions)."""
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 
 LEG = "cmu/right_leg"
+SHIPPED = Path(__file__).resolve().parents[2] / "models"
 
 
 def error_of(answer, status: int) -> dict:
@@ -37,3 +41,36 @@ def test_an_unknown_operation_of_a_loaded_model_is_not_found(http):
 
 def test_an_unknown_model_on_a_compute_route_is_unchanged(http):
     assert error_of(http.post("/v1/models/cmu/no_such/solve", json={"target": [0, 0, 0]}), 404)["code"] == "unknown_model"
+
+
+# --- the model detail says what limb space is ---------------------------------------------------
+
+
+def test_the_detail_states_units_axes_and_rest_positions(http):
+    from iik_core.model_file import load_model
+
+    for model_id, units, up, forward in (("cmu/right_leg", "inch", "+Y", "+Z"), ("deepmimic/right_leg", "metres", "+Y", "+X")):
+        space = http.get(f"/v1/models/{model_id}").json()["space"]
+        assert units in space["units"] and space["up"] == up and space["forward"] == forward
+        assert space["handedness"] == "right"
+        limb = load_model(SHIPPED / f"{model_id}.iikm").limb
+        assert space["rest_positions"] == limb.forward([0.0] * limb.dof).tolist()
+        assert space["rest_positions"][0] == [0.0, 0.0, 0.0]  # the first joint is the origin
+        # The rest toe lies forward of the hip and below it, as the axes say.
+        toe = space["rest_positions"][-1]
+        axis = {"+Z": 2, "+X": 0}[forward]
+        assert toe[axis] > 0 and toe[1] < 0
+
+
+def test_data_of_unknown_origin_has_no_units():
+    import dataclasses
+
+    from iik_core.model import ClipInfo
+    from iik_core.model_file import load_model
+    from service.routes.models import space_of
+
+    model = load_model(SHIPPED / "cmu" / "right_leg.iikm")
+    other = dataclasses.replace(model, clips=[ClipInfo("mine.bvh", 100, "0" * 64)])
+    space = space_of(other)
+    assert space["units"] is None and space["up"] is None and "your BVH files" in space["data"]
+    assert space["rest_positions"] == space_of(model)["rest_positions"]
