@@ -199,6 +199,12 @@ namespace Iik
             return (Dictionary<string, object>)await SendAsync(HttpMethod.Get, ModelPath(model), null, cancel);
         }
 
+        /// <summary>What limb space is for the model: origin, frame, rest positions, units and axes of its data.</summary>
+        public async Task<Dictionary<string, object>> SpaceAsync(string model, CancellationToken cancel = default(CancellationToken))
+        {
+            return (Dictionary<string, object>)await SendAsync(HttpMethod.Get, ModelPath(model) + "/space", null, cancel);
+        }
+
         public async Task<Solution> SolveAsync(string model, Vec3 target, SolveOptions options = null, CancellationToken cancel = default(CancellationToken))
         {
             var body = new Dictionary<string, object> { { "target", target.ToArray() } };

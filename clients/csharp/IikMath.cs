@@ -235,6 +235,25 @@ namespace Iik
         /// <summary>The DeepMimic clips: right-handed, Y up, facing +X, right is +Z (metres).</summary>
         public static readonly Axes DeepMimic = new Axes("deepmimic", Vec3.UnitX, Vec3.UnitY, Vec3.UnitZ);
 
+        /// <summary>
+        /// The model's axes from its <c>GET /v1/models/{id}/space</c> answer ("up": "+Y", "forward": "+Z",
+        /// "right": "-X"); throws when the server does not know them (data other than the shipped sets).
+        /// </summary>
+        public static Axes FromSpace(string name, System.Collections.Generic.IDictionary<string, object> space)
+        {
+            return new Axes(name, Signed(space, "forward"), Signed(space, "up"), Signed(space, "right"));
+        }
+
+        static Vec3 Signed(System.Collections.Generic.IDictionary<string, object> space, string key)
+        {
+            object value;
+            string text = space.TryGetValue(key, out value) ? value as string : null;
+            if (text == null || text.Length != 2 || (text[0] != '+' && text[0] != '-') || "XYZ".IndexOf(text[1]) < 0)
+                throw new ArgumentException("the model's space has no " + key + " axis (got " + (text ?? "null") + "): give the data's axes yourself");
+            double sign = text[0] == '-' ? -1 : 1;
+            return text[1] == 'X' ? new Vec3(sign, 0, 0) : text[1] == 'Y' ? new Vec3(0, sign, 0) : new Vec3(0, 0, sign);
+        }
+
         /// <summary>The model axes for a skeleton name of the shipped models ("cmu", "deepmimic").</summary>
         public static Axes ForSkeleton(string skeleton)
         {

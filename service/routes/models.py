@@ -1,6 +1,6 @@
 """``GET /v1/models`` and ``GET /v1/models/{skeleton}/{limb}``: what is loaded (pre-encoded).
 
-The detail gains ``space``: what limb space is for this model (its origin and frame, the rest
+``GET /v1/models/{skeleton}/{limb}/space`` says what limb space is for this model (its origin and frame, the rest
 positions of the chain, and the units, up axis, facing and handedness of the capture data).
 BVH files record no units and no axes, so those come from what the shipped capture data is known
 to be, recognised by the training clips' sha256; for other data they are null and the rest
@@ -26,7 +26,7 @@ from ..schemas import ModelDetail, ModelList, error_responses, model_path_doc
 router = APIRouter(prefix="/v1/models", tags=["models"])
 
 # What may follow SKELETON/LIMB, and the methods each answers.
-OPERATIONS = {"": "GET", "solve": "POST", "solve/batch": "POST", "candidates": "POST", "refine": "POST"}
+OPERATIONS = {"": "GET", "space": "GET", "solve": "POST", "solve/batch": "POST", "candidates": "POST", "refine": "POST"}
 ALL_METHODS = ["GET", "POST", "PUT", "PATCH", "DELETE"]
 
 # The capture data of the shipped models, as its documentation states it (see docs/engines.md).
@@ -70,15 +70,19 @@ async def list_models(registry: RegistryDep) -> Response:
 
 @router.get("/{skeleton}/{limb}", response_model=ModelDetail, responses=error_responses(404),
             openapi_extra=model_path_doc(), summary="One model: summary, channels, DOF ranges, training")
-async def model_detail(entry: ModelDep, request: Request) -> Response:
-    cache = getattr(request.app.state, "detail_with_space", None)
+async def model_detail(entry: ModelDep) -> Response:
+    return Response(entry.detail_json, media_type="application/json")
+
+
+@router.get("/{skeleton}/{limb}/space", responses=error_responses(404), openapi_extra=model_path_doc(),
+            summary="What limb space is for one model: origin, frame, rest positions, units and axes of the data")
+async def model_space(entry: ModelDep, request: Request) -> Response:
+    cache = getattr(request.app.state, "model_spaces", None)
     if cache is None:
-        cache = request.app.state.detail_with_space = {}
+        cache = request.app.state.model_spaces = {}
     body = cache.get(entry.id)
-    if body is None:  # once per model: the detail never changes
-        detail = codec.loads(entry.detail_json)
-        detail["space"] = space_of(entry.model)
-        body = cache[entry.id] = codec.dumps(detail)
+    if body is None:  # once per model: it never changes
+        body = cache[entry.id] = codec.dumps(space_of(entry.model))
     return Response(body, media_type="application/json")
 
 

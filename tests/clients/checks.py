@@ -61,6 +61,10 @@ def check_http(lines, plan, http) -> None:
          "candidates")
     [detail] = lines["http_detail"]
     same(detail["answer"], http.get(base).json(), "model detail")
+    [space] = lines["space"]
+    same(space["answer"], http.get(base + "/space").json(), "model space")
+    # cmu: forward +Z, up +Y, right -X, read from the server's answer by the client.
+    assert (space["forward"], space["up"], space["right"]) == ([0, 0, 1], [0, 1, 0], [-1, 0, 0])
 
 
 def check_errors(lines) -> None:

@@ -1,5 +1,5 @@
 """Paths under /v1/models: a path naming no loaded model is 404 ``unknown_model`` (never 405), and the
-model detail says what limb space is (units, axes, rest positions)."""
+``/space`` route says what limb space is (units, axes, rest positions)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -43,14 +43,14 @@ def test_an_unknown_model_on_a_compute_route_is_unchanged(http):
     assert error_of(http.post("/v1/models/cmu/no_such/solve", json={"target": [0, 0, 0]}), 404)["code"] == "unknown_model"
 
 
-# --- the model detail says what limb space is ---------------------------------------------------
+# --- the ``/space`` route says what limb space is ---------------------------------------------------
 
 
 def test_the_detail_states_units_axes_and_rest_positions(http):
     from iik_core.model_file import load_model
 
     for model_id, units, up, forward in (("cmu/right_leg", "inch", "+Y", "+Z"), ("deepmimic/right_leg", "metres", "+Y", "+X")):
-        space = http.get(f"/v1/models/{model_id}").json()["space"]
+        space = http.get(f"/v1/models/{model_id}/space").json()
         assert units in space["units"] and space["up"] == up and space["forward"] == forward
         assert space["handedness"] == "right"
         limb = load_model(SHIPPED / f"{model_id}.iikm").limb
@@ -60,6 +60,11 @@ def test_the_detail_states_units_axes_and_rest_positions(http):
         toe = space["rest_positions"][-1]
         axis = {"+Z": 2, "+X": 0}[forward]
         assert toe[axis] > 0 and toe[1] < 0
+
+
+def test_space_of_an_unknown_model_is_404(http):
+    assert error_of(http.get("/v1/models/cmu/no_such/space"), 404)["code"] == "unknown_model"
+    assert error_of(http.post(f"/v1/models/{LEG}/space", json={}), 405)["code"] == "method_not_allowed"
 
 
 def test_data_of_unknown_origin_has_no_units():

@@ -70,6 +70,10 @@ static class ClientCheck
             Emit("http_candidates", new Dictionary<string, object> { { "answers", cands.ConvertAll(b => (object)b.Raw) } });
             var detail = await client.ModelAsync(model);
             Emit("http_detail", new Dictionary<string, object> { { "answer", detail } });
+            var space = await client.SpaceAsync(model);
+            var axes = Axes.FromSpace(model, space);
+            Emit("space", new Dictionary<string, object> { { "answer", space }, { "forward", axes.Forward.ToArray() },
+                                                           { "up", axes.Up.ToArray() }, { "right", axes.Right.ToArray() } });
             try { await client.SolveAsync("cmu/no_such_limb", targets[0]); }
             catch (IikException err) { Emit("error", new Dictionary<string, object> { { "what", "unknown_model" }, { "status", (double)err.Status }, { "code", err.Code } }); }
             try { await client.SolveAsync(model, targets[0], new SolveOptions { Orientation = new Quat(1, 1, 1, 1) }); }

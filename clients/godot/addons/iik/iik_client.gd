@@ -62,6 +62,15 @@ func model_detail(model: String) -> int:
 	return _send(path, HTTPClient.METHOD_GET, "")
 
 
+# What limb space is for the model: origin, frame, rest positions, units and axes of its data
+# (LimbSpace.axes_from_space() turns the answer into model axes).
+func model_space(model: String) -> int:
+	var path = model_path(model)
+	if path == "":
+		return _refuse("model id must be SKELETON/LIMB (e.g. cmu/right_leg), got '%s'" % model)
+	return _send(path + "/space", HTTPClient.METHOD_GET, "")
+
+
 static func model_path(model: String) -> String:
 	var parts = model.split("/")
 	if parts.size() != 2 or parts[0] == "" or parts[1] == "":

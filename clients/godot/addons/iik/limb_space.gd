@@ -36,6 +36,21 @@ func _init(parent_rotation, first_joint_world: Vector3, engine_axes: Basis = GOD
 	origin = first_joint_world
 
 
+# Model axes from a model's /space answer ({"forward": "+Z", "up": "+Y", "right": "-X", ...});
+# null when the server does not know them (data other than the shipped sets).
+static func axes_from_space(space: Dictionary):
+	var columns = []
+	for key in ["forward", "up", "right"]:
+		var text = space.get(key)
+		if typeof(text) != TYPE_STRING or text.length() != 2 or not (text[0] in ["+", "-"]) or not (text[1] in ["X", "Y", "Z"]):
+			push_error("iik: the model's space has no %s axis: give your data's axes yourself" % key)
+			return null
+		var v = Vector3()
+		v["xyz".find(text[1].to_lower())] = -1.0 if text[0] == "-" else 1.0
+		columns.append(v)
+	return Basis(columns[0], columns[1], columns[2])
+
+
 static func axes_for_skeleton(skeleton_name: String) -> Basis:
 	if skeleton_name == "deepmimic":
 		return DEEPMIMIC
