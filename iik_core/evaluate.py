@@ -63,6 +63,20 @@ def register(subparsers) -> None:
                         "0 leaves ikpy out)")
     p.add_argument("--max-iterations", type=int, default=DEFAULT_MAX_ITERATIONS,
                    help=f"iteration limit of every iterative method (default {DEFAULT_MAX_ITERATIONS})")
+    p.add_argument("--orientation", action="store_true",
+                   help="also score with each frame's true end-effector orientation as part of the target")
+    p.add_argument("--hint", action="store_true",
+                   help="also score with each frame's true first inner joint (knee, elbow) position as the hint")
+    g = p.add_argument_group("streaming (--stream)")
+    g.add_argument("--stream", action="store_true",
+                   help="stream the clips frame by frame: smoothness, accuracy and naturalness of stateless, "
+                        "tracked and warm-started methods against the capture")
+    g.add_argument("--steps", type=int, nargs="+", default=[1, 2, 4], metavar="K",
+                   help="stream every K-th frame, for each K given (default 1 2 4)")
+    g.add_argument("--noise", type=float, default=None, metavar="SIGMA",
+                   help="add the tracked stream of targets jittered by Gaussian noise of SIGMA %% of the limb "
+                        "length per coordinate (step 1)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the noise (default 0)")
     add_models_dir(p)
     p.set_defaults(handler=run)
 
@@ -159,8 +173,9 @@ class MethodRun:
     notes: list[str] = field(default_factory=list)
 
 
-def score(model, run: MethodRun, truth: np.ndarray) -> dict:
-    """The method's figures against ``truth`` ``(n_scored, n_joints + 1, 3)``."""
+def score(model, run: MethodRun, truth: np.ndarray, true_orientations: np.ndarray | None = None) -> dict:
+    """The method's figures against ``truth`` ``(n_scored, n_joints + 1, 3)`` (and, given, the true
+    end-effector orientations ``(n_scored, 4)``)."""
     limb = model.limb
     length = limb.limb_length
     true = truth[run.frames]
@@ -181,6 +196,15 @@ def score(model, run: MethodRun, truth: np.ndarray) -> dict:
         "us_per_solve_median": float(np.median(run.micros)),
         "reached_within_tolerance_pct": float(reached.mean() * 100.0),
     }
+    if true_orientations is not None:
+        from .rotations import matrix_to_quaternion_wxyz
+
+        mine = matrix_to_quaternion_wxyz(limb.end_frames(run.dofs))
+        dot = np.clip(np.abs(np.sum(mine * true_orientations[run.frames], axis=1)), 0.0, 1.0)
+        angle = np.degrees(2.0 * np.arccos(dot))
+        out["orientation_error_deg"] = _stats(angle)
+        out["position_and_orientation_met_pct"] = float(np.mean(
+            (ee <= 0.1) & (angle <= 1.0)) * 100.0)
     if run.iterations is not None:
         out["iterations_median"] = float(np.median(run.iterations))
     if run.notes:
@@ -246,15 +270,68 @@ def run_methods(model, targets: np.ndarray, max_iterations: int = DEFAULT_MAX_IT
     return runs
 
 
+def goal_runs(model, targets: np.ndarray, orientations: np.ndarray | None, hints: np.ndarray | None,
+              max_iterations: int) -> dict[str, MethodRun]:
+    """The 6-DOF and hint rows: lookup and refine with the true orientation and/or hint."""
+    from .solver import Solver
+
+    solver = Solver(model)
+    every = np.arange(len(targets))
+    asked = [("orientation", orientations, None), ("hint", None, hints)]
+    if orientations is not None and hints is not None:
+        asked.append(("orientation+hint", orientations, hints))
+    runs = {}
+    for label, o, h in asked:
+        if (o is None and label != "hint") or (h is None and label != "orientation"):
+            continue
+        for refine in (False, True):
+            name = f"iik+{label}" + ("+refine" if refine else "")
+            found, micros = _timed_indexed(
+                lambda i, t, refine=refine, o=o, h=h: solver.solve(
+                    t, refine=refine, max_iterations=max_iterations,
+                    orientation=None if o is None else o[i], hint=None if h is None else h[i]),
+                targets)
+            runs[name] = MethodRun(name, every, np.array([s.dofs for s in found]),
+                                   np.array([s.positions for s in found]), micros,
+                                   np.array([s.iterations for s in found]) if refine else None)
+    return runs
+
+
+def _timed_indexed(fn, targets: np.ndarray):
+    fn(0, targets[0])
+    results, micros = [], np.empty(len(targets))
+    clock = time.perf_counter_ns
+    for i, target in enumerate(targets):
+        start = clock()
+        results.append(fn(i, target))
+        micros[i] = (clock() - start) / 1000.0
+    return results, micros
+
+
 def evaluate(model, clips: list[HeldOutClip], frames: int | None = None,
              ikpy_frames: int | None = DEFAULT_IKPY_FRAMES, max_iterations: int = DEFAULT_MAX_ITERATIONS,
-             log=None) -> tuple[dict, dict[str, MethodRun], np.ndarray]:
-    """Score every method; returns the JSON-able results, the raw runs and the scored indices."""
+             log=None, orientation: bool = False, hint: bool = False) -> tuple[dict, dict[str, MethodRun], np.ndarray]:
+    """Score every method; returns the JSON-able results, the raw runs and the scored indices.
+
+    With ``orientation`` / ``hint``, rows with each frame's true end-effector orientation and/or
+    true first inner joint as the hint are added, and every row reports its orientation error
+    against the true one.
+    """
+    from .refine import frame_quaternion
+
     truth = np.concatenate([c.positions for c in clips])
     true_dofs = np.concatenate([c.dofs for c in clips])
     scored = evenly(len(truth), frames)
     runs = run_methods(model, truth[scored, -1], max_iterations, ikpy_frames, log)
-    methods = {name: score(model, runs[name], truth[scored]) for name in METHODS if name in runs}
+    order = [name for name in METHODS if name in runs]
+    true_orientations = None
+    if orientation or hint:
+        true_orientations = np.array([frame_quaternion(f) for f in model.limb.end_frames(true_dofs[scored])])
+        extra = goal_runs(model, truth[scored, -1], true_orientations if orientation else None,
+                          truth[scored, 1] if hint else None, max_iterations)
+        runs.update(extra)
+        order = order[:2] + list(extra) + order[2:]
+    methods = {name: score(model, runs[name], truth[scored], true_orientations) for name in order}
     limb = model.limb
     results = {
         "model": model.model_id,
@@ -271,7 +348,7 @@ def evaluate(model, clips: list[HeldOutClip], frames: int | None = None,
                 table_representation(limb, model.ranges, true_dofs[scored])) * 100.0,
             "targets_in_reach_grid_pct": float(model.workspace.contains(truth[scored, -1]).mean() * 100.0),
         },
-        "methods": [name for name in METHODS if name in runs],
+        "methods": order,
     }
     results.update(methods)
     return results, runs, scored
@@ -285,18 +362,24 @@ def _f(value, digits: int = 2) -> str:
 
 def markdown_table(results: dict) -> str:
     inner = ", ".join(results["inner_joints"]) or "none"
+    oriented = any("orientation_error_deg" in results[name] for name in results["methods"])
+    extra_head = " orientation error mean ° | ≤ 0.1 % and ≤ 1° % |" if oriented else ""
     lines = [
         f"| method | frames | end effector mean % | end effector p95 % | inner joints mean % "
-        f"| inner joints p95 % | DOFs outside table % | µs per solve (median) |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        f"| inner joints p95 % |{extra_head} DOFs outside table % | µs per solve (median) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |" + (" ---: | ---: |" if oriented else "") + " ---: | ---: |",
     ]
     for name in results["methods"]:
         m = results[name]
         ee, ij = m["end_effector_error_pct"], m["inner_joint_error_pct"]
         time_digits = 0 if m["us_per_solve_median"] >= 100 else 1
+        extra = ""
+        if oriented:
+            extra = f" {_f(m['orientation_error_deg']['mean'])} | {_f(m['position_and_orientation_met_pct'], 1)} |"
         lines.append(
             f"| `{name}` | {m['frames']} | {_f(ee['mean'], 3)} | {_f(ee['p95'], 3)} | {_f(ij['mean'])} "
-            f"| {_f(ij['p95'])} | {_f(m['dofs_outside_table_pct'], 1)} | {m['us_per_solve_median']:.{time_digits}f} |"
+            f"| {_f(ij['p95'])} |{extra} {_f(m['dofs_outside_table_pct'], 1)} "
+            f"| {m['us_per_solve_median']:.{time_digits}f} |"
         )
     truth = results["heldout_truth"]
     names = ", ".join(c["name"] for c in results["heldout"])
@@ -339,6 +422,13 @@ def run(args) -> int:
     for path in list(args.heldout) + list(args.train or []):
         if not path.is_file():
             raise UsageError(f"{path}: no such file")
+    if args.stream and (args.orientation or args.hint or args.report is not None or args.frames is not None):
+        raise UsageError("--stream scores whole clips in order; it does not combine with --orientation, --hint, "
+                         "--report or --frames")
+    if any(k < 1 for k in args.steps):
+        raise UsageError("--steps must be at least 1")
+    if args.noise is not None and not (args.noise >= 0 and args.noise < 100):
+        raise UsageError("--noise must be a percentage of the limb length in [0, 100)")
     model = open_model(models_dir_of(args), args.model)
     notices: list[str] = []
 
@@ -352,7 +442,10 @@ def run(args) -> int:
     for warning in warnings:
         print(f"iik eval: WARNING: {warning}", file=sys.stderr, flush=True)
     started = time.perf_counter()
-    results, runs, scored = evaluate(model, clips, args.frames, args.ikpy_frames or 0, args.max_iterations, log)
+    if args.stream:
+        return _run_stream(args, model, clips, warnings, started)
+    results, runs, scored = evaluate(model, clips, args.frames, args.ikpy_frames or 0, args.max_iterations, log,
+                                     orientation=args.orientation, hint=args.hint)
     results["warnings"] = list(warnings)
     results["notices"] = notices
     results["seconds"] = time.perf_counter() - started
@@ -370,6 +463,21 @@ def run(args) -> int:
     if args.report is not None:
         print()
         print(report_summary(results["report"]))
+    return 0
+
+
+def _run_stream(args, model, clips, warnings, started) -> int:
+    from .streaming import evaluate_stream, stream_table
+
+    results = evaluate_stream(model, clips, tuple(args.steps), args.noise, args.seed, args.max_iterations)
+    results["warnings"] = list(warnings)
+    results["seconds"] = time.perf_counter() - started
+    if args.json:
+        print(json.dumps(results, allow_nan=False))
+        return 0
+    for warning in warnings:
+        print(f"**WARNING: not a hold-out test.** {warning}.\n")
+    print(stream_table(results))
     return 0
 
 

@@ -75,8 +75,10 @@ class Fabrik:
         self.axes = np.array([AXIS_INDEX[a] for a in "".join(limb.axes)], dtype=np.int64)
         self.starts = np.array([s.start for s in limb.dof_slices] + [limb.dof], dtype=np.int64)
 
-    def solve(self, target, tolerance: float, max_iterations: int) -> FabrikResult:
-        points = self.rest_points.copy()
+    def solve(self, target, tolerance: float, max_iterations: int, start: np.ndarray | None = None) -> FabrikResult:
+        """FABRIK toward ``target`` from the rest posture, or from the joint positions ``start``
+        (a previous answer's ``points``: FABRIK warm-started along a stream)."""
+        points = self.rest_points.copy() if start is None else np.array(start, dtype=np.float64)
         t = np.asarray(target, dtype=np.float64)
         error, iterations = _fabrik(points, self.lengths, t, float(tolerance), int(max_iterations))
         dofs = np.zeros(self.limb.dof)

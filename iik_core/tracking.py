@@ -53,6 +53,7 @@ TELEPORT = 0.4  # limb lengths between the previous end effector and the target
 CONTINUITY = 3.0  # weight of the posture distance to the previous answer in the goal's cost
 PULL = 0.25  # share of the way to the natural goal taken per frame, before the rate cap
 INNER_TRAVEL = 1.2  # an inner joint may travel this many times the target's travel in one frame
+REROUTE = 1.25  # ... and a frame counts as a re-route only when it asks for this many times more
 
 
 @dataclass(frozen=True)
@@ -150,8 +151,8 @@ def _limit_inner_travel(kin, last: np.ndarray, before: np.ndarray, dofs: np.ndar
     def within(p: np.ndarray) -> bool:
         return _inner_travel(p, before) <= limit
 
-    if kin.offsets.shape[0] < 2 or within(positions):
-        return dofs, positions
+    if kin.offsets.shape[0] < 2 or _inner_travel(positions, before) <= REROUTE * limit:
+        return dofs, positions  # an ordinary frame: fast motion, not a re-route
     low, high = 0.0, 1.0  # share of the way from last to dofs: low satisfies the limit
     for _ in range(16):
         mid = 0.5 * (low + high)
