@@ -25,6 +25,17 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    knee (a singular posture) the damping keeps a small move of the target a small move of the
    limb.
 
+5. **Walled off.** When the table keeps the stepped posture from the target (a kick's knee that
+   must fold from straight, say), the motion asks for another posture family: the frame takes
+   the natural goal, or the stateless answer when even the goal's family cannot reach.
+6. **Re-routes spread over frames.** When a DOF sits on a bound of the table, reaching the next
+   target can ask the other joints to re-route at once, and the knee or elbow then swings by
+   several times the target's own travel. A frame whose inner joints would travel more than
+   ``REROUTE`` × ``INNER_TRAVEL`` × the target's travel (or the training motion's 99th
+   percentile per frame, whichever is larger) takes only ``INNER_TRAVEL`` × of it, closes what
+   it can of the gap with the last joint (which moves no inner joint), and leaves the rest to
+   the next frames: the end effector lags there for a frame or two rather than the limb popping.
+
 The answer therefore reaches the target as refine does (step 4), changes no faster than the
 motion asks (steps 3 and 4 start from the previous answer and change it minimally), and is
 pulled back to the posture map's manifold a little every frame (step 3's goal is a natural
@@ -67,41 +78,42 @@ class TrackStep:
 def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal: "Goal",
                tolerance: float, max_iterations: int) -> TrackStep | None:
     """One tracked frame (see the module notes); None when the target jumped (re-seed)."""
-    kin, limb, model = solver.kinematics, solver.limb, solver.model
+    kin, limb, rates = solver.kinematics, solver.limb, solver.model.motion_rates
     length = limb.limb_length
+
+    def onto_target(start: np.ndarray):
+        return refine_dls(kin, start, target, tolerance, max_iterations, length, goal.frame,
+                          goal.orientation_weight, goal.hint, goal.hint_weight)
+
     last = prepare_start(kin, limb, previous)
     before = forward_positions(kin, last)
     travel = _distance(target, before[-1])
-    if travel > TELEPORT * length:
+    if travel > TELEPORT * length:  # step 1
         return None
-    neuron = solver.best_neuron(target, goal, last, CONTINUITY)
-    start = np.clip(model.posture_map.weights[neuron], kin.lo, kin.hi)
-    natural = refine_dls(kin, start, target, tolerance, max_iterations, length, goal.frame,
-                         goal.orientation_weight, goal.hint, goal.hint_weight)
-    rates = model.motion_rates
-    scale = max(1.0, travel / rates.end_effector_step)
+    neuron = solver.best_neuron(target, goal, last, CONTINUITY)  # step 2
+    natural = onto_target(_neuron_start(solver, neuron))
+    scale = max(1.0, travel / rates.end_effector_step)  # step 3
     stepped = _step_toward(last, natural.dofs, PULL, rates.dof_step, scale, kin.lo, kin.hi)
-    result = refine_dls(kin, stepped, target, tolerance, max_iterations, length, goal.frame,
-                        goal.orientation_weight, goal.hint, goal.hint_weight)
-    if result.error > tolerance:
-        # The table walls the previous posture off from the target (a kick's knee, say): the
-        # motion asks for another posture family, so the frame takes the natural goal, or the
-        # stateless one when even that family cannot reach.
+    result = onto_target(stepped)  # step 4
+    if result.error > tolerance:  # step 5
         fresh = natural
         if natural.error > tolerance:
             neuron = solver.best_neuron(target, goal)
-            fresh = refine_dls(kin, np.clip(model.posture_map.weights[neuron], kin.lo, kin.hi), target, tolerance,
-                               max_iterations, length, goal.frame, goal.orientation_weight, goal.hint,
-                               goal.hint_weight)
+            fresh = onto_target(_neuron_start(solver, neuron))
         if fresh.error <= tolerance:
             return TrackStep(fresh.dofs, fresh.positions, neuron, fresh.iterations + result.iterations)
     dofs, positions = result.dofs, result.positions
-    if _at_bound(result.dofs, kin.lo, kin.hi):
+    if _at_bound(dofs, kin.lo, kin.hi):  # step 6
         limit = max(rates.inner_step, INNER_TRAVEL * travel)
         dofs, positions = _limit_inner_travel(kin, last, before, dofs, positions, limit)
         if dofs is not result.dofs:
             dofs, positions = _reach_with_last_joint(kin, dofs, target, goal, tolerance, max_iterations, length)
     return TrackStep(dofs, positions, neuron, result.iterations)
+
+
+def _neuron_start(solver: "Solver", neuron: int) -> np.ndarray:
+    kin = solver.kinematics
+    return np.clip(solver.model.posture_map.weights[neuron], kin.lo, kin.hi)
 
 
 @numba.njit(cache=True)
