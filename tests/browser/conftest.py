@@ -146,13 +146,13 @@ def browser_page(browser, server, tmp_path):
 
 @pytest.fixture
 def screenshot(tmp_path):
-    """``screenshot(locator_or_page, "viewer-solve.png")`` → the PNG bytes, saved (see the module notes)."""
+    """``screenshot(locator_or_page, "viewer-solve.png", docs=True)`` → the PNG bytes, saved (see the module notes)."""
     target_dir = os.environ.get("IIK_VIEWER_SCREENSHOTS")
 
-    def _shot(what, name: str) -> bytes:
+    def _shot(what, name: str, docs: bool = True) -> bytes:
         png = what.screenshot()
         (tmp_path / name).write_bytes(png)
-        if target_dir:
+        if target_dir and docs:
             Path(target_dir).mkdir(parents=True, exist_ok=True)
             (Path(target_dir) / name).write_bytes(png)
         return png

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 READY = "window.iikViewer && window.iikViewer.ready"
-IDLE = "(() => { const s = window.iikViewer.state; return !s.inFlight && !s.pending; })()"
+IDLE = "(() => { const s = window.iikViewer.state; return !s.inFlight && !s.pending && s.redrawFrom === null; })()"
 MIN_SPREAD = 8.0  # grey-level standard deviation of a canvas with the limb, grid and labels
 
 
@@ -87,9 +87,9 @@ def test_choose_model_and_drag_the_target(browser_page, http, screenshot, spread
     assert "ms" in shown_number(page, "n-rtt") and "ms" in shown_number(page, "n-redraw")
     print_times(page, "drag")
 
-    png = screenshot(page.locator("#view"), "viewer-solve.png")
+    png = screenshot(page.locator("#view"), "viewer-solve-view.png", docs=False)
     assert spread(png) > MIN_SPREAD, "the 3-D view looks blank"
-    screenshot(page, "viewer-page.png")
+    screenshot(page, "viewer-solve.png")
     browser_page.assert_clean()
 
 
@@ -107,6 +107,16 @@ def test_typed_target_with_refine(browser_page, http):
     same_positions(page.evaluate("window.iikViewer.drawnLimb()"), expected["positions"])
     assert shown_number(page, "n-iterations") == str(expected["iterations"])
     assert "refined" in shown_number(page, "n-kind")
+
+    # One typed solve at a time on an idle page: the round trip the page shows without a drag's
+    # frames being drawn meanwhile (printed, not asserted).
+    page.evaluate("window.iikViewer.stats.rtt.length = 0; window.iikViewer.stats.redraw.length = 0")
+    for n in range(20):
+        solves = page.evaluate("window.iikViewer.stats.solves")
+        page.fill("#tx", str(2.0 + 0.05 * n))
+        page.press("#tx", "Enter")
+        wait_answer(page, solves + 1)
+    print_times(page, "typed targets, refined")
     browser_page.assert_clean()
 
 
@@ -190,9 +200,9 @@ def test_a_clip_plays(browser_page, http, screenshot, spread):
     np.testing.assert_allclose(targets[: now["shown"] + 1], clip["targets"][: now["shown"] + 1], rtol=1e-12)
     print_times(page, f"clip ({now['shown'] + 1} frames in about a second)")
 
-    png = screenshot(page.locator("#view"), "viewer-clip.png")
+    png = screenshot(page.locator("#view"), "viewer-clip-view.png", docs=False)
     assert spread(png) > MIN_SPREAD
-    screenshot(page, "viewer-clip-page.png")
+    screenshot(page, "viewer-clip.png")
     page.click("#stop")
     assert page.evaluate("window.iikViewer.state.clip") is None
     browser_page.assert_clean()

@@ -86,7 +86,7 @@ def play_for_a_second(page, tracked: bool) -> dict:
     return answer
 
 
-def test_stateless_and_tracked_clip_streaming_compared(browser_page):
+def test_stateless_and_tracked_clip_streaming_compared(browser_page, screenshot):
     page = open_viewer(browser_page, MODEL)
     stateless = play_for_a_second(page, tracked=False)
     tracked = play_for_a_second(page, tracked=True)
@@ -102,4 +102,5 @@ def test_stateless_and_tracked_clip_streaming_compared(browser_page):
     print(f"\nlargest joint rotation change per frame over {n} frames of 131_03: "
           f"stateless {worst_stateless:.1f} deg, tracked {worst_tracked:.1f} deg")
     assert worst_tracked < worst_stateless
+    screenshot(page.locator("#plot").locator(".."), "viewer-tracking.png")
     browser_page.assert_clean()

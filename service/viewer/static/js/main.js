@@ -9,6 +9,7 @@ const $ = (id) => document.getElementById(id);
 const REACH_STEPS = 15;      // reach grid: 15 × 15 × 15 targets over the limb's bounding cube
 const MAX_FRAMES_PER_MESSAGE = 32;
 const KEPT_TIMES = 200;
+const TARGET_ALONE_MS = 50;  // an answer later than this: the target is drawn without it first
 
 const state = {
   model: null,         // the model's detail
@@ -19,7 +20,8 @@ const state = {
   inFlight: false,
   pending: null,       // the newest target not yet sent: { target, at }
   clip: null,
-  resetTrack: true,    // the next tracked drag request starts its track afresh
+  resetTrack: true,
+  redrawFrom: null,    // the input time of the oldest answer not yet drawn    // the next tracked drag request starts its track afresh
 };
 const stats = { rtt: [], redraw: [], render: [], solves: 0 };
 const view = new LimbScene($("view"));
@@ -28,7 +30,7 @@ const stream = new Stream((s) => setConnection(s));
 
 window.iikViewer = {
   ready: false,
-  state, stats,
+  state, stats, view,
   get requestsSent() { return stream.sent; },
   drawnLimb: () => view.limb && view.limb.drawn(),
   drawnGhosts: () => view.drawnGhosts(),
@@ -130,11 +132,14 @@ async function loadReach(id, L) {
 }
 
 // --- the target and the solve loop -------------------------------------------------------------
+// The target moves in the frame that draws its answer, so that target and limb move together;
+// only an answer slower than a few frames lets the target be drawn alone first.
 function setTarget(target, at) {
-  view.setTarget(target);
+  view.setTarget(target, false);
   showTargetInputs(target);
   state.pending = { target, at };
-  if (!state.inFlight) pump();
+  if (!state.inFlight && state.redrawFrom === null) pump();
+  setTimeout(() => { if (view.lastRender < at) view.requestRender(); }, TARGET_ALONE_MS);
 }
 
 function showTargetInputs(target) {
@@ -155,8 +160,10 @@ function solveOptions() {
 
 function readVector(ids) { return ids.map((id) => Number($(id).value)); }
 
-// One request in flight at a time; while it is out, only the newest target waits. A fast drag
-// therefore never queues stale targets behind the one being answered.
+// One request in flight at a time; while it is out, only the newest target waits, and it is
+// sent once the answer before it has been drawn: one solve per displayed frame, and a fast drag
+// never queues stale targets. (Sending while a frame is drawn would also count the drawing in
+// the next round trip: a software renderer holds the page's thread for most of a frame.)
 async function pump() {
   const job = state.pending;
   if (!job || !state.model) return;
@@ -175,25 +182,35 @@ async function pump() {
   } finally {
     state.inFlight = false;
   }
-  if (state.pending) pump();
+  if (state.pending && state.redrawFrom === null) pump();  // nothing to draw first (an error, a stale answer)
 }
 
+// An answer changes the scene at once and is drawn at the next animation frame: drawing it
+// inside the message handler made the browser composite an extra frame per answer, which held
+// up the next answer's handling (measured in headless Chromium: round trip 27 ms instead of 2).
 function draw(result, { rtt, at, label = "solve" }) {
   state.answer = result;
   view.setLimb(result.positions);
-  const before = performance.now();
-  view.render();
-  const now = performance.now();
-  const redraw = now - at;
-  keep(stats.render, now - before);
   stats.solves += 1;
   keep(stats.rtt, rtt);
-  keep(stats.redraw, redraw);
   stats.lastRtt = rtt;
-  stats.lastRedraw = redraw;
+  if (state.redrawFrom === null || at < state.redrawFrom) state.redrawFrom = at;
+  view.requestRender();
   showNumbers(result, label);
   $("refine-here").disabled = false;
 }
+
+// Input to redraw: from the input event that asked for the answer to the frame that drew it.
+view.onRender = (started, finished) => {
+  keep(stats.render, finished - started);
+  if (state.redrawFrom === null) return;
+  stats.lastRedraw = finished - state.redrawFrom;
+  keep(stats.redraw, stats.lastRedraw);
+  state.redrawFrom = null;
+  $("n-redraw").textContent = `${stats.lastRedraw.toFixed(2)} ms · median ${median(stats.redraw).toFixed(2)}`;
+  if (state.pending && !state.inFlight) pump();
+  else if (state.clip) sendDueClipFrames();
+};
 
 function showNumbers(r, label) {
   const units = " units";
@@ -205,7 +222,6 @@ function showNumbers(r, label) {
   $("n-kind").textContent = `${label}${r.refined ? ", refined" : ""}${r.tracked ? ", tracked" : ""}`;
   $("n-orientation").textContent = r.orientation_error_deg == null ? "—" : `${r.orientation_error_deg.toFixed(2)}°`;
   $("n-rtt").textContent = `${stats.lastRtt.toFixed(2)} ms · median ${median(stats.rtt).toFixed(2)}`;
-  $("n-redraw").textContent = `${stats.lastRedraw.toFixed(2)} ms · median ${median(stats.redraw).toFixed(2)}`;
   if (!state.clip) setStatus(r.reachable ? "" : "the target is out of reach: the closest natural posture is shown", r.reachable ? "info" : "warn");
 }
 
@@ -265,7 +281,7 @@ async function showCandidates() {
     button.addEventListener("click", () => pickCandidate(i));
     return button;
   }));
-  view.render();
+  view.requestRender();
   setStatus(`${candidates.length} candidate posture${candidates.length === 1 ? "" : "s"} (round trip ${rtt.toFixed(2)} ms): click one to pick it`);
 }
 
@@ -318,7 +334,7 @@ async function playClip() {
     track: "viewer-clip", model: state.model.id };
   view.clearGhosts();
   view.setPath(clip.targets);
-  plot.start(tracked ? "tracked" : "stateless", clip.frames);
+  plot.start(tracked ? "tracked" : "stateless");
   $("stop").disabled = false;
   setStatus(`playing ${name}: ${clip.frames} frames at ${(1 / clip.frame_time).toFixed(0)} fps, ${tracked ? "tracked" : "stateless"}`);
   requestAnimationFrame(clipTick);
@@ -335,17 +351,23 @@ function stopClip() {
   setStatus("clip stopped");
 }
 
-// Each animation frame sends every clip frame that is due, as one array message, in order.
+// Every clip frame that is due goes out as one array message, in order: right after the
+// previous answer was drawn, or at an animation frame when nothing is being drawn.
+function sendDueClipFrames() {
+  const clip = state.clip;
+  if (!clip || state.inFlight) return;
+  const due = Math.min(clip.frames - 1, Math.floor((performance.now() - clip.startedAt) / 1000 / clip.frame_time));
+  if (clip.next > due) return;
+  const first = clip.next;
+  const last = Math.min(due, first + MAX_FRAMES_PER_MESSAGE - 1);
+  clip.next = last + 1;
+  sendClipFrames(clip, first, last);
+}
+
 function clipTick() {
   const clip = state.clip;
   if (!clip) return;
-  const due = Math.min(clip.frames - 1, Math.floor((performance.now() - clip.startedAt) / 1000 / clip.frame_time));
-  if (!state.inFlight && clip.next <= due) {
-    const first = clip.next;
-    const last = Math.min(due, first + MAX_FRAMES_PER_MESSAGE - 1);
-    clip.next = last + 1;
-    sendClipFrames(clip, first, last);
-  }
+  if (!view.renderPending) sendDueClipFrames();
   if (clip.next >= clip.frames && !state.inFlight) {
     if ($("loop").checked) { clip.startedAt = performance.now(); clip.next = 0; clip.previous = null; clip.restart = true; }
     else { $("clip-info").textContent = `${clip.clip}: done, ${clip.frames} frames`; state.clip = null; $("stop").disabled = true; return; }
@@ -384,7 +406,7 @@ async function sendClipFrames(clip, first, last) {
     stopClip();
   } finally {
     state.inFlight = false;
-    if (state.pending) pump();
+    if (state.pending && state.redrawFrom === null) pump();
   }
 }
 

@@ -10,10 +10,9 @@ export class ChangePlot {
     this.previous = null;
   }
 
-  start(label, frames) {
+  start(label) {
     if (this.current.values.length) this.previous = this.current;
     this.current = { label, values: [] };
-    this.frames = frames;
     this.draw();
   }
 
@@ -30,14 +29,15 @@ export class ChangePlot {
     g.setTransform(ratio, 0, 0, ratio, 0, 0);
     g.clearRect(0, 0, w, h);
     const series = [this.previous, this.current].filter((s) => s && s.values.length);
-    const top = Math.max(1, ...series.map((s) => percentile(s.values, 0.99)));
+    const top = Math.max(1, ...series.map((s) => Math.max(...s.values)));
     g.strokeStyle = "#d3d8dd";
     g.lineWidth = 1;
     g.beginPath(); g.moveTo(0, h - 0.5); g.lineTo(w, h - 0.5); g.stroke();
     g.fillStyle = "#5b6670";
     g.font = "11px system-ui, sans-serif";
     g.fillText(`${top.toFixed(1)}°`, 3, 11);
-    const n = Math.max(this.frames || 1, ...series.map((s) => s.values.length));
+    // The x axis spans the frames streamed so far (at least a second's worth at 60 fps).
+    const n = Math.max(60, ...series.map((s) => s.values.length));
     const line = (values, color) => {
       g.strokeStyle = color;
       g.beginPath();
@@ -54,11 +54,6 @@ export class ChangePlot {
     this.legend.textContent = `${this.current.label}: max ${max(this.current)}` +
       (this.previous ? ` · grey, ${this.previous.label}: max ${max(this.previous)}` : "");
   }
-}
-
-function percentile(values, q) {
-  const sorted = [...values].sort((a, b) => a - b);
-  return sorted[Math.min(sorted.length - 1, Math.floor(q * sorted.length))] || 0;
 }
 
 // The largest angle, over the joints, between two answers' local joint rotations (degrees).
