@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import subprocess
 
+import numpy as np
 import pytest
 
 import checks
@@ -46,3 +47,11 @@ def test_orientation_target(lines, plan, http):
 
 def test_world_limb_conversion(lines, plan):
     checks.check_conversions(lines, plan)
+
+
+def test_bones_aimed_at_an_answer_reach_the_target(lines):
+    """Unity axes, a turned and leaning character, bones in arbitrary poses: aimed root to tip
+    at the answer's world joints, their forward kinematics lands on them and on the target."""
+    [doc] = lines["pose"]
+    np.testing.assert_allclose(doc["posed"], doc["wanted"], atol=1e-9)
+    np.testing.assert_allclose(doc["posed"][-1], doc["target_world"], atol=1e-9 + doc["error"])

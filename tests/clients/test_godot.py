@@ -67,3 +67,12 @@ def test_aim_points_the_bone_at_the_target(lines):
     [aim] = lines["aim"]
     np.testing.assert_allclose(aim["axis"], aim["wanted"], atol=1e-5)
     assert abs(aim["determinant"] - 1) < 1e-5  # a rotation, no scale or mirror
+
+
+def test_a_skeleton_posed_from_an_answer_reaches_the_target(lines, plan):
+    """The engine guide's recipe, end to end in Godot: limb space from the rig's bones, the
+    answer posed by aiming each bone, the posed joints read back in world space."""
+    [doc] = lines["skeleton"]
+    np.testing.assert_allclose(doc["posed"], doc["wanted"], atol=1e-3)  # every joint where the answer put it
+    np.testing.assert_allclose(doc["posed"][-1], doc["target_world"], atol=1e-3 + doc["answer"]["error"])
+    np.testing.assert_allclose(doc["limb_target"], plan["targets"][1], atol=1e-4)

@@ -114,6 +114,8 @@ static class ClientCheck
             Emit("ws_track_reset", new Dictionary<string, object> { { "answer", fresh.Raw } });
         }
 
+        await PoseCheck(url, model);
+
         var cases = (List<object>)plan["conversions"];
         for (int k = 0; k < cases.Count; k++)
         {
@@ -129,6 +131,38 @@ static class ClientCheck
             }
             Emit("conversion", new Dictionary<string, object> { { "case", (double)k }, { "to_limb", toLimb }, { "round_trip", back },
                                                                 { "rot_to_limb", rotLimb }, { "rot_round_trip", rotBack } });
+        }
+    }
+
+    // The engine guide's recipe in Unity's axes: a character turned 30 degrees and leaning, its
+    // limb space from the pelvis, the answer posed by aiming bones whose rest rotations differ,
+    // then forward kinematics of the posed bones (each bone's child along its local +Y).
+    static async Task PoseCheck(string url, string model)
+    {
+        using (var client = new IikClient(url))
+        {
+            var pelvis = Quat.AxisAngle(Vec3.UnitY, 30) * Quat.AxisAngle(Vec3.UnitX, 10);
+            var hip = new Vec3(0.4, 9.0, -2.0);
+            var space = new LimbSpace(pelvis, hip, Axes.Unity, Axes.FromSpace(model, await client.SpaceAsync(model)));
+            var targets = Vs(plan["targets"]);
+            Vec3 worldTarget = space.ToWorld(targets[1]);
+            var answer = await client.SolveAsync(model, space.ToLimb(worldTarget), new SolveOptions { Refine = true });
+            var wanted = new List<Vec3>();
+            foreach (var p in answer.Positions) wanted.Add(space.ToWorld(p));
+            // Bones start in an arbitrary pose with arbitrary rest twists.
+            var rotations = new[] { Quat.AxisAngle(new Vec3(1, 2, 3), 50), Quat.AxisAngle(new Vec3(-1, 0, 2), 120), Quat.AxisAngle(Vec3.UnitZ, -70) };
+            var position = hip;
+            var posed = new List<object> { position.ToArray() };
+            for (int i = 0; i < rotations.Length; i++)
+            {
+                double length = (answer.Positions[i + 1] - answer.Positions[i]).Length;
+                rotations[i] = Aim.Bone(rotations[i], position, Vec3.UnitY, wanted[i + 1]);
+                position = position + rotations[i].Rotate(Vec3.UnitY) * length;
+                posed.Add(position.ToArray());
+            }
+            var wantedList = wanted.ConvertAll(w => (object)w.ToArray());
+            Emit("pose", new Dictionary<string, object> { { "posed", posed }, { "wanted", wantedList }, { "target_world", worldTarget.ToArray() },
+                                                          { "error", answer.Error } });
         }
     }
 

@@ -87,6 +87,7 @@ func run() -> void:
 	client.base_url = "localhost:8000"
 	var no_scheme = yield(wait(client, client.solve(model, targets[0])), "completed")
 	emit("error", {"what": "bad_url", "message": no_scheme[2]["message"]})
+	client.base_url = plan["url"]
 
 	stream.open(plan["url"])
 	yield(stream, "opened")
@@ -116,6 +117,7 @@ func run() -> void:
 	for k in range(plan["conversions"].size()):
 		conversion(k, plan["conversions"][k])
 	aim_check()
+	yield(skeleton_check(), "completed")
 	quit(1 if failed else 0)
 
 
@@ -150,3 +152,46 @@ func aim_check() -> void:
 	var aimed = LimbSpace.aim(current, Vector3(1, 1, 1), target)
 	emit("aim", {"axis": aimed.xform(Vector3(0, 1, 0)), "wanted": (target - Vector3(1, 1, 1)).normalized(),
 		"determinant": aimed.determinant()})
+
+
+# A leg Skeleton with the model's bone offsets (CMU axes are Godot's), turned and moved in the
+# world: its limb space comes from the bones, the answer is posed by aiming, and the posed
+# joints are read back in world space.
+func skeleton_check():
+	var model = plan["model"]
+	var space_answer = yield(answer_of(client, client.model_space(model)), "completed")
+	var rest = space_answer["rest_positions"]
+	var skeleton = Skeleton.new()
+	root.add_child(skeleton)
+	skeleton.global_transform = Transform(Basis(Vector3(0, 1, 0), 0.6), Vector3(2, 30, -4))
+	var names = ["pelvis", "hip", "knee", "ankle", "toe"]
+	for n in names:
+		skeleton.add_bone(n)
+	# The pelvis carries a rest rotation of its own, as rigs' pelvis bones do.
+	skeleton.set_bone_rest(0, Transform(Basis(Vector3(1, 0, 0), 0.3), Vector3(0, 18, 0)))
+	var pelvis_rest = skeleton.get_bone_rest(0)
+	for i in range(1, names.size()):
+		skeleton.set_bone_parent(i, i - 1)
+		var offset = LimbSpace._vec(rest[i - 1]) - (LimbSpace._vec(rest[i - 2]) if i > 1 else Vector3())
+		if i == 1:
+			offset = pelvis_rest.basis.xform_inv(Vector3(-1.2, -1.6, 0.7))  # the hip, placed in character axes
+		# Each bone's +Y axis points at its child (as imported rigs do): rest rotations differ per bone.
+		var to_child = (LimbSpace._vec(rest[i]) - LimbSpace._vec(rest[i - 1])) if i < names.size() - 1 else Vector3(0, 0, 1)
+		var global_basis = Basis(LimbSpace.arc(Vector3(0, 1, 0), to_child.normalized()))
+		var parent_global = LimbSpace.global_rest(skeleton, i - 1).basis
+		if i > 1:
+			offset = parent_global.xform_inv(offset)  # a bone's rest origin is in its parent's frame
+		skeleton.set_bone_rest(i, Transform(parent_global.inverse() * global_basis, offset))
+	# The pelvis moved away from its rest pose (the character leans).
+	skeleton.set_bone_pose(0, Transform(Basis(Vector3(0, 0, 1), 0.2), Vector3()))
+	var space = LimbSpace.from_skeleton(skeleton, 0, 1, LimbSpace.GODOT, LimbSpace.CMU)
+	var target = plan["targets"][1]
+	var world_target = space.to_world(target)
+	var answer = yield(answer_of(client, client.solve(model, space.to_limb(world_target), {"refine": true})), "completed")
+	space.pose_skeleton(skeleton, [1, 2, 3], answer)
+	var posed = []
+	for b in [1, 2, 3, 4]:
+		posed.append(skeleton.global_transform.xform(skeleton.get_bone_global_pose(b).origin))
+	emit("skeleton", {"posed": posed, "wanted": space.world_points(answer), "target_world": world_target,
+		"limb_target": space.to_limb(world_target), "answer": answer})
+

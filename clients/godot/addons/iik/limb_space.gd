@@ -133,6 +133,21 @@ static func arc(a: Vector3, b: Vector3) -> Quat:
 	return Quat(c.x, c.y, c.z, 1.0 + d).normalized()
 
 
+# Poses a Skeleton's chain from an answer by aiming: bones[i] (the hip, knee, ankle, ...) is
+# turned so that it points at the answer's next joint (bones[i + 1], then the end effector).
+# Works whatever the rig's rest axes are, as long as each bone's child lies along its +Y axis
+# (Godot's and Blender's convention; pass bone_axis otherwise). The bones keep their own
+# lengths: send limb_length so the answer has your rig's proportions. Godot 4: same calls.
+func pose_skeleton(skeleton: Skeleton, bones: Array, solution: Dictionary, bone_axis: Vector3 = Vector3(0, 1, 0)) -> void:
+	var to_skeleton = skeleton.global_transform.affine_inverse()
+	var points = world_points(solution)
+	for i in range(bones.size()):
+		var pose = skeleton.get_bone_global_pose(bones[i])  # skeleton space, parents already posed
+		var target = to_skeleton.xform(points[i + 1])
+		var basis = aim(pose.basis.orthonormalized(), pose.origin, target, bone_axis)
+		skeleton.set_bone_global_pose_override(bones[i], Transform(basis, pose.origin), 1.0, true)
+
+
 # Every world position of an answer ("positions": chain joints, then the end effector).
 func world_points(solution: Dictionary) -> Array:
 	var out = []
