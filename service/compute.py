@@ -174,7 +174,8 @@ class Scale:
     def points(self, values: np.ndarray, field: str) -> np.ndarray:
         if self.to_model is None:
             return values
-        scaled = values * self.to_model
+        with np.errstate(over="ignore"):  # an overflow is refused just below, by name
+            scaled = values * self.to_model
         if not np.all(np.abs(scaled) <= MAX_MAGNITUDE):
             raise self._overflow(field)
         return scaled

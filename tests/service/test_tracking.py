@@ -402,3 +402,34 @@ def test_client_names_a_wrong_batch_shape(server, targets):
     with Client(server.url) as client:
         with pytest.raises(ValueError, match=r"targets must be an \(n, 3\)"):
             client.solve_batch(LEG, targets)
+
+
+# --- robustness: no value of a v1.1 field gives a 5xx or an internal error ----------------------
+
+FUZZ_VALUES = [None, True, 0, -1, 0.5, 2, 1e9, -1e9, 1e-300, "", "a" * 300, [], {}, [1, 0, 0, 0], [0.5] * 4,
+               [1, 2, 3], [[1, 2, 3]], [None], [[1, 0, 0, 0], None], [0.0] * 9, [1e9] * 9]
+FUZZ_KEYS = ["previous", "orientation", "orientation_weight", "hint", "hint_weight", "limb_length", "sequence",
+             "orientations", "hints", "track", "reset"]
+
+
+@pytest.mark.parametrize("route", ["solve", "solve/batch", "candidates", "refine"])
+def test_no_v1_1_field_value_gives_a_5xx(http, route):
+    for key in FUZZ_KEYS:
+        for value in FUZZ_VALUES:
+            for extra in ({}, {"refine": True}, {"limb_length": 1e-6}):
+                if route == "solve/batch":
+                    body = {"targets": [[1.5, -14.0, 2.0], [1e9, 1e9, 1e9]], "sequence": True, **extra}
+                else:
+                    body = {"target": [1.5, -14.0, 2.0], **({"dofs": [0.0] * 9} if route == "refine" else {}), **extra}
+                body[key] = value
+                response = http.post(f"/v1/models/{LEG}/{route}", json=body)
+                assert response.status_code in (200, 422), (body, response.text[:300])
+
+
+def test_no_v1_1_field_value_gives_an_internal_error_over_the_stream(ws):
+    for key in FUZZ_KEYS:
+        for value in FUZZ_VALUES:
+            for extra in ({}, {"track": "a"}, {"track": "b", "refine": True}):
+                request = {"id": 1, "op": "solve", "model": LEG, "target": [1.5, -14.0, 2.0], **extra, key: value}
+                answer = exchange(ws, request)
+                assert "result" in answer or answer["error"]["code"] != "internal_error", (request, answer)
