@@ -110,6 +110,16 @@ def test_tracked_answers_stay_in_the_dof_table_and_reach_the_targets(server, htt
             assert answer["tracked"] is True, f"frame {i}"
 
 
+@pytest.mark.parametrize("clip, frames", [("131_01.bvh", slice(100, 340, 2)), ("131_02.bvh", slice(200, 440, 1))])
+def test_a_walk_tracked_at_60_and_120_hz_reaches_every_frame(ws, solvers, mocap_file, clip, frames):
+    solver = solvers[LEG]
+    path = solver.limb.forward(solver.limb.continuous_dofs(read_bvh(mocap_file("cmu", clip)))[frames])[:, -1]
+    answers = follow(ws, LEG, "foot", path)
+    errors = np.array([a["error"] for a in answers])
+    assert errors.max() <= solver.model.default_tolerance, f"frame {errors.argmax()}: error {errors.max():.4g}"
+    assert all(a["tracked"] for a in answers[1:])
+
+
 @pytest.mark.parametrize("model_id", [LEG, ARM, DM])
 def test_tracked_answers_move_much_less_than_stateless_ones(ws, paths, captured, model_id):
     path = paths[model_id]
