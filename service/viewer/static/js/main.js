@@ -24,13 +24,14 @@ const state = {
   redrawFrom: null,    // the input time of the oldest answer not yet drawn    // the next tracked drag request starts its track afresh
 };
 const stats = { rtt: [], redraw: [], render: [], solves: 0 };
-const view = new LimbScene($("view"));
+let view = null;  // the LimbScene, made in start() (it needs WebGL)
 const plot = new ChangePlot($("plot"), $("plot-legend"));
 const stream = new Stream((s) => setConnection(s));
 
 window.iikViewer = {
   ready: false,
-  state, stats, view,
+  state, stats,
+  get view() { return view; },
   get requestsSent() { return stream.sent; },
   drawnLimb: () => view.limb && view.limb.drawn(),
   drawnGhosts: () => view.drawnGhosts(),
@@ -201,7 +202,7 @@ function draw(result, { rtt, at, label = "solve" }) {
 }
 
 // Input to redraw: from the input event that asked for the answer to the frame that drew it.
-view.onRender = (started, finished) => {
+function onRender(started, finished) {
   keep(stats.render, finished - started);
   if (state.redrawFrom === null) return;
   stats.lastRedraw = finished - state.redrawFrom;
@@ -210,7 +211,7 @@ view.onRender = (started, finished) => {
   $("n-redraw").textContent = `${stats.lastRedraw.toFixed(2)} ms · median ${median(stats.redraw).toFixed(2)}`;
   if (state.pending && !state.inFlight) pump();
   else if (state.clip) sendDueClipFrames();
-};
+}
 
 function showNumbers(r, label) {
   const units = " units";
@@ -441,7 +442,12 @@ function installControls() {
 }
 
 async function start() {
-  if (!window.WebGLRenderingContext) throw new Error("this browser has no WebGL: the 3-D view cannot be drawn");
+  try {
+    view = new LimbScene($("view"));
+  } catch {
+    throw new Error("this browser cannot draw WebGL, so the 3-D view cannot be shown (try another browser, or enable hardware acceleration)");
+  }
+  view.onRender = onRender;
   installControls();
   installDrag();
   await loadModels();
