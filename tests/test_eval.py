@@ -311,3 +311,80 @@ def test_table_representation_forgives_notation(model):
     assert model.ranges.outside_share(other) > 0
     assert model.ranges.outside_share(table_representation(model.limb, model.ranges, other)) == 0.0
     np.testing.assert_allclose(model.limb.forward(other), model.limb.forward(inside), atol=1e-9)
+
+
+# --- streaming and 6-DOF rows ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def streamed(models) -> dict:
+    done = iik("eval", "cmu/right_leg", HELDOUT, "--models-dir", models, "--stream", "--steps", "1", "4",
+               "--noise", "0.25", "--json")
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def test_stream_scores_every_method_at_every_step(streamed):
+    assert set(streamed["steps"]) == {"1", "4"}
+    expected = {"capture", "iik+refine", "iik+track", "refine-from-last", "ccd-from-last", "fabrik-from-last"}
+    assert expected <= set(streamed["steps"]["4"])
+    assert "iik+track noisy" in streamed["steps"]["1"] and "iik+track noisy" not in streamed["steps"]["4"]
+    one = streamed["steps"]["1"]
+    assert one["capture"]["frames"] == 1102 and one["capture"]["transitions"] == 1101
+    assert streamed["steps"]["4"]["capture"]["frames"] == 276
+
+
+def test_stream_capture_row_is_the_truth(streamed):
+    capture = streamed["steps"]["1"]["capture"]
+    assert capture["end_effector_error_mean_pct"] == 0.0 and capture["inner_joint_error_mean_pct"] == 0.0
+    assert 0 < capture["largest_change_deg"] < 30
+
+
+def test_stream_tracking_is_smooth_exact_and_natural(streamed):
+    for step, methods in streamed["steps"].items():
+        track, alone, capture = methods["iik+track"], methods["iik+refine"], methods["capture"]
+        assert track["largest_change_deg"] <= 2 * capture["largest_change_deg"], step
+        assert track["first_inner_step_max_pct"] <= 2 * capture["first_inner_step_max_pct"], step
+        assert track["changes_over_30"] <= capture["changes_over_30"] + 0.005 * capture["transitions"], step
+        assert track["inner_joint_error_mean_pct"] <= alone["inner_joint_error_mean_pct"], step
+        assert track["end_effector_error_mean_pct"] <= 0.1 and track["reached_pct"] >= alone["reached_pct"], step
+        assert track["dofs_outside_table_pct"] == 0.0
+        assert alone["changes_over_30"] > capture["changes_over_30"]  # what tracking removes
+
+
+def test_stream_noise_is_not_amplified(streamed):
+    one = streamed["steps"]["1"]
+    noisy, clean = one["iik+track noisy"], one["iik+track"]
+    assert noisy["mean_largest_change_deg"] <= 1.5 * clean["mean_largest_change_deg"]
+    assert noisy["largest_change_deg"] <= 2 * one["capture"]["largest_change_deg"]
+    assert noisy["end_effector_error_mean_pct"] <= 0.1
+
+
+def test_stream_table(models):
+    done = iik("eval", "cmu/right_leg", HELDOUT, "--models-dir", models, "--stream", "--steps", "2")
+    assert done.returncode == 0, done.stderr
+    assert "**Every 2nd frame**" in done.stdout and "| `iik+track` |" in done.stdout
+    assert "changes > 30°" in done.stdout
+
+
+def test_stream_refuses_what_it_cannot_combine(models):
+    done = iik("eval", "cmu/right_leg", HELDOUT, "--models-dir", models, "--stream", "--orientation")
+    assert done.returncode != 0 and "--stream" in done.stderr and "Traceback" not in done.stderr
+    done = iik("eval", "cmu/right_leg", HELDOUT, "--models-dir", models, "--stream", "--steps", "0")
+    assert done.returncode != 0 and "--steps" in done.stderr
+
+
+def test_orientation_and_hint_rows(models):
+    done = iik("eval", "cmu/right_leg", HELDOUT, "--models-dir", models, "--orientation", "--hint",
+               "--frames", "200", "--ikpy-frames", "0", "--json")
+    assert done.returncode == 0, done.stderr
+    results = json.loads(done.stdout)
+    for name in ("iik+orientation", "iik+orientation+refine", "iik+hint", "iik+hint+refine",
+                 "iik+orientation+hint+refine"):
+        assert name in results["methods"], name
+    plain, oriented = results["iik+refine"], results["iik+orientation+refine"]
+    assert oriented["orientation_error_deg"]["mean"] < 1.0 < plain["orientation_error_deg"]["mean"]
+    assert oriented["position_and_orientation_met_pct"] >= 95.0
+    assert oriented["inner_joint_error_pct"]["mean"] <= 0.3 * plain["inner_joint_error_pct"]["mean"]
+    assert results["iik+hint+refine"]["inner_joint_error_pct"]["mean"] <= 0.4 * plain["inner_joint_error_pct"]["mean"]
+    assert oriented["dofs_outside_table_pct"] == 0.0

@@ -1,0 +1,190 @@
+"""Tracking (iik_core.tracking through Solver.solve(previous=...)): exact, inside the table,
+continuous, natural; reset, teleport and sequences; noise is not amplified.
+
+The streamed motion is the held-out hop 131_03, never seen by the model (trained on the walks
+131_01 + 131_02), fed frame by frame in order.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from iik_core.evaluate import load_heldout
+from iik_core.refine import forward_positions, refine_dls
+from iik_core.streaming import rotation_changes
+
+FRAMES = slice(300, 700)  # the hop itself: the fastest part of the clip
+
+
+@pytest.fixture(scope="module")
+def clip(cmu_model, cmu_paths):
+    clips, _ = load_heldout(cmu_model, [cmu_paths["131_03"]])
+    return clips[0]
+
+
+def stream(solver, targets, **goal):
+    previous, out = None, []
+    for i, t in enumerate(targets):
+        extra = {k: v[i] for k, v in goal.items()}
+        answer = solver.solve(t, refine=True, **extra) if previous is None else \
+            solver.solve(t, previous=previous, **extra)
+        previous = answer.dofs
+        out.append(answer)
+    return out
+
+
+@pytest.fixture(scope="module")
+def tracked(cmu_solver, clip):
+    return stream(cmu_solver, clip.targets[FRAMES])
+
+
+@pytest.fixture(scope="module")
+def stateless(cmu_solver, clip):
+    return [cmu_solver.solve(t, refine=True) for t in clip.targets[FRAMES]]
+
+
+def test_tracked_answers_reach_the_targets_inside_the_table(cmu_model, tracked, clip):
+    tolerance = cmu_model.default_tolerance
+    errors = np.array([a.error for a in tracked])
+    assert np.all(errors <= tolerance * (1 + 1e-9)), f"worst {errors.max()} > {tolerance}"
+    for a, t in zip(tracked, clip.targets[FRAMES]):
+        assert a.reachable and a.refined
+        assert np.linalg.norm(a.positions[-1] - t) == pytest.approx(a.error, abs=1e-12)
+    dofs = np.array([a.dofs for a in tracked])
+    assert cmu_model.ranges.contains(dofs).all()
+    assert all(a.tracked for a in tracked[1:])
+    assert not tracked[0].tracked  # the first frame of a track is the stateless answer
+
+
+def test_tracking_is_as_smooth_as_the_capture_and_stateless_is_not(cmu_model, tracked, stateless, clip):
+    limb = cmu_model.limb
+    capture = rotation_changes(limb, clip.dofs[FRAMES]).max()
+    ours = rotation_changes(limb, np.array([a.dofs for a in tracked])).max()
+    alone = rotation_changes(limb, np.array([a.dofs for a in stateless])).max()
+    assert ours <= 2.0 * capture, (ours, capture)
+    assert alone > 2.0 * capture  # the pops tracking removes: if this fails the test shows nothing
+    knee = lambda answers: np.linalg.norm(np.diff([a.positions[1] for a in answers], axis=0), axis=1).max()  # noqa: E731
+    capture_knee = np.linalg.norm(np.diff(clip.positions[FRAMES, 1], axis=0), axis=1).max()
+    assert knee(tracked) <= 2.0 * capture_knee
+
+
+def test_tracking_stays_natural(tracked, stateless, clip):
+    truth = clip.positions[FRAMES]
+    inner = lambda answers: np.linalg.norm(np.array([a.positions[1:-1] for a in answers]) - truth[:, 1:-1], axis=-1).mean()  # noqa: E731
+    assert inner(tracked) <= inner(stateless)
+
+
+def test_continuity_along_a_constructed_smooth_path(cmu_solver, cmu_model):
+    """A path between two real postures, interpolated in posture space and sampled densely:
+    consecutive tracked answers change by little more than the path's own steps."""
+    kin, weights = cmu_solver.kinematics, cmu_model.posture_map.weights
+    a, b = weights[0], weights[len(weights) // 2]
+    path = np.array([a + s * (b - a) for s in np.linspace(0.0, 1.0, 200)])
+    targets = np.array([forward_positions(kin, q)[-1] for q in path])
+    answers = stream(cmu_solver, targets)
+    assert max(x.error for x in answers) <= cmu_model.default_tolerance * (1 + 1e-9)
+    step = np.abs(np.diff(path, axis=0)).max()
+    changes = rotation_changes(cmu_model.limb, np.array([x.dofs for x in answers]))
+    assert changes.max() <= 10.0 * step + 2.0, (changes.max(), step)
+
+
+def test_previous_none_is_the_stateless_answer(cmu_solver, clip):
+    target = clip.targets[500]
+    fresh = cmu_solver.solve(target, refine=True)
+    assert not fresh.tracked
+    np.testing.assert_array_equal(cmu_solver.solve(target, refine=True).dofs, fresh.dofs)
+
+
+def test_a_teleport_re_seeds_with_the_stateless_answer(cmu_solver, cmu_model, clip):
+    previous = cmu_solver.solve(clip.targets[0], refine=True).dofs
+    ends = cmu_model.fk_table.end_effectors
+    far = ends[np.argmax(np.linalg.norm(ends - clip.targets[0], axis=1))]  # a real posture's, far away
+    assert np.linalg.norm(far - clip.targets[0]) > 0.4 * cmu_model.limb.limb_length
+    jumped = cmu_solver.solve(far, previous=previous)
+    fresh = cmu_solver.solve(far, refine=True)
+    assert jumped.tracked
+    np.testing.assert_allclose(jumped.dofs, fresh.dofs)
+    assert jumped.neuron == fresh.neuron
+
+
+def test_previous_must_match_the_model(cmu_solver, clip):
+    with pytest.raises(ValueError, match="previous must hold 9 values"):
+        cmu_solver.solve(clip.targets[0], previous=[0.0] * 8)
+    with pytest.raises(ValueError, match="previous must hold finite"):
+        cmu_solver.solve(clip.targets[0], previous=[float("nan")] * 9)
+
+
+def test_a_sequence_batch_is_one_track(cmu_solver, clip):
+    targets = clip.targets[400:440]
+    batch = cmu_solver.solve_batch(targets, sequence=True)
+    assert batch.tracked and batch.refined
+    one_by_one = stream(cmu_solver, targets)
+    np.testing.assert_allclose(batch.dofs, np.array([a.dofs for a in one_by_one]))
+    # From a given previous posture the first frame is tracked as well.
+    start = one_by_one[-1].dofs
+    more = cmu_solver.solve_batch(clip.targets[440:445], previous=start)
+    np.testing.assert_allclose(more.dofs[0], cmu_solver.solve(clip.targets[440], previous=start).dofs)
+
+
+def test_noise_is_not_amplified(cmu_solver, cmu_model, clip):
+    """A tracker's jitter of 0.25 % of the limb: the noisy stream's joints change on average at
+    most 1.5 x the clean stream's, and it still reaches the noisy targets."""
+    targets = clip.targets[FRAMES]
+    rng = np.random.default_rng(7)
+    noisy = targets + rng.normal(0.0, 0.0025 * cmu_model.limb.limb_length, targets.shape)
+    clean = rotation_changes(cmu_model.limb, np.array([a.dofs for a in stream(cmu_solver, targets)])).max(axis=1)
+    jittered = stream(cmu_solver, noisy)
+    shaky = rotation_changes(cmu_model.limb, np.array([a.dofs for a in jittered])).max(axis=1)
+    assert shaky.mean() <= 1.5 * clean.mean(), (shaky.mean(), clean.mean())
+    assert max(a.error for a in jittered) <= cmu_model.default_tolerance * (1 + 1e-9)
+
+
+def test_near_a_straight_knee_a_small_move_is_a_small_change(cmu_solver, cmu_model):
+    """The most extended real posture (the knee nearly straight, a singular configuration):
+    a target moved by 0.1 % of the limb changes no joint by more than a couple of degrees."""
+    kin, weights = cmu_solver.kinematics, cmu_model.posture_map.weights
+    reach = np.linalg.norm(cmu_model.fk_table.end_effectors, axis=1)
+    posture = np.clip(weights[int(np.argmax(reach))], kin.lo, kin.hi)
+    end = forward_positions(kin, posture)[-1]
+    length = cmu_model.limb.limb_length
+    for direction in np.eye(3):
+        answer = cmu_solver.solve(end + 0.001 * length * direction, previous=posture)
+        if not answer.reachable:
+            continue  # straight out of reach: nothing to follow
+        change = rotation_changes(cmu_model.limb, np.array([posture, answer.dofs])).max()
+        assert change < 3.0, (direction, change)
+
+
+def test_a_correction_is_spread_over_the_chain(cmu_solver, cmu_model, clip):
+    """Moving the target by 1 % of the limb: the tracked answer turns its most-turned joint less
+    than the ankle alone would have to turn to make the same correction."""
+    kin, length = cmu_solver.kinematics, cmu_model.limb.limb_length
+    posture = cmu_solver.solve(clip.targets[500], refine=True).dofs
+    points = forward_positions(kin, posture)
+    foot = points[-1] - points[-2]
+    sideways = np.cross(foot, [0.0, 1.0, 0.0])  # a move the ankle alone can make: across the foot
+    target = points[-1] + 0.01 * length * sideways / np.linalg.norm(sideways)
+    spread = cmu_solver.solve(target, previous=posture)
+    ankle = int(kin.joint_start[-2])
+    lo, hi = posture.copy(), posture.copy()
+    lo[ankle:], hi[ankle:] = -np.inf, np.inf
+    alone = refine_dls(dataclasses.replace(kin, lo=lo, hi=hi), posture, target, cmu_model.default_tolerance, 100, length)
+    assert alone.error <= 0.05 * 0.01 * length  # the ankle alone makes (nearly all of) the correction
+    spread_change = rotation_changes(cmu_model.limb, np.array([posture, spread.dofs])).max()
+    alone_change = rotation_changes(cmu_model.limb, np.array([posture, alone.dofs])).max()
+    assert spread_change < alone_change, (spread_change, alone_change)
+
+
+def test_tracking_composes_with_orientation(cmu_solver, cmu_model, clip):
+    from iik_core.refine import frame_quaternion
+
+    frames = clip.dofs[FRAMES][::4]
+    targets = clip.targets[FRAMES][::4]
+    wanted = [frame_quaternion(f) for f in cmu_model.limb.end_frames(frames)]
+    answers = stream(cmu_solver, targets, orientation=wanted)
+    assert all(a.error <= cmu_model.default_tolerance * (1 + 1e-9) for a in answers)
+    met = np.mean([a.orientation_error_deg <= 1.0 for a in answers])
+    assert met >= 0.95
+    assert cmu_model.ranges.contains(np.array([a.dofs for a in answers])).all()
