@@ -48,7 +48,7 @@ TARGET = [1.5, -14.0, 2.0]
 SOLVE_BODY = json.dumps({"target": TARGET})
 FRAME_MODELS = ("cmu/right_leg", "cmu/left_leg", "cmu/right_arm", "cmu/left_arm")
 
-# The issue's figures.
+# The figures the service is held to.
 HTTP_RATIO_MIN = 0.8
 WS_RATIO_MAX = 1.25
 BATCH_SOLVE_MS_MAX = 10.0
@@ -381,7 +381,7 @@ def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[s
     lines += ["", "| batch of 1,000 targets | p50 ms | p90 ms |", "| --- | ---: | ---: |"]
     lines.append(f"| Server-Timing solve | {batch['solve'][0]:.2f} | {batch['solve'][1]:.2f} |")
     lines.append(f"| whole HTTP answer ({batch['bytes'] / 1e6:.1f} MB) | {batch['whole'][0]:.2f} | {batch['whole'][1]:.2f} |")
-    lines += ["", "Figures (issue 3):"]
+    lines += ["", "Figures:"]
     for connections, (floor, service) in http.items():
         ratio = service.rps / floor.rps
         lines.append(f"- HTTP solve throughput / no-op at {connections} connection(s): {ratio:.2f} "
