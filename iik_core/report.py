@@ -9,7 +9,8 @@
 * ``upm_vs_som.png`` (the paper's Fig. 4/5 claim): the UPM and a classic SOM (minisom) trained
   on the same postures with (about) the same neuron count: where their neurons lie, the share
   farther than R from every real posture, and how much each map changes between two trainings.
-* ``streaming.png``: a held-out clip's end-effector path fed frame by frame, the solved joint
+* ``streaming.png``: a held-out clip's end-effector path fed frame by frame (tracked and each frame
+  alone), the solved joint
   angles against the captured ones, and the largest per-frame jump.
 
 Views assume the BVH convention of Y up (the CMU and DeepMimic data); "front" looks along the
@@ -472,6 +473,13 @@ def streaming_figure(model, clip, path: Path, max_iterations: int):
         previous = answer.dofs
         warm.append(answer.dofs)
     warm = np.array(warm)
+    tracked, previous = [], None
+    for t in targets:
+        answer = solver.solve(t, refine=True, max_iterations=max_iterations) if previous is None else \
+            solver.solve(t, previous=previous, max_iterations=max_iterations)
+        previous = answer.dofs
+        tracked.append(answer.dofs)
+    tracked = np.array(tracked)
     kin = free_kinematics(Kinematics.of(limb, model.ranges))
     previous = np.zeros(limb.dof)
     streamed = []
@@ -491,9 +499,10 @@ def streaming_figure(model, clip, path: Path, max_iterations: int):
                 "p99_deg": float(np.percentile(jumps.max(axis=1), 99)),
                 "inner_joint_error_pct": float(inner.mean() / limb.limb_length * 100) if inner.size else None}
 
-    figures = {"capture": worst(clip.dofs), "iik+refine": worst(refined), "iik": worst(lookup),
-               "iik+refine warm-started": worst(warm), "ccd_free warm-started": worst(streamed)}
+    figures = {"capture": worst(clip.dofs), "iik+refine": worst(refined), "iik+track": worst(tracked),
+               "iik": worst(lookup), "iik+refine warm-started": worst(warm), "ccd_free warm-started": worst(streamed)}
     shown = _continuous(limb, refined)
+    shown_tracked = _continuous(limb, tracked)
     seconds = np.arange(len(targets)) * clip.frame_time
     fig, axes = plt.subplots(limb.n_joints, 1, figsize=(16, 3.0 * limb.n_joints + 1.4), sharex=True, squeeze=False)
     channel_colours = ("tab:blue", "tab:orange", "tab:green")
@@ -504,26 +513,31 @@ def streaming_figure(model, clip, path: Path, max_iterations: int):
             colour = channel_colours[n % 3]
             ax.plot(seconds, clip.dofs[:, s.start + n], "--", color=colour, lw=1.3, alpha=0.8,
                     label=f"{channel} captured")
-            ax.plot(seconds, shown[:, s.start + n], "-", color=colour, lw=1.3, label=f"{channel} IIK + refine")
+            ax.plot(seconds, shown[:, s.start + n], "-", color=colour, lw=0.9, alpha=0.45,
+                    label=f"{channel} IIK + refine, each frame alone")
+            ax.plot(seconds, shown_tracked[:, s.start + n], "-", color=colour, lw=1.6,
+                    label=f"{channel} IIK + track")
         if r["joint"] == name:
             ax.axvline(r["frame"] * clip.frame_time, color="red", lw=1.2, ls=":",
                        label=f"largest jump ({r['deg']:.1f}°,\nframe {r['frame']})")
         ax.set_ylabel(f"{name}\nangle (degrees)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.005, 1.0))
-    axes[-1, 0].set_xlabel(f"time in {clip.name} (seconds; {len(targets)} frames, each solved on its own)")
+    axes[-1, 0].set_xlabel(f"time in {clip.name} (seconds; {len(targets)} frames streamed in order)")
     t, w, c = figures["capture"], figures["iik+refine warm-started"], figures["ccd_free warm-started"]
+    k = figures["iik+track"]
     fig.suptitle(
-        f"Streaming {clip.name} frame by frame into {model.model_id}: IIK + refine joint angles vs. the capture\n"
-        f"largest per-frame change of a joint's rotation: IIK + refine {r['deg']:.1f}° ({r['joint']}), "
-        f"capture {t['deg']:.1f}°  |  for comparison, started from the previous answer: "
-        f"IIK refine {w['deg']:.1f}°, CCD {c['deg']:.1f}°", fontsize=11)
+        f"Streaming {clip.name} frame by frame into {model.model_id}: tracked and stateless joint angles vs. the "
+        f"capture\nlargest per-frame change of a joint's rotation: IIK + track {k['deg']:.1f}°, capture "
+        f"{t['deg']:.1f}°, IIK + refine alone {r['deg']:.1f}° ({r['joint']})  |  started from the previous "
+        f"answer: IIK refine {w['deg']:.1f}°, CCD {c['deg']:.1f}°", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     _save(fig, path)
     details = {"clip": clip.name, "frames": int(len(targets)), "us_per_frame_median": float(np.median(micros)),
                "largest_jump": figures}
     summary = (f"{clip.name}, {len(targets)} frames one by one: largest per-frame joint rotation change "
-               f"IIK + refine {r['deg']:.1f}° ({r['joint']}, frame {r['frame']}; 99th percentile {r['p99_deg']:.1f}°) "
-               f"vs {t['deg']:.1f}° in the capture; IIK lookup {figures['iik']['deg']:.1f}°; started from the previous "
-               f"answer: IIK refine {w['deg']:.1f}°, CCD {c['deg']:.1f}°")
+               f"IIK + track {k['deg']:.1f}° vs {t['deg']:.1f}° in the capture; each frame alone: IIK + refine "
+               f"{r['deg']:.1f}° ({r['joint']}, frame {r['frame']}; 99th percentile {r['p99_deg']:.1f}°), IIK lookup "
+               f"{figures['iik']['deg']:.1f}°; started from the previous answer: IIK refine {w['deg']:.1f}°, "
+               f"CCD {c['deg']:.1f}°")
     return {"file": path.name, "title": "Streaming smoothness", "summary": summary}, details

@@ -88,7 +88,8 @@ class Goal:
 
     @property
     def plain(self) -> bool:
-        return self.frame is None and self.hint is None
+        """Nothing but the position shapes the answer (a weight of 0 asks for nothing)."""
+        return (self.frame is None or self.orientation_weight == 0.0) and (self.hint is None or self.hint_weight == 0.0)
 
     @classmethod
     def of(cls, orientation=None, orientation_weight=1.0, hint=None, hint_weight=1.0,

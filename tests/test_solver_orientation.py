@@ -213,3 +213,14 @@ def test_a_zero_length_end_effector_is_refused(mocap_file):
 
     with pytest.raises(BVHError, match="zero offset"):
         load_training_data([mocap_file("cmu", "131_01.bvh")], ["RightShoulder", "RightElbow", "RightWrist"], "rhand")
+
+
+def test_zero_weights_ask_for_nothing(cmu_solver, cmu_model, clip):
+    """Weight 0 gives the position-only answer, and the orientation error is still reported."""
+    target = clip.targets[300]
+    plain = cmu_solver.solve(target, refine=True)
+    wanted = true_orientation(cmu_model, clip.dofs[300])
+    weightless = cmu_solver.solve(target, refine=True, orientation=wanted, orientation_weight=0.0,
+                                  hint=clip.positions[300, 1], hint_weight=0.0)
+    np.testing.assert_array_equal(weightless.dofs, plain.dofs)
+    assert weightless.orientation_error_deg == pytest.approx(angle_deg(plain.orientation, wanted), abs=1e-6)
