@@ -5,6 +5,7 @@ The clip list is the one the browser fixtures set: ``IIK_VIEWER_CLIPS`` names on
 """
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -93,3 +94,27 @@ def test_clip_errors_name_the_problem(http):
             assert "/shared/" not in error["message"], "an error shows a path on the server"
     missing = http.get("/viewer/clips/131_03")
     assert missing.status_code == 422 and "model" in missing.json()["error"]["message"]
+
+
+def test_the_clip_setting_is_read_as_documented(tmp_path, clip_files, caplog):
+    from service.viewer.clips import DEV_CLIPS, ENV, ClipLibrary
+
+    (tmp_path / "one").mkdir()
+    (tmp_path / "one" / "a.bvh").write_text("")
+    (tmp_path / "one" / "deeper").mkdir()
+    (tmp_path / "one" / "deeper" / "b.bvh").write_text("")
+    (tmp_path / "a.bvh").write_text("")  # the same name as one/a: listed once, the first wins
+    (tmp_path / "notes.txt").write_text("")
+    value = os.pathsep.join([str(tmp_path / "one"), str(tmp_path / "a.bvh"), str(tmp_path / "notes.txt"),
+                      str(tmp_path / "missing"), str(clip_files[0])])
+    with caplog.at_level("WARNING", logger="iik.service"):
+        library = ClipLibrary.from_env({ENV: value})
+    assert library.names == ["a", "deeper/b", "131_03"]
+    assert library.path("a") == tmp_path / "one" / "a.bvh"
+    assert library.path("../one/a") is None
+    logged = caplog.text
+    assert "notes.txt is neither a folder nor a .bvh file" in logged and "missing" in logged
+    assert "clip name a is taken" in logged
+    assert ClipLibrary.from_env({ENV: ""}).names == []
+    default = ClipLibrary.from_env({})
+    assert DEV_CLIPS.is_dir() and "cmu/131_03" in default.names

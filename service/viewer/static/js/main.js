@@ -6,7 +6,7 @@ import { formatNumber, LimbScene, THREE } from "./scene.js";
 import { ChangePlot, largestRotationChange } from "./plot.js";
 
 const $ = (id) => document.getElementById(id);
-const REACH_STEPS = 15;      // reach grid: 15 × 15 × 15 targets over the limb's bounding cube
+const REACH_STEPS = 15;      // reach grid: 15 points a side over the limb's bounding cube
 const MAX_FRAMES_PER_MESSAGE = 32;
 const KEPT_TIMES = 200;
 const TARGET_ALONE_MS = 50;  // an answer later than this: the target is drawn without it first
@@ -20,8 +20,8 @@ const state = {
   inFlight: false,
   pending: null,       // the newest target not yet sent: { target, at }
   clip: null,
-  resetTrack: true,
-  redrawFrom: null,    // the input time of the oldest answer not yet drawn    // the next tracked drag request starts its track afresh
+  resetTrack: true,    // the next tracked drag request starts its track afresh
+  redrawFrom: null,    // the input time of the oldest answer not yet drawn
 };
 const stats = { rtt: [], redraw: [], render: [], solves: 0 };
 let view = null;  // the LimbScene, made in start() (it needs WebGL)
@@ -121,11 +121,14 @@ async function probeSupport(id) {
   updateOptionInputs();
 }
 
+// The reach: the points of a grid over the limb's bounding ball that the service answers
+// `reachable`, asked in one batch in the background (the ball holds half the cube's points).
 async function loadReach(id, L) {
   const targets = [];
+  const f = (n) => -L + (2 * L * n) / (REACH_STEPS - 1);
   for (let i = 0; i < REACH_STEPS; i++) for (let j = 0; j < REACH_STEPS; j++) for (let k = 0; k < REACH_STEPS; k++) {
-    const f = (n) => -L + (2 * L * n) / (REACH_STEPS - 1);
-    targets.push([f(i), f(j), f(k)]);
+    const p = [f(i), f(j), f(k)];
+    if (Math.hypot(...p) <= L) targets.push(p);
   }
   const { solutions } = await postJson(`v1/models/${id}/solve/batch`, { targets });
   if (state.model.id !== id) return;
