@@ -1,4 +1,5 @@
-"""Benchmark of the core library: parsing, training, solve, batch, refine and naturalness.
+"""Benchmark of the core library: parsing, training, solve, batch, refine, naturalness, 6-DOF
+targets, hints and tracking.
 
 Run from the project root:  python bench/bench_core.py [--mocap ../shared/mocap] [--quick]
 
@@ -23,6 +24,7 @@ from iik_core.solver import Solver
 
 LEG = (["RightHip", "RightKnee", "RightAnkle"], "RightToe")
 LEFT_LEG = (["LeftHip", "LeftKnee", "LeftAnkle"], "LeftToe")
+HAND = (["RightShoulder", "RightElbow", "RightWrist", "rhand"], "RFingers")
 
 
 def timed(fn, repeat: int) -> list[float]:
@@ -140,6 +142,50 @@ class NearestFrame:
         return Frame(self.postures[i], self.positions[i])
 
 
+def bench_goals_and_tracking(cmu: list[Path]) -> None:
+    """6-DOF lookup and refine, hinted refine, and tracked frames, on the held-out hop."""
+    from iik_core.evaluate import load_heldout
+    from iik_core.refine import frame_quaternion
+
+    print("## 6-DOF targets, hints and tracking (map trained on 131_01 + 131_02, streaming 131_03, in-process)")
+    for name, (chain, end) in (("cmu right leg", LEG), ("cmu right hand", HAND)):
+        model = train_model("cmu", "bench", load_training_data(cmu[:2], chain, end), UPMParams())
+        solver = Solver(model)
+        clip = load_heldout(model, [cmu[2]])[0][0]
+        targets = clip.targets
+        wanted = [frame_quaternion(f) for f in model.limb.end_frames(clip.dofs)]
+        knees = clip.positions[:, 1]
+        rows = {
+            "lookup": lambda i: solver.solve(targets[i]),
+            "refine": lambda i: solver.solve(targets[i], refine=True),
+            "lookup with orientation": lambda i: solver.solve(targets[i], orientation=wanted[i]),
+            "refine with orientation": lambda i: solver.solve(targets[i], refine=True, orientation=wanted[i]),
+            "refine with hint": lambda i: solver.solve(targets[i], refine=True, hint=knees[i]),
+        }
+        print(f"  {name} ({model.limb.dof} DOF, {model.posture_map.n_neurons} neurons), median us per call:")
+        for label, fn in rows.items():
+            fn(0)
+            print(f"    {label}: {median_micros(fn, len(targets)):.1f}")
+        previous = [solver.solve(targets[0], refine=True).dofs]
+
+        def tracked(i):
+            answer = solver.solve(targets[i], previous=previous[0])
+            previous[0] = answer.dofs
+
+        tracked(1)
+        print(f"    tracked frame (streaming the clip in order): {median_micros(tracked, len(targets)):.1f}")
+
+
+def median_micros(fn, count: int, repeat: int = 3) -> float:
+    samples = []
+    for _ in range(repeat):
+        for i in range(count):
+            start = time.perf_counter_ns()
+            fn(i)
+            samples.append((time.perf_counter_ns() - start) / 1000)
+    return statistics.median(samples)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--mocap", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "mocap")
@@ -153,6 +199,7 @@ def main() -> None:
     bench_training(cmu)
     bench_solve(cmu, held_out)
     naturalness(cmu)
+    bench_goals_and_tracking(cmu)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import numba
@@ -80,25 +81,30 @@ class Solution:
 class Goal:
     """What one target asks for besides its position (all optional)."""
 
-    frame: np.ndarray | None = None  # (3, 3) wanted end-effector frame
-    quaternion: np.ndarray | None = None  # (4,) the same, as given
+    quaternion: np.ndarray | None = None  # (4,) wanted end-effector orientation, w x y z
     orientation_weight: float = 1.0
     hint: np.ndarray | None = None  # (3,)
     hint_weight: float = 1.0
 
+    @cached_property
+    def frame(self) -> np.ndarray | None:
+        """The wanted end-effector frame as a 3×3 matrix (computed when a refinement needs it)."""
+        return None if self.quaternion is None else quaternion_frame(self.quaternion)
+
     @property
     def plain(self) -> bool:
         """Nothing but the position shapes the answer (a weight of 0 asks for nothing)."""
-        return (self.frame is None or self.orientation_weight == 0.0) and (self.hint is None or self.hint_weight == 0.0)
+        return (self.quaternion is None or self.orientation_weight == 0.0) and \
+            (self.hint is None or self.hint_weight == 0.0)
 
     @classmethod
     def of(cls, orientation=None, orientation_weight=1.0, hint=None, hint_weight=1.0,
            name: str = "orientation", hint_name: str = "hint") -> "Goal":
-        quaternion = None if orientation is None else unit_quaternion(orientation, name)
-        weights = (_weight(orientation_weight, f"{name}_weight"), _weight(hint_weight, f"{hint_name}_weight"))
         return cls(
-            None if quaternion is None else quaternion_frame(quaternion), quaternion, weights[0],
-            None if hint is None else _vector3(hint, hint_name), weights[1],
+            None if orientation is None else unit_quaternion(orientation, name),
+            _weight(orientation_weight, f"{name}_weight"),
+            None if hint is None else _vector3(hint, hint_name),
+            _weight(hint_weight, f"{hint_name}_weight"),
         )
 
 
@@ -378,8 +384,9 @@ def orientation_error(goal: Goal, orientation: np.ndarray) -> float | None:
     """Degrees between the wanted and the given end-effector orientation (None: none wanted)."""
     if goal.quaternion is None:
         return None
-    dot = min(1.0, abs(float(np.dot(goal.quaternion, orientation))))
-    return float(np.degrees(2.0 * np.arccos(dot)))
+    a, b = goal.quaternion.tolist(), orientation.tolist()
+    dot = min(1.0, abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]))
+    return math.degrees(2.0 * math.acos(dot))
 
 
 def unit_quaternion(value, name: str = "orientation") -> np.ndarray:
@@ -407,6 +414,8 @@ def unit_quaternion(value, name: str = "orientation") -> np.ndarray:
 
 
 def _weight(value, name: str) -> float:
+    if value == 1.0 and type(value) in (float, int):  # the default: no conversion to make
+        return 1.0
     try:
         weight = float(value)
     except (TypeError, ValueError):
