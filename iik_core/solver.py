@@ -384,9 +384,14 @@ def orientation_error(goal: Goal, orientation: np.ndarray) -> float | None:
     """Degrees between the wanted and the given end-effector orientation (None: none wanted)."""
     if goal.quaternion is None:
         return None
-    a, b = goal.quaternion.tolist(), orientation.tolist()
-    dot = min(1.0, abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]))
-    return math.degrees(2.0 * math.acos(dot))
+    (aw, ax, ay, az), (bw, bx, by, bz) = goal.quaternion.tolist(), orientation.tolist()
+    # The relative rotation conj(a)·b; atan2 of its parts keeps small angles exact (acos of a
+    # dot product near 1 does not).
+    w = aw * bw + ax * bx + ay * by + az * bz
+    x = aw * bx - ax * bw - ay * bz + az * by
+    y = aw * by + ax * bz - ay * bw - az * bx
+    z = aw * bz - ax * by + ay * bx - az * bw
+    return math.degrees(2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), abs(w)))
 
 
 def unit_quaternion(value, name: str = "orientation") -> np.ndarray:

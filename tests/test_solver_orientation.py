@@ -65,7 +65,7 @@ def test_refine_meets_position_and_orientation_inside_the_table(cmu_solver, cmu_
         wanted = true_orientation(cmu_model, clip.dofs[f])
         answer = cmu_solver.solve(clip.targets[f], refine=True, orientation=wanted)
         assert answer.error <= cmu_model.default_tolerance * (1 + 1e-9)
-        assert answer.orientation_error_deg == pytest.approx(angle_deg(answer.orientation, wanted), abs=1e-6)
+        assert answer.orientation_error_deg == pytest.approx(angle_deg(answer.orientation, wanted), abs=1e-4)
         assert cmu_model.ranges.contains(answer.dofs)
         met.append(answer.orientation_error_deg <= 1.0)
     assert np.mean(met) >= 0.95
