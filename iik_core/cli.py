@@ -301,7 +301,7 @@ def _models(args) -> int:
             problems.append(f"{path}: {err}")
             continue
         rows.append({
-            "id": model_id, "joints": meta["joints"], "end_effector": meta["end_effector"],
+            "id": model_id, "joints": meta["joints"], "end_effector": _end_effector_label(meta),
             "dof": sum(len(c) for c in meta["channels"]), "neurons": meta["audit"]["neurons"],
             "limb_length": meta["limb_length"], "path": str(path),
         })
@@ -317,6 +317,12 @@ def _models(args) -> int:
             print(f"{r['id']:<24} {r['dof']:>4} {r['neurons']:>8} {r['limb_length']:>12.4g}  "
                   f"{', '.join(r['joints'])} -> {r['end_effector']}")
     return 0
+
+
+def _end_effector_label(meta: dict) -> str:
+    """The end effector as the API reports it: a joint name, or ``LASTJOINT/end-site``."""
+    end = meta["end_effector"]
+    return f"{meta['joints'][-1]}/{END_SITE}" if end == END_SITE and meta.get("joints") else end
 
 
 # --- entry point --------------------------------------------------------------------------------

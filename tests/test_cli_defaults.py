@@ -103,6 +103,8 @@ def test_end_site_in_the_apis_form_is_accepted(tmp_path, deepmimic_clip):
     made = tmp_path / "b" / "deepmimic" / "right_leg.iikm"
     assert made.read_bytes() == (tmp_path / "a" / "deepmimic" / "right_leg.iikm").read_bytes()
     assert load_model(made).limb.end_effector_label == "right_ankle/end-site"
+    listing = iik("models", "--json", "--models-dir", tmp_path / "b", cwd=tmp_path)
+    assert json.loads(listing.stdout)["models"][0]["end_effector"] == "right_ankle/end-site"  # as the API says it
 
 
 def test_end_site_of_another_joint_and_unknown_end_effectors_are_explained(tmp_path, deepmimic_clip):
