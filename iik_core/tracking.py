@@ -25,9 +25,10 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    knee (a singular posture) the damping keeps a small move of the target a small move of the
    limb.
 
-5. **Walled off.** When the table keeps the stepped posture from the target (a kick's knee that
-   must fold from straight, say), the motion asks for another posture family: the frame takes
-   the natural goal, or the stateless answer when even the goal's family cannot reach.
+5. **Walled off.** When the table keeps the stepped posture from the target (a straight knee
+   stuck on its bound that must fold, say), the frame is solved from starts ever farther along
+   the way to the natural goal (``WAY_OUT``) and takes the first that reaches, else the goal
+   itself, else the stateless answer: the smallest change that reaches.
 6. **Re-routes spread over frames.** When a DOF sits on a bound of the table, reaching the next
    target can ask the other joints to re-route at once, and the knee or elbow then swings by
    several times the target's own travel. A frame whose inner joints would travel more than
@@ -65,6 +66,8 @@ CONTINUITY = 3.0  # weight of the posture distance to the previous answer in the
 PULL = 0.25  # share of the way to the natural goal taken per frame, before the rate cap
 INNER_TRAVEL = 1.2  # an inner joint may travel this many times the target's travel in one frame
 REROUTE = 1.25  # ... and a frame counts as a re-route only when it asks for this many times more
+UNPIN = 0.2  # share of its range a DOF stuck on a bound is moved inward when the table walls a frame off
+WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when the table walls a frame off
 
 
 @dataclass(frozen=True)
@@ -96,12 +99,9 @@ def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal:
     stepped = _step_toward(last, natural.dofs, PULL, rates.dof_step, scale, kin.lo, kin.hi)
     result = onto_target(stepped)  # step 4
     if result.error > tolerance:  # step 5
-        fresh = natural
-        if natural.error > tolerance:
-            neuron = solver.best_neuron(target, goal)
-            fresh = onto_target(_neuron_start(solver, neuron))
-        if fresh.error <= tolerance:
-            return TrackStep(fresh.dofs, fresh.positions, neuron, fresh.iterations + result.iterations)
+        fresh = _walled_off(solver, onto_target, last, result.dofs, natural, neuron, target, goal, tolerance)
+        if fresh is not None:
+            return fresh
     dofs, positions = result.dofs, result.positions
     if _at_bound(dofs, kin.lo, kin.hi):  # step 6
         limit = max(rates.inner_step, INNER_TRAVEL * travel)
@@ -109,6 +109,42 @@ def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal:
         if dofs is not result.dofs:
             dofs, positions = _reach_with_last_joint(kin, dofs, target, goal, tolerance, max_iterations, length)
     return TrackStep(dofs, positions, neuron, result.iterations)
+
+
+def _walled_off(solver: "Solver", onto_target, last, stuck, natural, neuron, target, goal,
+                tolerance) -> TrackStep | None:
+    """The nearest way out when the stepped posture cannot reach: starts ever farther along the
+    way to the natural goal (a straight knee stuck on its bound reaches once it has bent a
+    little), then the goal itself, then the stateless answer; None when nothing reaches."""
+    kin = solver.kinematics
+    # First the stuck posture with its DOFs on a bound moved inward (past a straight knee's
+    # singular point), then postures on the way to the natural goal.
+    starts = [_off_the_bounds(stuck, kin.lo, kin.hi, UNPIN)]
+    starts += [last + share * (natural.dofs - last) for share in WAY_OUT]
+    for start in starts:
+        tried = onto_target(start)
+        if tried.error <= tolerance:
+            return TrackStep(tried.dofs, tried.positions, neuron, tried.iterations)
+    if natural.error <= tolerance:
+        return TrackStep(natural.dofs, natural.positions, neuron, natural.iterations)
+    neuron = solver.best_neuron(target, goal)
+    fresh = onto_target(_neuron_start(solver, neuron))
+    if fresh.error <= tolerance:
+        return TrackStep(fresh.dofs, fresh.positions, neuron, fresh.iterations)
+    return None
+
+
+@numba.njit(cache=True)
+def _off_the_bounds(q, lo, hi, share):
+    """``q`` with every DOF that sits on a bound moved inward by ``share`` of its range."""
+    out = q.copy()
+    for c in range(q.shape[0]):
+        span = hi[c] - lo[c]
+        if q[c] >= hi[c] - 1e-6:
+            out[c] = hi[c] - share * span
+        elif q[c] <= lo[c] + 1e-6:
+            out[c] = lo[c] + share * span
+    return out
 
 
 def _neuron_start(solver: "Solver", neuron: int) -> np.ndarray:
