@@ -60,7 +60,8 @@ def serve(args: argparse.Namespace) -> int:
 
     registry = ModelRegistry.load(settings.models_dir)
     if not registry.entries:
-        log.warning("no model could be loaded from %s: the service will list none", settings.models_dir)
+        log.warning("no model could be loaded from %s: the service will list none (serve another directory "
+                    "with --models-dir DIR or IIK_MODELS_DIR)", settings.models_dir)
     log.info("iik serve: listening on http://%s:%d (%d worker%s); OpenAPI at /docs", _host_text(settings.host),
              port, settings.workers, "" if settings.workers == 1 else "s")
     if settings.workers == 1:

@@ -106,3 +106,12 @@ def test_bad_option_value_is_one_line(run_iik, test_models_dir):
 def test_unreachable_host_is_one_line(run_iik, test_models_dir):
     process = run_iik("serve", "--models-dir", str(test_models_dir), "--host", "203.0.113.7", "--port", "0")
     assert_one_line_error(process, "cannot listen on 203.0.113.7")
+
+
+def test_an_empty_models_directory_is_named_with_the_option(launch, tmp_path):
+    empty = tmp_path / "empty-models"
+    empty.mkdir()
+    server = launch(empty)
+    assert httpx.get(server.url + "/v1/models").json() == {"models": []}
+    line = next(line for line in server.log().splitlines() if "no model could be loaded" in line)
+    assert str(empty) in line and "--models-dir" in line
