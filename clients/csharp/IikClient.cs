@@ -79,7 +79,7 @@ namespace Iik
         public Quat Rotation;
     }
 
-    /// <summary>One posture, as the contract's Solution object; <see cref="Raw"/> keeps every field.</summary>
+    /// <summary>One posture, the API's Solution object; <see cref="Raw"/> keeps every field.</summary>
     public sealed class Solution
     {
         public double[] Dofs;
