@@ -212,9 +212,13 @@ namespace Iik
             return Solution.FromJson(await SendAsync(HttpMethod.Post, ModelPath(model) + "/solve", body, cancel));
         }
 
-        /// <summary>Many targets at once; <paramref name="sequence"/>: they are consecutive frames of one motion (one track).</summary>
+        /// <summary>
+        /// Many targets at once; <paramref name="sequence"/>: they are consecutive frames of one motion (one track).
+        /// <paramref name="orientations"/> and <paramref name="hints"/> hold one entry per target (null entries allowed).
+        /// </summary>
         public async Task<List<Solution>> SolveBatchAsync(string model, IList<Vec3> targets, SolveOptions options = null,
-                                                          bool sequence = false, CancellationToken cancel = default(CancellationToken))
+                                                          bool sequence = false, IList<Quat?> orientations = null, IList<Vec3?> hints = null,
+                                                          CancellationToken cancel = default(CancellationToken))
         {
             var list = new List<object>();
             foreach (var t in targets) list.Add(t.ToArray());
@@ -222,9 +226,11 @@ namespace Iik
             if (options != null)
             {
                 if (options.Orientation.HasValue || options.Hint.HasValue)
-                    throw new ArgumentException("a batch takes one orientation or hint per target: use SolveBatchAsync's orientations/hints lists");
+                    throw new ArgumentException("a batch takes one orientation or hint per target: pass the orientations or hints lists, not SolveOptions.Orientation or Hint");
                 options.WriteTo(body);
             }
+            if (orientations != null) body["orientations"] = PerTarget(orientations, targets.Count, "orientations", q => q.Value.ToArray());
+            if (hints != null) body["hints"] = PerTarget(hints, targets.Count, "hints", h => h.Value.ToArray());
             if (sequence) body["sequence"] = true;
             var answer = (Dictionary<string, object>)await SendAsync(HttpMethod.Post, ModelPath(model) + "/solve/batch", body, cancel);
             return ((List<object>)answer["solutions"]).ConvertAll(Solution.FromJson);
@@ -249,6 +255,15 @@ namespace Iik
             if (options != null) options.WriteTo(body);
             body.Remove("refine");
             return Solution.FromJson(await SendAsync(HttpMethod.Post, ModelPath(model) + "/refine", body, cancel));
+        }
+
+        static List<object> PerTarget<T>(IList<T?> items, int count, string name, Func<T?, double[]> convert) where T : struct
+        {
+            if (items.Count != count)
+                throw new ArgumentException(name + " must hold one entry per target: " + count + " targets, " + items.Count + " " + name);
+            var out_ = new List<object>();
+            foreach (var item in items) out_.Add(item.HasValue ? convert(item) : null);
+            return out_;
         }
 
         async Task<object> SendAsync(HttpMethod method, string path, Dictionary<string, object> body, CancellationToken cancel)

@@ -55,3 +55,10 @@ def test_bones_aimed_at_an_answer_reach_the_target(lines):
     [doc] = lines["pose"]
     np.testing.assert_allclose(doc["posed"], doc["wanted"], atol=1e-9)
     np.testing.assert_allclose(doc["posed"][-1], doc["target_world"], atol=1e-9 + doc["error"])
+
+
+def test_batch_with_orientations_and_hints(lines, plan, http):
+    [line] = lines["http_batch_6dof"]
+    body = {"targets": plan["targets"], "refine": True,
+            "orientations": [plan["orientation_case"]["orientation"], None, None], "hints": [None, [0, -7, 5], None]}
+    checks.same(line["answers"], checks.post(http, f"/v1/models/{plan['model']}/solve/batch", body)["solutions"], "6-DOF batch")

@@ -66,6 +66,10 @@ static class ClientCheck
             }
             var batch = await client.SolveBatchAsync(model, targets);
             Emit("http_batch", new Dictionary<string, object> { { "answers", batch.ConvertAll(b => (object)b.Raw) } });
+            var oc0 = (Dictionary<string, object>)plan["orientation_case"];
+            var sixDof = await client.SolveBatchAsync(model, targets, new SolveOptions { Refine = true },
+                orientations: new Quat?[] { Q(oc0["orientation"]), null, null }, hints: new Vec3?[] { null, new Vec3(0, -7, 5), null });
+            Emit("http_batch_6dof", new Dictionary<string, object> { { "answers", sixDof.ConvertAll(b => (object)b.Raw) } });
             var cands = await client.CandidatesAsync(model, targets[0], 4);
             Emit("http_candidates", new Dictionary<string, object> { { "answers", cands.ConvertAll(b => (object)b.Raw) } });
             var detail = await client.ModelAsync(model);
