@@ -87,8 +87,8 @@ def http(server):
         yield client
 
 
-@pytest.fixture(scope="session")
-def browser():
+@pytest.fixture(scope="module")  # not session: Playwright's sync API keeps an event loop running in
+def browser():                   # this thread, and later suites' asyncio.run() would fail beside it
     from playwright.sync_api import sync_playwright
 
     executable = chromium_path()
