@@ -67,6 +67,7 @@ class RefineResult:
     positions: np.ndarray
     error: float
     iterations: int
+    frame: np.ndarray | None = None  # the end-effector frame (3, 3), where the refinement had it
 
 
 def prepare_start(kin: Kinematics, limb: Limb, dofs: np.ndarray) -> np.ndarray:
@@ -515,19 +516,20 @@ def refine_dls(
 
     ``scale`` is the limb length (position errors are measured in it).
     """
-    q = np.array(start, dtype=np.float64)
-    t = np.asarray(target, dtype=np.float64)
+    q = np.array(start, dtype=np.float64)  # a copy: refined in place
+    t = target if type(target) is np.ndarray and target.dtype == np.float64 else np.asarray(target, dtype=np.float64)
     goal = _EYE if orientation is None else np.ascontiguousarray(orientation, dtype=np.float64)
     weight = 0.0 if orientation is None else (ORIENTATION_SCALE * float(orientation_weight)) ** 2
     pole = _ZERO3 if hint is None else np.ascontiguousarray(hint, dtype=np.float64)
     pull = 0.0 if hint is None else (HINT_SCALE * float(hint_weight)) ** 2
     positions = np.empty((kin.offsets.shape[0] + 1, 3))
+    frame = np.empty((3, 3))
     error, iterations = _refine_dls(
         kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi, q, t, goal,
         weight, pole, pull, float(tolerance), _ORIENTATION_TOLERANCE, int(max_iterations), float(scale),
-        positions,
+        positions, frame,
     )
-    return RefineResult(q, positions, float(error), int(iterations))
+    return RefineResult(q, positions, error, iterations, frame)
 
 
 def end_frames(kin: Kinematics, dofs: np.ndarray) -> np.ndarray:
@@ -743,7 +745,7 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
 
 @numba.njit(cache=True)
 def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight, tolerance,
-                orient_tolerance, max_iterations, scale, positions):
+                orient_tolerance, max_iterations, scale, positions, frame):
     dof = q.shape[0]
     n = offsets.shape[0]
     joint_of = np.empty(dof, dtype=np.int64)
@@ -751,7 +753,6 @@ def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, h
         for c in range(starts[j], starts[j + 1]):
             joint_of[c] = j
     u = np.empty((dof, 3))
-    frame = np.empty((3, 3))
     iterations = _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight,
                             tolerance, orient_tolerance, max_iterations, scale, positions, u, frame, joint_of)
     if (weight > 0.0 or hint_weight > 0.0) and _distance(positions[n], t) > tolerance and iterations < max_iterations:

@@ -290,13 +290,14 @@ class Solver:
               max_iterations: int | None = None) -> Solution:
         """One frame of a track: ``target`` answered from the caller's last answer ``previous``."""
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
-        step: TrackStep | None = track_step(self, _vector3(target), np.asarray(previous, dtype=np.float64),
+        target = _vector3(target)
+        step: TrackStep | None = track_step(self, target, np.asarray(previous, dtype=np.float64),
                                             goal, tolerance, max_iterations)
         if step is None:  # first frame after a jump: the stateless answer, tracked from here on
-            answer = self._solve(_vector3(target), goal, True, tolerance, max_iterations)
+            answer = self._solve(target, goal, True, tolerance, max_iterations)
             return dataclasses.replace(answer, tracked=True)
-        return self._assemble(step.dofs, step.positions, _vector3(target), goal, tolerance, step.neuron,
-                              step.iterations, tracked=True)
+        return self._assemble(step.dofs, step.positions, target, goal, tolerance, step.neuron,
+                              step.iterations, tracked=True, frame=step.frame)
 
     def check_dofs(self, dofs, name: str = "dofs") -> np.ndarray:
         dofs = np.asarray(dofs, dtype=np.float64)
@@ -367,13 +368,14 @@ class Solver:
         else:
             result = refine_dls(self.kinematics, start, target, tolerance, max_iterations, self.limb.limb_length,
                                 goal.frame, goal.orientation_weight, goal.hint, goal.hint_weight)
-        return self._assemble(result.dofs, result.positions, target, goal, tolerance, neuron, result.iterations)
+        return self._assemble(result.dofs, result.positions, target, goal, tolerance, neuron, result.iterations,
+                              frame=result.frame)
 
     def _assemble(self, dofs, positions, target, goal: Goal, tolerance, neuron, iterations,
-                  tracked: bool = False) -> Solution:
-        gap = positions[-1] - target
-        error = math.sqrt(gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2])
-        orientation = frame_quaternion(end_frames(self.kinematics, dofs))
+                  tracked: bool = False, frame: np.ndarray | None = None) -> Solution:
+        (px, py, pz), (tx, ty, tz) = positions[-1].tolist(), target.tolist()
+        error = math.sqrt((px - tx) ** 2 + (py - ty) ** 2 + (pz - tz) ** 2)
+        orientation = frame_quaternion(end_frames(self.kinematics, dofs) if frame is None else frame)
         return Solution(
             dofs, positions, joint_quaternions(self.kinematics, dofs), error, error <= tolerance, neuron, True,
             int(iterations), orientation, orientation_error(goal, orientation), tracked,

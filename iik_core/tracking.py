@@ -76,6 +76,7 @@ class TrackStep:
     positions: np.ndarray
     neuron: int
     iterations: int
+    frame: np.ndarray | None = None  # the end-effector frame, when known
 
 
 def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal: "Goal",
@@ -108,7 +109,8 @@ def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal:
         dofs, positions = _limit_inner_travel(kin, last, before, dofs, positions, limit)
         if dofs is not result.dofs:
             dofs, positions = _reach_with_last_joint(kin, dofs, target, goal, tolerance, max_iterations, length)
-    return TrackStep(dofs, positions, neuron, result.iterations)
+            return TrackStep(dofs, positions, neuron, result.iterations)
+    return TrackStep(dofs, positions, neuron, result.iterations, result.frame)
 
 
 def _walled_off(solver: "Solver", onto_target, last, stuck, natural, neuron, target, goal,
@@ -124,13 +126,13 @@ def _walled_off(solver: "Solver", onto_target, last, stuck, natural, neuron, tar
     for start in starts:
         tried = onto_target(start)
         if tried.error <= tolerance:
-            return TrackStep(tried.dofs, tried.positions, neuron, tried.iterations)
+            return TrackStep(tried.dofs, tried.positions, neuron, tried.iterations, tried.frame)
     if natural.error <= tolerance:
-        return TrackStep(natural.dofs, natural.positions, neuron, natural.iterations)
+        return TrackStep(natural.dofs, natural.positions, neuron, natural.iterations, natural.frame)
     neuron = solver.best_neuron(target, goal)
     fresh = onto_target(_neuron_start(solver, neuron))
     if fresh.error <= tolerance:
-        return TrackStep(fresh.dofs, fresh.positions, neuron, fresh.iterations)
+        return TrackStep(fresh.dofs, fresh.positions, neuron, fresh.iterations, fresh.frame)
     return None
 
 
