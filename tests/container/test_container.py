@@ -24,8 +24,9 @@ from iik_core.serialize import solution_to_dict
 from iik_core.solver import Solver
 
 SHIPPED = pod.PROJECT / "models"
-SHIPPED_IDS = ["cmu/left_arm", "cmu/left_leg", "cmu/right_arm", "cmu/right_leg",
-               "deepmimic/left_leg", "deepmimic/right_leg"]
+# Every model file the project ships (models/SKELETON/LIMB.iikm), as the image must serve them.
+SHIPPED_IDS = sorted(f"{p.parent.name}/{p.stem}" for p in SHIPPED.glob("*/*.iikm"))
+assert len(SHIPPED_IDS) >= 8, f"expected the shipped models under {SHIPPED}"
 IMAGE_MODELS_DIR = "/opt/iik/models"
 UID = 10001
 STOP_TIMEOUT = 10  # podman stop's grace period before SIGKILL (exit code 137)
