@@ -398,6 +398,8 @@ def orientation_error(goal: Goal, orientation: np.ndarray) -> float | None:
 
 def unit_quaternion(value, name: str = "orientation") -> np.ndarray:
     """A checked unit quaternion ``(w, x, y, z)``, renormalised; ValueError naming ``name``."""
+    if type(value) is np.ndarray and value.shape == (4,):
+        value = value.tolist()
     if type(value) in (list, tuple) and len(value) == 4 and all(type(v) in (float, int) for v in value):
         # Plain Python for the frequent case, as for targets: cheaper than numpy's checks.
         norm = math.sqrt(sum(v * v for v in value))
@@ -432,7 +434,7 @@ def _weight(value, name: str) -> float:
     return weight
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
                position_scale, orientation_scale, hint_scale, radius):
     """Per neuron: squared, scaled, weighted end-effector distance + orientation angle + hint
@@ -479,13 +481,13 @@ def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h,
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _lookup_kernel(points, dim, split, left, right, start, end, order, origin, cell, occupied, target):
     d2, i = nearest_in(points, dim, split, left, right, start, end, target)
     return order[i], np.sqrt(d2), contains_in(origin, cell, occupied, target)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def best_of(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
             position_scale, orientation_scale, hint_scale, radius, origin, cell, occupied):
     """The least-cost neuron of :func:`goal_costs`, its end-effector distance and the target's
@@ -498,6 +500,11 @@ def best_of(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, pr
 
 
 def _vector3(value, name: str = "a target") -> np.ndarray:
+    if type(value) is np.ndarray and value.shape == (3,) and value.dtype == np.float64:
+        x, y, z = value.tolist()  # Python floats: cheaper checks than numpy's for three numbers
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            raise ValueError(f"{name} must hold finite numbers")
+        return value
     if type(value) in (list, tuple) and len(value) == 3:
         # Plain Python checks: for a 3-list they cost a fraction of numpy's per-call overhead,
         # and this runs on every single-target request.
