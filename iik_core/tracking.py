@@ -44,19 +44,22 @@ posture). With an orientation, steps 2 and 4 meet it too (position first); with 
 prefers goals with the knee or elbow toward it and step 4 keeps it there.
 
 A track holds no state here: the caller (or the service's WebSocket track) passes the previous
-answer's DOFs with each frame.
+answer's DOFs with each frame. The whole frame is one compiled call (:func:`_track`): at
+tens of frames per second per limb and per client, the Python glue between the steps would
+cost more than the steps.
 """
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 
-from .refine import forward_positions, prepare_start, refine_dls
+from .costs import goal_costs
+from .refine import (
+    HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _forward, _prepare, _refine_dls,
+)
 
 if TYPE_CHECKING:  # the solver imports this module
     from .solver import Goal, Solver
@@ -76,85 +79,160 @@ class TrackStep:
     positions: np.ndarray
     neuron: int
     iterations: int
-    frame: np.ndarray | None = None  # the end-effector frame, when known
+    frame: np.ndarray  # the end-effector frame (3, 3)
+
+
+_WAY_OUT = np.array(WAY_OUT)
+_EYE = np.eye(3)
+_ZERO3 = np.zeros(3)
+_ZERO4 = np.zeros(4)
 
 
 def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal: "Goal",
                tolerance: float, max_iterations: int) -> TrackStep | None:
     """One tracked frame (see the module notes); None when the target jumped (re-seed)."""
-    kin, limb, rates = solver.kinematics, solver.limb, solver.model.motion_rates
-    length = limb.limb_length
-
-    def onto_target(start: np.ndarray):
-        return refine_dls(kin, start, target, tolerance, max_iterations, length, goal.frame,
-                          goal.orientation_weight, goal.hint, goal.hint_weight)
-
-    last = prepare_start(kin, limb, previous)
-    before = forward_positions(kin, last)
-    travel = _distance(target, before[-1])
-    if travel > TELEPORT * length:  # step 1
+    kin, limb, model = solver.kinematics, solver.limb, solver.model
+    rates = model.motion_rates
+    oriented = goal.quaternion is not None and goal.orientation_weight > 0.0
+    hinted = goal.hint is not None and goal.hint_weight > 0.0 and limb.n_joints >= 2
+    dof = limb.dof
+    dofs = np.empty(dof)
+    positions = np.empty((limb.n_joints + 1, 3))
+    frame = np.empty((3, 3))
+    neuron, iterations, status = _track(
+        kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi,
+        *solver._scan_args, *solver._cost_scales,
+        goal.quaternion if oriented else _ZERO4, goal.orientation_weight if oriented else 0.0,
+        goal.frame if oriented else _EYE, (ORIENTATION_SCALE * goal.orientation_weight) ** 2 if oriented else 0.0,
+        goal.hint if hinted else _ZERO3, goal.hint_weight if hinted else 0.0,
+        (HINT_SCALE * goal.hint_weight) ** 2 if hinted else 0.0,
+        rates.dof_step, rates.end_effector_step, rates.inner_step,
+        target, np.asarray(previous, dtype=np.float64), float(tolerance), int(max_iterations), limb.limb_length,
+        TELEPORT, CONTINUITY, PULL, INNER_TRAVEL, REROUTE, UNPIN, _WAY_OUT, _ORIENTATION_TOLERANCE,
+        dofs, positions, frame,
+    )
+    if status == 1:
         return None
-    neuron = solver.best_neuron(target, goal, last, CONTINUITY)  # step 2
-    natural = onto_target(_neuron_start(solver, neuron))
-    scale = max(1.0, travel / rates.end_effector_step)  # step 3
-    stepped = _step_toward(last, natural.dofs, PULL, rates.dof_step, scale, kin.lo, kin.hi)
-    result = onto_target(stepped)  # step 4
-    if result.error > tolerance:  # step 5
-        fresh = _walled_off(solver, onto_target, last, result.dofs, natural, neuron, target, goal, tolerance)
-        if fresh is not None:
-            return fresh
-    dofs, positions = result.dofs, result.positions
-    if _at_bound(dofs, kin.lo, kin.hi):  # step 6
-        limit = max(rates.inner_step, INNER_TRAVEL * travel)
-        dofs, positions = _limit_inner_travel(kin, last, before, dofs, positions, limit)
-        if dofs is not result.dofs:
-            dofs, positions = _reach_with_last_joint(kin, dofs, target, goal, tolerance, max_iterations, length)
-            return TrackStep(dofs, positions, neuron, result.iterations)
-    return TrackStep(dofs, positions, neuron, result.iterations, result.frame)
+    return TrackStep(dofs, positions, int(neuron), int(iterations), frame)
 
 
-def _walled_off(solver: "Solver", onto_target, last, stuck, natural, neuron, target, goal,
-                tolerance) -> TrackStep | None:
-    """The nearest way out when the stepped posture cannot reach: starts ever farther along the
-    way to the natural goal (a straight knee stuck on its bound reaches once it has bent a
-    little), then the goal itself, then the stateless answer; None when nothing reaches."""
-    kin = solver.kinematics
-    # First the stuck posture with its DOFs on a bound moved inward (past a straight knee's
-    # singular point), then postures on the way to the natural goal.
-    starts = [_off_the_bounds(stuck, kin.lo, kin.hi, UNPIN)]
-    starts += [last + share * (natural.dofs - last) for share in WAY_OUT]
-    for start in starts:
-        tried = onto_target(start)
-        if tried.error <= tolerance:
-            return TrackStep(tried.dofs, tried.positions, neuron, tried.iterations, tried.frame)
-    if natural.error <= tolerance:
-        return TrackStep(natural.dofs, natural.positions, neuron, natural.iterations, natural.frame)
-    neuron = solver.best_neuron(target, goal)
-    fresh = onto_target(_neuron_start(solver, neuron))
-    if fresh.error <= tolerance:
-        return TrackStep(fresh.dofs, fresh.positions, neuron, fresh.iterations, fresh.frame)
-    return None
+@numba.njit(cache=True, nogil=True)
+def _track(offsets, end_offset, axes, starts, lo, hi,
+           ee, orientations, inner, weights, position_scale, orientation_scale, hint_scale, radius,
+           goal_q, w_o, goal_frame, dls_weight, hint, w_h, hint_pull,
+           dof_step, ee_step, inner_step,
+           target, previous, tolerance, max_iterations, length,
+           teleport, continuity, pull, inner_travel, reroute, unpin, way_out, orient_tolerance,
+           out_dofs, out_positions, out_frame):
+    """Steps 1 to 6 of the module notes; returns ``(neuron, iterations, status)``, status 1 for
+    a jump (re-seed), else 0, the answer in the ``out_`` arrays."""
+    n = offsets.shape[0]
+    last = previous.copy()
+    _prepare(last, starts, lo, hi)
+    before = np.empty((n + 1, 3))
+    parents = np.empty((n, 3, 3))
+    _forward(last, offsets, end_offset, axes, starts, before, parents)
+    travel = np.sqrt(np.sum((target - before[n]) ** 2))
+    goals = (offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance,
+             orient_tolerance, max_iterations, length)
+    if travel > teleport * length:  # step 1
+        return -1, 0, 1
+
+    # step 2: the natural goal
+    costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, continuity,
+                       position_scale, orientation_scale, hint_scale, radius)
+    neuron = int(np.argmin(costs))
+    natural = np.empty_like(last)
+    natural_positions = np.empty((n + 1, 3))
+    natural_frame = np.empty((3, 3))
+    natural_error, used = _onto(goals, np.minimum(hi, np.maximum(lo, weights[neuron])), lo, hi, natural,
+                               natural_positions, natural_frame)
+    # step 3: a rate-limited step toward it
+    scale = max(1.0, travel / ee_step)
+    stepped = np.empty_like(last)
+    for c in range(last.shape[0]):
+        cap = dof_step[c] * scale
+        stepped[c] = min(hi[c], max(lo[c], last[c] + min(cap, max(-cap, pull * (natural[c] - last[c])))))
+    # step 4: exact again
+    error, more = _onto(goals, stepped, lo, hi, out_dofs, out_positions, out_frame)
+    used += more
+    if error > tolerance:  # step 5: walled off
+        trial = np.empty_like(last)
+        trial_positions = np.empty((n + 1, 3))
+        trial_frame = np.empty((3, 3))
+        for k in range(way_out.shape[0] + 1):
+            if k == 0:  # the stuck posture, its DOFs on a bound moved inward
+                start = out_dofs.copy()
+                for c in range(start.shape[0]):
+                    span = hi[c] - lo[c]
+                    if start[c] >= hi[c] - 1e-6:
+                        start[c] = hi[c] - unpin * span
+                    elif start[c] <= lo[c] + 1e-6:
+                        start[c] = lo[c] + unpin * span
+            else:  # postures on the way to the natural goal
+                start = last + way_out[k - 1] * (natural - last)
+            tried, more = _onto(goals, start, lo, hi, trial, trial_positions, trial_frame)
+            used += more
+            if tried <= tolerance:
+                out_dofs[:] = trial
+                out_positions[:] = trial_positions
+                out_frame[:] = trial_frame
+                return neuron, used, 0
+        if natural_error <= tolerance:
+            out_dofs[:] = natural
+            out_positions[:] = natural_positions
+            out_frame[:] = natural_frame
+            return neuron, used, 0
+        costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, 0.0,
+                           position_scale, orientation_scale, hint_scale, radius)
+        fresh_neuron = int(np.argmin(costs))
+        tried, more = _onto(goals, np.minimum(hi, np.maximum(lo, weights[fresh_neuron])), lo, hi, trial, trial_positions,
+                           trial_frame)
+        used += more
+        if tried <= tolerance:
+            out_dofs[:] = trial
+            out_positions[:] = trial_positions
+            out_frame[:] = trial_frame
+            return fresh_neuron, used, 0
+    # step 6: a re-route against a bound spread over frames
+    if n >= 2 and _at_bound(out_dofs, lo, hi):
+        limit = max(inner_step, inner_travel * travel)
+        if _inner_travel(out_positions, before) > reroute * limit:
+            goal = out_dofs.copy()
+            probe = np.empty_like(last)
+            probe_positions = np.empty((n + 1, 3))
+            low, high = 0.0, 1.0  # share of the way from last to goal: low keeps within the limit
+            for _ in range(16):
+                mid = 0.5 * (low + high)
+                probe[:] = last + mid * (goal - last)
+                _forward(probe, offsets, end_offset, axes, starts, probe_positions, parents)
+                if _inner_travel(probe_positions, before) <= limit:
+                    low = mid
+                else:
+                    high = mid
+            kept = last + low * (goal - last)
+            # the last joint alone closes what it can of the gap: it moves no inner joint
+            first = starts[n - 1]
+            frozen_lo, frozen_hi = kept.copy(), kept.copy()
+            frozen_lo[first:] = lo[first:]
+            frozen_hi[first:] = hi[first:]
+            error, more = _onto(goals, kept, frozen_lo, frozen_hi, out_dofs, out_positions, out_frame)
+            used += more
+    return neuron, used, 0
 
 
-@numba.njit(cache=True)
-def _off_the_bounds(q, lo, hi, share):
-    """``q`` with every DOF that sits on a bound moved inward by ``share`` of its range."""
-    out = q.copy()
-    for c in range(q.shape[0]):
-        span = hi[c] - lo[c]
-        if q[c] >= hi[c] - 1e-6:
-            out[c] = hi[c] - share * span
-        elif q[c] <= lo[c] + 1e-6:
-            out[c] = lo[c] + share * span
-    return out
+@numba.njit(cache=True, nogil=True)
+def _onto(goals, start, lo, hi, q, positions, frame):
+    """Damped least squares from ``start`` onto the frame's goals, into ``q``, ``positions`` and
+    ``frame``; ``(error, iterations)``."""
+    offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance, \
+        orient_tolerance, max_iterations, length = goals
+    q[:] = start
+    return _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, target, goal_frame, dls_weight, hint, hint_pull,
+                       tolerance, orient_tolerance, max_iterations, length, positions, frame)
 
 
-def _neuron_start(solver: "Solver", neuron: int) -> np.ndarray:
-    kin = solver.kinematics
-    return np.clip(solver.model.posture_map.weights[neuron], kin.lo, kin.hi)
-
-
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _at_bound(q, lo, hi):
     """Whether a DOF with a range of its own sits on a bound of the table."""
     for c in range(q.shape[0]):
@@ -163,17 +241,7 @@ def _at_bound(q, lo, hi):
     return False
 
 
-@numba.njit(cache=True)
-def _step_toward(last, natural, pull, dof_step, scale, lo, hi):
-    """``last`` moved a share ``pull`` toward ``natural``, each DOF by at most ``dof_step × scale``."""
-    out = np.empty_like(last)
-    for c in range(last.shape[0]):
-        cap = dof_step[c] * scale
-        out[c] = min(hi[c], max(lo[c], last[c] + min(cap, max(-cap, pull * (natural[c] - last[c])))))
-    return out
-
-
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _inner_travel(positions, before):
     """The largest distance an inner joint moved between two postures' positions."""
     most = 0.0
@@ -183,44 +251,3 @@ def _inner_travel(positions, before):
             d += (positions[j, i] - before[j, i]) ** 2
         most = max(most, d)
     return np.sqrt(most)
-
-
-def _distance(a: np.ndarray, b: np.ndarray) -> float:
-    return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
-
-
-def _limit_inner_travel(kin, last: np.ndarray, before: np.ndarray, dofs: np.ndarray, positions: np.ndarray,
-                        limit: float):
-    """The posture moved back toward ``last`` until no inner joint travels farther than ``limit``.
-
-    Where the table stops a joint, reaching the next target can ask the others to re-route at
-    once: the knee or elbow then swings by several times the end effector's own travel. Such a
-    frame takes part of the way now and the rest over the next frames (the end effector lags a
-    little there) rather than popping.
-    """
-    def within(p: np.ndarray) -> bool:
-        return _inner_travel(p, before) <= limit
-
-    if kin.offsets.shape[0] < 2 or _inner_travel(positions, before) <= REROUTE * limit:
-        return dofs, positions  # an ordinary frame: fast motion, not a re-route
-    low, high = 0.0, 1.0  # share of the way from last to dofs: low satisfies the limit
-    for _ in range(16):
-        mid = 0.5 * (low + high)
-        if within(forward_positions(kin, last + mid * (dofs - last))):
-            low = mid
-        else:
-            high = mid
-    kept = last + low * (dofs - last)
-    return kept, forward_positions(kin, kept)
-
-
-def _reach_with_last_joint(kin, dofs: np.ndarray, target: np.ndarray, goal: "Goal", tolerance: float,
-                           max_iterations: int, length: float):
-    """Close what a limited frame left of the gap with the last joint alone, which moves no inner
-    joint: its other DOFs are frozen by giving them an empty range."""
-    first = int(kin.joint_start[-2])
-    lo, hi = dofs.copy(), dofs.copy()
-    lo[first:], hi[first:] = kin.lo[first:], kin.hi[first:]
-    frozen = dataclasses.replace(kin, lo=lo, hi=hi)
-    result = refine_dls(frozen, dofs, target, tolerance, max_iterations, length, goal.frame, goal.orientation_weight, goal.hint, goal.hint_weight)
-    return result.dofs, result.positions

@@ -1,0 +1,57 @@
+"""The combined cost of a posture-map neuron for a target with an orientation, a hint and a
+previous posture (see :mod:`.solver`'s notes): one compiled scan over the whole map, used by
+the solver's lookups and by tracking.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+HINT_DISTANCE_SCALE = 0.1  # share of the hint's distance from the first joint
+
+
+@numba.njit(cache=True, nogil=True)
+def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
+               position_scale, orientation_scale, hint_scale, radius):
+    """Per neuron: squared, scaled, weighted end-effector distance + orientation angle + hint
+    angle (+ posture distance to ``previous``)."""
+    n = ee.shape[0]
+    out = np.empty(n)
+    # The hint is judged about the axis from the first joint (the origin) to the target.
+    axis_norm = np.sqrt(target[0] ** 2 + target[1] ** 2 + target[2] ** 2)
+    use_hint = w_h > 0.0 and axis_norm > 1e-12
+    a = target / max(axis_norm, 1e-300)
+    h = hint - (hint[0] * a[0] + hint[1] * a[1] + hint[2] * a[2]) * a
+    h_norm = np.sqrt(h[0] ** 2 + h[1] ** 2 + h[2] ** 2)
+    use_hint = use_hint and h_norm > 1e-12
+    hint_distance2 = max(hint[0] ** 2 + hint[1] ** 2 + hint[2] ** 2, 1e-300)
+    for i in range(n):
+        d2 = (ee[i, 0] - target[0]) ** 2 + (ee[i, 1] - target[1]) ** 2 + (ee[i, 2] - target[2]) ** 2
+        cost = d2 / (position_scale * position_scale)
+        if w_o > 0.0:
+            # 4 sin²(θ/2) = 4 (1 - cos²(θ/2)): the squared angle θ² for small angles, monotonic
+            # up to half a turn, and no arccos per neuron.
+            dot = (orientations[i, 0] * goal_q[0] + orientations[i, 1] * goal_q[1]
+                   + orientations[i, 2] * goal_q[2] + orientations[i, 3] * goal_q[3])
+            cost += w_o * 4.0 * (1.0 - min(1.0, dot * dot)) / (orientation_scale * orientation_scale)
+        if use_hint:
+            k0, k1, k2 = inner[i, 0], inner[i, 1], inner[i, 2]
+            along = k0 * a[0] + k1 * a[1] + k2 * a[2]
+            k0, k1, k2 = k0 - along * a[0], k1 - along * a[1], k2 - along * a[2]
+            k_norm = np.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
+            if k_norm > 1e-12:
+                # 2 (1 - cos φ): φ² for small angles, monotonic up to half a turn
+                c = (k0 * h[0] + k1 * h[1] + k2 * h[2]) / (k_norm * h_norm)
+                cost += w_h * 2.0 * (1.0 - c) / (hint_scale * hint_scale)
+            # The knee's distance to the hint relative to the hint's own distance: strong for a
+            # hint where the knee can be, fading for a pole far out (there only the side counts).
+            r2 = ((inner[i, 0] - hint[0]) ** 2 + (inner[i, 1] - hint[1]) ** 2
+                  + (inner[i, 2] - hint[2]) ** 2) / hint_distance2
+            cost += w_h * r2 / (HINT_DISTANCE_SCALE * HINT_DISTANCE_SCALE)
+        if w_c > 0.0:
+            p2 = 0.0
+            for c in range(weights.shape[1]):
+                p2 += (weights[i, c] - previous[c]) ** 2
+            cost += w_c * p2 / (radius * radius)
+        out[i] = cost
+    return out
