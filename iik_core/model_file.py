@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import stat
 import struct
 import tempfile
 from pathlib import Path
@@ -78,10 +79,15 @@ def encode_model(model: IKModel) -> bytes:
     return body + hashlib.sha256(body).digest()
 
 
-def load_model(path: str | Path) -> IKModel:
+def load_model(path: str | Path, max_bytes: int | None = None) -> IKModel:
+    """The model in ``path``: a regular file of at most ``max_bytes`` (when given).
+
+    A FIFO or a device would block or never end, and a huge file would be read whole before
+    its checksum could refuse it: both are refused before a byte is read.
+    """
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        raw = _read_regular(path, max_bytes)
     except OSError as err:
         raise ModelFileError(f"{path}: cannot read ({err.strerror or err})") from None
     try:
@@ -90,6 +96,21 @@ def load_model(path: str | Path) -> IKModel:
         raise ModelFileError(f"{path}: {err}") from None
     except (KeyError, TypeError, ValueError, IndexError) as err:
         raise ModelFileError(f"{path}: inconsistent model contents ({err})") from None
+
+
+def _read_regular(path: Path, max_bytes: int | None) -> bytes:
+    # Opened without blocking (a FIFO would wait for a writer), then checked on the open file.
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise ModelFileError(f"{path}: not a regular file")
+        if max_bytes is not None and info.st_size > max_bytes:
+            raise ModelFileError(f"{path}: {info.st_size:,} bytes, over the {max_bytes:,}-byte limit on model files")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            return f.read()
+    finally:
+        os.close(fd)
 
 
 def read_metadata(path: str | Path) -> dict:
@@ -131,6 +152,9 @@ def decode_model(raw: bytes) -> IKModel:
             raise ModelFileError(f"array {name!r} lies outside the file")
         array = np.frombuffer(data[start : start + size], dtype=np.dtype(entry["dtype"]))
         arrays[name] = array.reshape(entry["shape"]).copy()
+        if arrays[name].dtype.kind in "fc" and not np.isfinite(arrays[name]).all():
+            # A checksum proves the file is whole, not that what was saved was sane.
+            raise ModelFileError(f"array {name!r} holds NaN or infinite values")
     return _model_of(header["metadata"], arrays)
 
 

@@ -93,7 +93,7 @@ def _build(points: np.ndarray, leaf_size: int):
                    as_int(start), as_int(end))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def nearest_in(points, dim, split, left, right, start, end, t):
     """Squared distance and tree-order index of the point nearest ``t`` (compiled callers)."""
     best, best_i = np.inf, 0
@@ -120,7 +120,7 @@ def nearest_in(points, dim, split, left, right, start, end, t):
     return best, best_i
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _nearest_batch(points, dim, split, left, right, start, end, targets):
     m = targets.shape[0]
     d2 = np.empty(m)
@@ -130,7 +130,7 @@ def _nearest_batch(points, dim, split, left, right, start, end, targets):
     return d2, index
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _within(points, dim, split, left, right, start, end, t, r2):
     found = []
     nodes = np.empty(_STACK, dtype=np.int64)

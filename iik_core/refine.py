@@ -78,7 +78,7 @@ def prepare_start(kin: Kinematics, limb: Limb, dofs: np.ndarray) -> np.ndarray:
     return q
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _prepare(q, starts, lo, hi):
     for j in range(starts.shape[0] - 1):
         first, last = starts[j], starts[j + 1]
@@ -138,7 +138,7 @@ def refine_ccd(
 # --- compiled kernels --------------------------------------------------------------------------
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _mm(a, b):
     """3×3 product without BLAS (the matrices are tiny; a library call costs more than the math)."""
     out = np.empty((3, 3))
@@ -148,7 +148,7 @@ def _mm(a, b):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _mtm(a, b):
     """``a.T @ b`` for 3×3."""
     out = np.empty((3, 3))
@@ -158,7 +158,7 @@ def _mtm(a, b):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _mv(a, v):
     out = np.empty(3)
     for i in range(3):
@@ -166,7 +166,7 @@ def _mv(a, v):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _cross(a, b):
     out = np.empty(3)
     out[0] = a[1] * b[2] - a[2] * b[1]
@@ -175,12 +175,12 @@ def _cross(a, b):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _turn(m, axis, angle_rad):
     """``m @ R_axis(angle)`` in place: only two columns change."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
@@ -191,7 +191,7 @@ def _turn(m, axis, angle_rad):
         m[i, k] = -s * mj + c * mk
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _identity():
     out = np.zeros((3, 3))
     out[0, 0] = 1.0
@@ -200,7 +200,7 @@ def _identity():
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _local(q, axes, first, last):
     out = _identity()
     for c in range(first, last):
@@ -208,7 +208,7 @@ def _local(q, axes, first, last):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _forward(q, offsets, end_offset, axes, starts, positions, parents):
     """Positions into ``positions``; ``parents[j]`` = global frame of joint j's parent."""
     n = offsets.shape[0]
@@ -224,12 +224,12 @@ def _forward(q, offsets, end_offset, axes, starts, positions, parents):
     positions[n] = positions[n - 1] + _mv(frame, end_offset)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _distance(a, b):
     return np.sqrt(np.sum((a - b) ** 2))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _rodrigues(u, angle):
     c, s = np.cos(angle), np.sin(angle)
     out = np.empty((3, 3))
@@ -246,7 +246,7 @@ def _rodrigues(u, angle):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _to_euler_near(m, axes, first, reference):
     """Tait-Bryan angles of ``m`` for the joint's three axes, the branch nearest ``reference``."""
     i, j, k = axes[first], axes[first + 1], axes[first + 2]
@@ -264,7 +264,7 @@ def _to_euler_near(m, axes, first, reference):
     return one
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _inside(v, lo, hi, first):
     for n in range(v.shape[0]):
         if v[n] < lo[first + n] or v[n] > hi[first + n]:
@@ -272,7 +272,7 @@ def _inside(v, lo, hi, first):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _ccd_ball(q, j, offsets, end_offset, axes, starts, lo, hi, t, positions, parents, halvings):
     """One CCD step on a joint with three channels."""
     first = starts[j]
@@ -301,7 +301,7 @@ def _ccd_ball(q, j, offsets, end_offset, axes, starts, lo, hi, t, positions, par
     _keep_clamped(q, first, 3, candidate, offsets, end_offset, axes, starts, lo, hi, t, positions, parents)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _ccd_hinge(q, j, offsets, end_offset, axes, starts, lo, hi, t, positions, parents, halvings):
     """CCD on a joint with one or two channels: each channel about its own current axis."""
     first, last = starts[j], starts[j + 1]
@@ -330,7 +330,7 @@ def _ccd_hinge(q, j, offsets, end_offset, axes, starts, lo, hi, t, positions, pa
         _forward(q, offsets, end_offset, axes, starts, positions, parents)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _keep_clamped(q, first, count, candidate, offsets, end_offset, axes, starts, lo, hi, t, positions, parents):
     before = _distance(positions[-1], t)
     saved = q[first : first + count].copy()
@@ -342,7 +342,7 @@ def _keep_clamped(q, first, count, candidate, offsets, end_offset, axes, starts,
         _forward(q, offsets, end_offset, axes, starts, positions, parents)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _ccd_sweep(q, offsets, end_offset, axes, starts, lo, hi, t, positions, parents, halvings):
     for j in range(offsets.shape[0] - 1, -1, -1):
         if starts[j + 1] - starts[j] == 3:
@@ -352,7 +352,7 @@ def _ccd_sweep(q, offsets, end_offset, axes, starts, lo, hi, t, positions, paren
         _forward(q, offsets, end_offset, axes, starts, positions, parents)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _jacobian(q, axes, starts, positions, parents):
     """d(end effector)/d(channel) in units per degree, ``(3, dof)``."""
     dof = q.shape[0]
@@ -365,7 +365,7 @@ def _jacobian(q, axes, starts, positions, parents):
     return jac
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _solve3(m, v):
     """``m⁻¹ v`` for a symmetric positive definite 3×3 ``m`` (cofactors)."""
     c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
@@ -385,7 +385,7 @@ def _solve3(m, v):
     return _mv(inv, v) / det
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _polish(q, offsets, end_offset, axes, starts, lo, hi, t, positions, parents, damping):
     """One projected damped-least-squares step; returns the new damping, or -1 when nothing helps."""
     before = _distance(positions[-1], t)
@@ -416,7 +416,7 @@ def _polish(q, offsets, end_offset, axes, starts, lo, hi, t, positions, parents,
     return -1.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _refine(offsets, end_offset, axes, starts, lo, hi, q, t, tolerance, max_iterations, halvings, polish, positions):
     parents = np.empty((offsets.shape[0], 3, 3))
     _forward(q, offsets, end_offset, axes, starts, positions, parents)
@@ -444,7 +444,7 @@ def joint_quaternions(kin: Kinematics, dofs: np.ndarray) -> np.ndarray:
     return _quaternions(np.asarray(dofs, dtype=np.float64), kin.channel_axis, kin.joint_start)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _quaternions(q, axes, starts):
     n = starts.shape[0] - 1
     out = np.zeros((n, 4))
@@ -542,7 +542,7 @@ def end_frames(kin: Kinematics, dofs: np.ndarray) -> np.ndarray:
     return frame
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _forward_axes(q, offsets, end_offset, axes, starts, positions, u, end_frame):
     """Positions, each channel's limb-space rotation axis ``u[c]`` and the last joint's frame."""
     n = offsets.shape[0]
@@ -562,7 +562,7 @@ def _forward_axes(q, offsets, end_offset, axes, starts, positions, u, end_frame)
     end_frame[:, :] = frame
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def rotation_vector(m):
     """The rotation vector (axis × angle, radians) of a 3×3 rotation matrix."""
     c = min(1.0, max(-1.0, (m[0, 0] + m[1, 1] + m[2, 2] - 1.0) * 0.5))
@@ -589,7 +589,7 @@ def rotation_vector(m):
     return axis * angle
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, scale, e, tangent):
     """Stacked error: position (limb lengths), weighted orientation (radians), then the weighted
     hint error: the arc (limb lengths) by which the first inner joint must swing about the
@@ -624,7 +624,7 @@ def _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, sc
     return _dot(e, e)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _cholesky_solve(m, b):
     """``m⁻¹ b`` for a small symmetric positive definite ``m`` (overwritten)."""
     n = b.shape[0]
@@ -653,7 +653,7 @@ def _cholesky_solve(m, b):
     return x
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight, tolerance,
                orient_tolerance, max_iterations, scale, positions, u, frame, joint_of):
     """Levenberg-Marquardt iterations until position and orientation are met or no step helps;
@@ -743,7 +743,7 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
     return iterations
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight, tolerance,
                 orient_tolerance, max_iterations, scale, positions, frame):
     dof = q.shape[0]
@@ -768,7 +768,7 @@ def frame_quaternion(m: np.ndarray) -> np.ndarray:
     return _frame_quaternion(np.ascontiguousarray(m, dtype=np.float64))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _frame_quaternion(m):
     # Shepperd's method: divide by the largest of the four candidate denominators.
     out = np.empty(4)

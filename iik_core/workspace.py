@@ -55,7 +55,7 @@ class Workspace:
         return inside & hit
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def contains_in(origin, cell, occupied, point):
     """Whether ``point`` lies in an occupied voxel (compiled callers)."""
     index = np.empty(3, dtype=np.int64)

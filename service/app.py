@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import sys
 
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
@@ -16,7 +17,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
 
-from . import __version__
+from . import __version__, connections, metrics, openapi, process, work
 from .errors import ApiError, field_path
 from .registry import ModelRegistry
 from .routes import docs, health, models, solve, stream, viewer
@@ -34,16 +35,21 @@ or arrays of them."""
 def create_app(settings: Settings, registry: ModelRegistry | None = None) -> FastAPI:
     """The service for ``settings``; loads the models unless a ``registry`` is given."""
     if registry is None:
-        registry = ModelRegistry.load(settings.models_dir)
+        registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
     # FastAPI's own /docs and /redoc load their scripts from a CDN: ours are served offline.
     app = FastAPI(title="iik pose service", version=__version__, description=DESCRIPTION,
                   docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.registry = registry
+    app.state.pool = work.new_pool(settings.compute_threads)
+    connections.configure(settings)
+    metrics.MODELS_LOADED.set(len(registry.entries))
+    _share_the_interpreter()
     # The compute routes first: routes are matched in order, and they are the hot path.
     for router in (solve.router, stream.router, models.router, health.router, viewer.router, docs.router):
         app.include_router(router)
     _install_error_handlers(app)
+    openapi.install(app, registry)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=list(settings.cors_origins), allow_methods=["GET", "POST"],
@@ -69,18 +75,30 @@ def _tune_garbage_collector() -> None:
     gc.set_threshold(50_000, 20, 10)
 
 
+def _share_the_interpreter() -> None:
+    """Hand the interpreter to the event loop more often than every 5 ms (Python's default).
+
+    Heavy work runs on threads; between its kernels (which release the GIL) it runs Python,
+    and a thread that holds the GIL keeps the event loop waiting up to the switch interval.
+    At 1 ms a 90 Hz client's frame (11.1 ms) is never held up by more than a millisecond.
+    """
+    sys.setswitchinterval(0.001)
+
+
 def app_from_env() -> FastAPI:
     """Factory for ``uvicorn --factory`` and ``iik serve --workers N``: settings from ``IIK_*``.
 
     The parent process of ``iik serve`` has logged every model already, so workers log only
     their one-line summary.
     """
+    process.die_with_parent()
     settings = Settings.from_env()
-    return create_app(settings, ModelRegistry.load(settings.models_dir, announce=False))
+    return create_app(settings, ModelRegistry.load(settings.models_dir, settings.max_model_bytes, announce=False))
 
 
 def _install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ApiError, _api_error)
+    app.add_exception_handler(work.ClientGone, _client_gone)
     app.add_exception_handler(RequestValidationError, _request_validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(Exception, _unexpected_error)
@@ -94,7 +112,24 @@ def _json_error(status: int, code: str, message: str, headers: dict | None = Non
 async def _api_error(request: Request, exc: ApiError) -> Response:
     # A refused body may not have been read: closing lets the client start clean.
     headers = {"Connection": "close"} if exc.status == 413 else None
+    if exc.headers:
+        headers = {**(headers or {}), **exc.headers}
+    _count_failure(request, exc.status, exc.code)
     return _json_error(exc.status, exc.code, exc.message, headers, exc.fields)
+
+
+def _count_failure(request: Request, status: int, code: str | None = None) -> None:
+    if code in ("too_much_work", "deadline_exceeded"):
+        metrics.refused(code)
+    params = request.scope.get("path_params") or {}
+    route = request.scope.get("route")
+    if route is not None and "skeleton" in params and getattr(route, "methods", None) == {"POST"}:
+        metrics.failed(route.path.rsplit("}/", 1)[-1], f"{params['skeleton']}/{params['limb']}", status)
+
+
+async def _client_gone(request: Request, exc: work.ClientGone) -> Response:
+    # Nobody reads this answer: the client disconnected while its work was computed.
+    return _json_error(400, "client_disconnected", "the client went away before its answer was ready")
 
 
 async def _request_validation_error(request: Request, exc: RequestValidationError) -> Response:

@@ -10,7 +10,6 @@ socket and each loads the models from their files.
 from __future__ import annotations
 
 import argparse
-import copy
 import errno
 import inspect
 import logging
@@ -20,11 +19,14 @@ import socket
 from pathlib import Path
 
 import uvicorn
-from uvicorn.config import LOGGING_CONFIG, WS_PROTOCOLS
+from uvicorn.config import WS_PROTOCOLS
 from uvicorn.supervisors import Multiprocess
 
 from iik_core.cli import UsageError
 
+from . import process
+from .connections import GuardedH11Protocol, raise_fd_limit
+from .logs import log_config
 from .settings import Settings, SettingsError
 
 log = logging.getLogger("iik.service")
@@ -53,12 +55,13 @@ def serve(args: argparse.Namespace) -> int:
     if not settings.models_dir.is_dir():
         raise UsageError(f"models directory {settings.models_dir} does not exist (set --models-dir or IIK_MODELS_DIR)")
     logging.config.dictConfig(log_config(settings))
+    raise_fd_limit()  # the workers inherit it
     sock = bind(settings.host, settings.port)
     port = sock.getsockname()[1]
     from .app import create_app  # imported late: `iik --help` need not load the web stack
     from .registry import ModelRegistry
 
-    registry = ModelRegistry.load(settings.models_dir)
+    registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
     if not registry.entries:
         log.warning("no model could be loaded from %s: the service will list none (serve another directory "
                     "with --models-dir DIR or IIK_MODELS_DIR)", settings.models_dir)
@@ -111,11 +114,18 @@ def uvicorn_config(settings: Settings, app) -> uvicorn.Config:
         ws_per_message_deflate=False,
         lifespan="off",
         server_header=False,
+        # Connections bounded (see service/connections.py): header and body timeouts, idle
+        # connections closed after an answer, at most max_connections open (503 past it).
+        http=GuardedH11Protocol,
+        timeout_keep_alive=settings.idle_timeout,
+        limit_concurrency=settings.max_connections,
+        timeout_graceful_shutdown=settings.shutdown_timeout,
     )
 
 
 def _run_single(settings: Settings, app, sock: socket.socket) -> int:
     server = uvicorn.Server(uvicorn_config(settings, app))
+    process.exit_cleanly_on_sigterm()
     server.run(sockets=[sock])
     return 0 if server.started else 1
 
@@ -123,34 +133,13 @@ def _run_single(settings: Settings, app, sock: socket.socket) -> int:
 def _run_workers(settings: Settings, sock: socket.socket) -> int:
     # The workers are new interpreters: they rebuild these settings from the environment.
     os.environ.update(settings.to_env())
+    process.mark_master()
     config = uvicorn_config(settings, APP_FACTORY)
     if "target" in inspect.signature(Multiprocess).parameters:  # older uvicorn releases
         Multiprocess(config, target=uvicorn.Server(config).run, sockets=[sock]).run()
     else:
         Multiprocess(config, sockets=[sock]).run()
     return 0
-
-
-def log_config(settings: Settings) -> dict:
-    """uvicorn's logging set-up plus our ``iik`` logger on the same handler.
-
-    Without the access log, uvicorn's per-connection WebSocket lines are dropped as well: with
-    many rigs reconnecting they are access logging by another name.
-    """
-    config = copy.deepcopy(LOGGING_CONFIG)
-    config["loggers"]["iik"] = {"handlers": ["default"], "level": settings.log_level.upper(), "propagate": False}
-    if not settings.access_log:
-        config.setdefault("filters", {})["quiet_connections"] = {"()": QuietConnections}
-        config["loggers"]["uvicorn.error"]["filters"] = ["quiet_connections"]
-    return config
-
-
-class QuietConnections(logging.Filter):
-    """Drops uvicorn's one-line-per-WebSocket-connection messages."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        message = record.msg if isinstance(record.msg, str) else ""
-        return not (message.startswith('%s - "WebSocket') or message in ("connection open", "connection closed"))
 
 
 def _host_text(host: str) -> str:

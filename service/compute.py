@@ -11,8 +11,9 @@ a target far outside the limb's reach gets a ``warnings`` entry (a world-space o
 target is the usual cause, and it would otherwise be only a silent ``reachable: false``).
 
 Work that could hold the event loop for more than about a millisecond (big batches, long
-refinements, large candidate searches) is run in the thread pool instead, so one heavy request
-does not delay the answers of every other connection.
+refinements, large candidate searches) is run on the heavy-work threads instead (see
+:mod:`.work`), so one heavy request does not delay the answers of every other connection; a
+batch is computed in chunks, between which its deadline and its client are checked.
 """
 from __future__ import annotations
 
@@ -22,19 +23,21 @@ from collections.abc import Callable
 from itertools import chain
 
 import numpy as np
-from starlette.concurrency import run_in_threadpool
-
 from iik_core.serialize import batch_to_dicts, solution_to_dict
 from iik_core.solver import DEFAULT_MAX_ITERATIONS
 
+from . import codec
 from .bodies import PlainSolve
 from .errors import ApiError
 from .registry import FAR_FACTOR, ModelEntry
 from .schemas import MAX_MAGNITUDE, BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
+from .work import Ticket, offload
 
 # Rough cost units (one unrefined solve or one refinement iteration ≈ 1–5 µs each). Above
 # this, the work goes to a thread. A default single refine (≤ 100 iterations) stays inline.
 INLINE_WORK = 600
+# Work units per chunk of a batch: ~5-70 ms of computing between two checks of its ticket.
+CHUNK_WORK = 20_000
 
 
 # --- solve ---------------------------------------------------------------------------------------
@@ -74,7 +77,7 @@ def _neuron_answer(entry: ModelEntry, target) -> dict:
 
 # --- batch -----------------------------------------------------------------------------------
 
-def solve_batch(entry: ModelEntry, req: BatchRequest) -> dict:
+def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = None) -> dict:
     count = len(req.targets)
     orientations = _per_target(req.orientations, "orientations", count)
     hints = _per_target(req.hints, "hints", count)
@@ -89,13 +92,23 @@ def solve_batch(entry: ModelEntry, req: BatchRequest) -> dict:
     targets = scale.points(_stack(req.targets), "targets")
     if hints is not None:
         hints = [scale.point(h, f"hints[{i}]") for i, h in enumerate(hints)]
-    batch = entry.solver.solve_batch(
-        targets, req.refine, scale.distance(req.tolerance), req.max_iterations,
-        orientations=orientations, hints=hints, orientation_weight=req.orientation_weight,
-        hint_weight=req.hint_weight, sequence=req.sequence, previous=previous,
-    )
-    solutions = batch_to_dicts(entry.limb, batch)
-    if req.sequence and previous is None:
+    first_untracked = req.sequence and previous is None
+    solutions = []
+    step = max(1, CHUNK_WORK // max(1, work_of(req) // count))
+    for start in range(0, count, step):
+        if ticket is not None:
+            ticket.check()
+        part = slice(start, start + step)
+        batch = entry.solver.solve_batch(
+            targets[part], req.refine, scale.distance(req.tolerance), req.max_iterations,
+            orientations=orientations and orientations[part], hints=hints and hints[part],
+            orientation_weight=req.orientation_weight, hint_weight=req.hint_weight,
+            sequence=req.sequence, previous=previous,
+        )
+        solutions += batch_to_dicts(entry.limb, batch)
+        if req.sequence:  # the next chunk moves on from this one's last frame, as one track
+            previous = batch.dofs[-1]
+    if first_untracked:
         # The contract's "first frame untracked": it is the stateless answer (the batch's one
         # tracked flag covers the frames after it).
         solutions[0]["tracked"] = False
@@ -271,30 +284,41 @@ def work_of(req) -> int:
     return count * iterations
 
 
-def guarded(operation: Callable, entry: ModelEntry, req) -> dict:
-    """``operation(entry, req)``, with the core's ValueError reported as a 422.
+def guarded(operation: Callable, entry: ModelEntry, req, *extra) -> dict:
+    """``operation(entry, req, *extra)``, with the core's ValueError reported as a 422.
 
     The core refuses shapes and values it cannot use; the schemas catch those first, this
     keeps any that slip through a client error rather than a 500.
     """
     try:
-        return operation(entry, req)
+        return operation(entry, req, *extra)
     except ValueError as err:
         raise ApiError(422, "invalid_request", (str(err).splitlines() or ["invalid request"])[0][:300]) from None
 
 
-def run_timed(operation: Callable, entry: ModelEntry, req) -> tuple[dict, float]:
-    """The answer and the seconds it took to compute and assemble it."""
+def encoded_timed(operation: Callable, entry: ModelEntry, req, *extra) -> tuple[bytes, float]:
+    """The encoded answer and the seconds it took to compute and assemble it (not to encode)."""
     start = time.perf_counter()
-    result = guarded(operation, entry, req)
-    return result, time.perf_counter() - start
+    result = guarded(operation, entry, req, *extra)
+    seconds = time.perf_counter() - start
+    return codec.dumps(result), seconds
 
 
-async def run(operation: Callable, entry: ModelEntry, req) -> tuple[dict, float]:
-    """Run inline or, when heavy, in the thread pool; returns (answer, compute seconds)."""
-    if work_of(req) <= INLINE_WORK:
-        return run_timed(operation, entry, req)
-    return await run_in_threadpool(run_timed, operation, entry, req)
+async def run(operation: Callable, call) -> tuple[bytes, float]:
+    """Answer a compute route's ``call`` inline or, when heavy, on the heavy-work threads
+    (stopped at its deadline or when its client disconnects); returns (JSON, compute seconds)."""
+    if call.work <= INLINE_WORK:
+        return encoded_timed(operation, call.entry, call.req)
+    request = call.request
+    settings = request.app.state.settings
+    entry, req = call.entry, call.req
+    chunked = operation is solve_batch
+
+    def job(ticket: Ticket) -> tuple[bytes, float]:
+        ticket.check()  # it may have waited for a thread past its deadline
+        return encoded_timed(operation, entry, req, ticket) if chunked else encoded_timed(operation, entry, req)
+
+    return await offload(request.app.state.pool, job, Ticket(settings.request_timeout), request.receive)
 
 
 def _stack(targets: list[list[float]]) -> np.ndarray:

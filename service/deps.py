@@ -6,18 +6,19 @@ request alone (no sub-dependencies): on the hot path each resolved dependency co
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Annotated, Generic, TypeVar
 
 from fastapi import Depends
 from pydantic import BaseModel
 from starlette.requests import HTTPConnection, Request
 
-from .bodies import check_batch_size, decode, read_body, validate
+from .bodies import PlainSolve, check_batch_size, decode, read_body, validate
+from .compute import work_of
 from .errors import unknown_model
 from .registry import ModelEntry, ModelRegistry
 from .schemas import BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
 from .settings import Settings
+from .work import Ticket, offload, too_much_work
 
 Body = TypeVar("Body", bound=BaseModel)
 
@@ -48,28 +49,52 @@ async def get_model(request: Request) -> ModelEntry:
 ModelDep = Annotated[ModelEntry, Depends(get_model)]
 
 
-@dataclass(frozen=True)
 class Call(Generic[Body]):
-    """What a compute route needs: the model it asked for and its validated body."""
+    """What a compute route needs: the model it asked for, its validated body, the body's
+    estimated work and the request (for heavy work: its app and its disconnect).
 
-    entry: ModelEntry
-    req: Body
+    A plain slotted class rather than a dataclass: one is built per request on the hot path.
+    """
+
+    __slots__ = ("entry", "req", "work", "request")
+
+    def __init__(self, entry: ModelEntry, req: Body, work: int, request: Request) -> None:
+        self.entry, self.req, self.work, self.request = entry, req, work, request
+
+
+# Bodies larger than this are parsed and validated on a heavy-work thread: a megabyte of JSON,
+# or 200,000 keys, would otherwise hold every other connection up while it is read.
+OFFLOAD_BYTES = 64 * 1024
 
 
 def compute_call(schema: type[BaseModel]):
-    """One dependency per compute route: the model (404 first), then the body read and validated.
+    """One dependency per compute route: the model (404 first), then the body read and validated,
+    then its work against the budget (413 ``too_much_work`` before any is done).
 
     A single dependency rather than two: on the hot path each one FastAPI resolves costs
     ~25 µs, about what solving a target costs.
     """
 
+    def parse(raw: bytes, settings: Settings):
+        data = decode(raw)
+        if schema is BatchRequest:
+            check_batch_size(data, settings.batch_limit)
+        return validate(schema, data)
+
     async def resolve(request: Request) -> Call:
         entry = await get_model(request)
         settings = request.app.state.settings
-        data = decode(await read_body(request, settings.max_body_bytes))
-        if schema is BatchRequest:
-            check_batch_size(data, settings.batch_limit)
-        return Call(entry, validate(schema, data))
+        raw = await read_body(request, settings.max_body_bytes)
+        if len(raw) <= OFFLOAD_BYTES:
+            req = parse(raw, settings)
+        else:
+            req = await offload(request.app.state.pool, lambda _: parse(raw, settings), Ticket(settings.request_timeout))
+        if type(req) is PlainSolve:  # the frame-rate case: one unit of work
+            return Call(entry, req, 1, request)
+        work = work_of(req)
+        if work > settings.work_budget:
+            raise too_much_work(work, settings.work_budget)
+        return Call(entry, req, work, request)
 
     resolve.__name__ = f"resolve_{schema.__name__}"
     return Depends(resolve)

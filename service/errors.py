@@ -18,12 +18,14 @@ MAX_FIELDS_REPORTED = 5
 class ApiError(Exception):
     """A request the service refuses; ``status`` is its HTTP status."""
 
-    def __init__(self, status: int, code: str, message: str, fields: list[dict] | None = None) -> None:
+    def __init__(self, status: int, code: str, message: str, fields: list[dict] | None = None,
+                 headers: dict[str, str] | None = None) -> None:
         super().__init__(message)
         self.status = status
         self.code = code
         self.message = message
         self.fields = fields
+        self.headers = headers  # HTTP only (e.g. Allow on a 405)
 
     def detail(self) -> dict:
         out = {"code": self.code, "message": self.message}

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +26,7 @@ from iik_core.model_file import EXTENSION, ModelFileError, load_model
 from iik_core.serialize import batch_to_dicts, model_detail, model_summary
 from iik_core.solver import BatchSolution, Solver
 
-from . import codec
+from . import codec, metrics
 
 log = logging.getLogger("iik.service")
 
@@ -77,12 +78,13 @@ class ModelRegistry:
     listing_json: bytes = b'{"models":[]}'
 
     @classmethod
-    def load(cls, models_dir: str | Path, announce: bool = True) -> "ModelRegistry":
-        """Load every model under ``models_dir``; ``announce`` logs one line per model."""
+    def load(cls, models_dir: str | Path, max_bytes: int | None = None, announce: bool = True) -> "ModelRegistry":
+        """Load every model under ``models_dir`` (files of at most ``max_bytes``); ``announce``
+        logs one line per model."""
         registry = cls(Path(models_dir))
         started = time.perf_counter()
-        for path in sorted(Path(models_dir).rglob(f"*{EXTENSION}")):
-            registry._add(path)
+        for path in _model_files(Path(models_dir)):
+            registry._add(path, max_bytes)
         registry.listing_json = codec.dumps({"models": [e.summary for e in registry.entries.values()]})
         registry._report(time.perf_counter() - started, announce)
         return registry
@@ -94,13 +96,13 @@ class ModelRegistry:
     def ids(self) -> list[str]:
         return list(self.entries)
 
-    def _add(self, path: Path) -> None:
+    def _add(self, path: Path, max_bytes: int | None) -> None:
         model_id, problem = _id_of(self.models_dir, path)
         if problem:
             self._skip(path, problem)
             return
         try:
-            model = load_model(path)
+            model = load_model(path, max_bytes)
         except ModelFileError as err:
             # The message already starts with the path.
             self._skip(path, str(err).removeprefix(f"{path}: "))
@@ -121,6 +123,7 @@ class ModelRegistry:
 
     def _skip(self, path: Path, reason: str) -> None:
         self.skipped.append(Skipped(path, reason))
+        metrics.MODEL_LOAD_FAILURES.inc()
         log.warning("skipped model file %s: %s", path, reason)
 
     def _report(self, seconds: float, announce: bool) -> None:
@@ -131,6 +134,20 @@ class ModelRegistry:
                          entry.id, s["dof"], s["neurons"], s["limb_length"], entry.path)
         log.info("%d model(s) ready from %s in %.1f s, %d file(s) skipped",
                  len(self.entries), self.models_dir, seconds, len(self.skipped))
+
+
+def _model_files(models_dir: Path) -> list[Path]:
+    """Every ``*.iikm`` under ``models_dir``, sorted; a folder that cannot be listed is
+    logged (its models would otherwise be missing without a word)."""
+
+    def unreadable(err: OSError) -> None:
+        where = err.filename or models_dir
+        log.warning("cannot read the folder %s: %s; the models in it are not served", where, err.strerror or err)
+
+    found = []
+    for folder, _, names in os.walk(models_dir, onerror=unreadable):
+        found += [Path(folder) / name for name in names if name.endswith(EXTENSION)]
+    return sorted(found)
 
 
 def _id_of(models_dir: Path, path: Path) -> tuple[str, str | None]:

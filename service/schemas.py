@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from typing import Annotated
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 from pydantic_core import PydanticCustomError
 
 # Coordinates far beyond any limb only overflow distances into infinity; refusing them keeps
@@ -39,10 +39,19 @@ def _unit_quaternion(value: list[float]) -> list[float]:
     return value
 
 
+def _whole_number(value):
+    # JSON Schema's "integer" is any number with no fractional part: 50.0 is one, as the
+    # OpenAPI promises; 50.5, true and "50" stay refused by the strict check after this.
+    if type(value) is float and value.is_integer() and abs(value) <= 2 ** 53:
+        return int(value)
+    return value
+
+
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_MAGNITUDE, le=MAX_MAGNITUDE)]
 Vector3 = Annotated[list[Number], Field(min_length=3, max_length=3, description="limb-space x, y, z")]
 Distance = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=MAX_MAGNITUDE)]
-Iterations = Annotated[int, Field(strict=True, ge=0, le=MAX_ITERATIONS)]
+Iterations = Annotated[int, Field(strict=True, ge=0, le=MAX_ITERATIONS), BeforeValidator(_whole_number)]
+CandidateCount = Annotated[int, Field(strict=True, ge=1, le=MAX_CANDIDATES), BeforeValidator(_whole_number)]
 Quaternion = Annotated[list[Number], AfterValidator(_unit_quaternion), Field(
     description="unit quaternion w, x, y, z (|norm - 1| <= 0.001)", json_schema_extra={"minItems": 4, "maxItems": 4})]
 Weight = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=1)]
@@ -104,12 +113,14 @@ class BatchRequest(BaseModel):
          "orientations": [ORIENTATION_EXAMPLE, None], "hints": [None, HINT_EXAMPLE]},
     ]})
 
-    targets: list[Vector3] = Field(description="at most the batch limit (default 10,000) targets")
+    targets: list[Vector3] = Field(description="at most the batch limit (default 10,000) targets; more is 413",
+                                   examples=[[TARGET_EXAMPLE, [0.0, -15.0, 3.0]]])
     refine: bool = False
     tolerance: Distance | None = None
     max_iterations: Iterations | None = None
     sequence: bool = Field(False, description="the targets are consecutive frames of one motion, answered as one "
-                                              "track (the first frame untracked, or tracked from previous)")
+                                              "track (the first frame untracked, or tracked from previous)",
+                           examples=[True])
     previous: Dofs | None = Field(None, description="with sequence: the dofs the first frame moves on from",
                                   examples=[PREVIOUS_EXAMPLE])
     orientations: list[Quaternion | None] | None = Field(
@@ -128,7 +139,7 @@ class CandidatesRequest(BaseModel):
     ]})
 
     target: Vector3
-    max_candidates: Annotated[int, Field(strict=True, ge=1, le=MAX_CANDIDATES)] = 8
+    max_candidates: CandidateCount = 8
     max_distance: Distance | None = Field(None, description="end-effector radius (default 0.05 × limb length)")
     orientation: Quaternion | None = _ORIENTATION
     orientation_weight: Weight = _ORIENTATION_WEIGHT

@@ -23,6 +23,8 @@ MIB = 1024 * 1024
 SHIPPED_MODELS_DIR = cli.SHIPPED_MODELS_DIR
 
 LogLevel = Literal["critical", "error", "warning", "info", "debug"]
+LogFormat = Literal["text", "json"]
+Seconds = Annotated[float, Field(gt=0, le=3600)]
 
 
 class SettingsError(ValueError):
@@ -51,7 +53,24 @@ class Settings(BaseModel):
     )
     cors_origins: tuple[str, ...] = Field((), description="allowed CORS origins (empty: no CORS)")
     log_level: LogLevel = "info"
+    log_format: LogFormat = Field("text", description="text lines, or one JSON object per line")
     access_log: bool = Field(False, description="log one line per request (costs throughput)")
+    # Heavy work (see service/work.py).
+    work_budget: Annotated[int, Field(ge=1)] = Field(
+        1_000_000, description="most work units one request (or WebSocket message) may ask for: refined "
+                               "targets × iterations, plain targets, 20 × candidates; over it, 413 too_much_work")
+    request_timeout: Seconds = Field(10.0, description="seconds a request's computation may take before it is "
+                                                       "stopped (503 deadline_exceeded)")
+    compute_threads: Annotated[int, Field(ge=1, le=64)] = Field(2, description="threads per worker for heavy work")
+    # Connections (see service/connections.py).
+    max_connections: Annotated[int, Field(ge=16)] = Field(
+        4096, description="open connections per worker; past it idle ones are closed, then requests get 503")
+    idle_timeout: Seconds = Field(5.0, description="seconds a kept-alive connection may wait for its next request")
+    header_timeout: Seconds = Field(10.0, description="seconds a connection may take to send a request's headers")
+    body_timeout: Seconds = Field(30.0, description="seconds a request may take to send its whole body")
+    shutdown_timeout: Seconds = Field(10.0, description="seconds a graceful shutdown waits for requests in flight")
+    # Models (see service/registry.py).
+    max_model_bytes: Annotated[int, Field(ge=1024)] = Field(256 * MIB, description="largest model file loaded")
 
     @field_validator("cors_origins", mode="before")
     @classmethod
@@ -61,7 +80,7 @@ class Settings(BaseModel):
             return tuple(part.strip() for part in value.split(",") if part.strip())
         return value
 
-    @field_validator("log_level", mode="before")
+    @field_validator("log_level", "log_format", mode="before")
     @classmethod
     def _lower_level(cls, value):
         return value.lower() if isinstance(value, str) else value

@@ -110,7 +110,7 @@ async def other_model_paths(rest: str, request: Request) -> Response:
     if registry.get(model_id) is not None:
         if operation in OPERATIONS:
             raise ApiError(405, "method_not_allowed", f"{request.method} is not allowed on {request.url.path[:200]}; "
-                           f"use {OPERATIONS[operation]}")
+                           f"use {OPERATIONS[operation]}", headers={"Allow": OPERATIONS[operation]})
         raise ApiError(404, "not_found", f"no route {request.method} {request.url.path[:200]}")
     # The model part is what precedes a known operation (``right_leg`` in ``right_leg/solve``).
     for suffix in sorted(OPERATIONS, key=len, reverse=True):

@@ -10,7 +10,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from fastapi.responses import Response
 
-from .. import codec, compute
+from .. import compute, metrics
 from ..deps import BatchCall, CandidatesCall, RefineCall, SolveCall
 from ..schemas import (
     BatchRequest, Candidates, CandidatesRequest, RefineRequest, Solution, Solutions, SolveRequest,
@@ -21,8 +21,8 @@ router = APIRouter(prefix="/v1/models/{skeleton}/{limb}", tags=["solve"])
 _ERRORS = error_responses(404, 413, 422)
 
 
-def timed_json(body: dict, seconds: float) -> Response:
-    return Response(codec.dumps(body), media_type="application/json",
+def timed_json(body: bytes, seconds: float) -> Response:
+    return Response(body, media_type="application/json",
                     headers={"Server-Timing": f"solve;dur={seconds * 1000:.3f}"})
 
 
@@ -33,7 +33,8 @@ def timed_json(body: dict, seconds: float) -> Response:
                          "with `limb_length` in your character's units. A target far outside the limb's reach "
                          "gets a `warnings` entry.")
 async def solve(call: SolveCall) -> Response:
-    body, seconds = await compute.run(compute.solve, call.entry, call.req)
+    body, seconds = await compute.run(compute.solve, call)
+    metrics.answered("solve", call.entry.id, seconds)
     return timed_json(body, seconds)
 
 
@@ -42,19 +43,22 @@ async def solve(call: SolveCall) -> Response:
              description="`sequence: true` answers the targets as consecutive frames of one motion (one track); "
                          "`orientations` and `hints` hold one entry (or null) per target.")
 async def solve_batch(call: BatchCall) -> Response:
-    body, seconds = await compute.run(compute.solve_batch, call.entry, call.req)
+    body, seconds = await compute.run(compute.solve_batch, call)
+    metrics.answered("solve/batch", call.entry.id, seconds)
     return timed_json(body, seconds)
 
 
 @router.post("/candidates", response_model=Candidates, responses=_ERRORS,
              openapi_extra=request_body_doc(CandidatesRequest), summary="Distinct postures reaching a target")
 async def candidates(call: CandidatesCall) -> Response:
-    body, seconds = await compute.run(compute.candidates, call.entry, call.req)
+    body, seconds = await compute.run(compute.candidates, call)
+    metrics.answered("candidates", call.entry.id, seconds)
     return timed_json(body, seconds)
 
 
 @router.post("/refine", response_model=Solution, responses=_ERRORS, openapi_extra=request_body_doc(RefineRequest),
              summary="Refine a given posture onto a target")
 async def refine(call: RefineCall) -> Response:
-    body, seconds = await compute.run(compute.refine, call.entry, call.req)
+    body, seconds = await compute.run(compute.refine, call)
+    metrics.answered("refine", call.entry.id, seconds)
     return timed_json(body, seconds)

@@ -16,24 +16,30 @@ hard limit (4× that) close the connection with code 1009.
 """
 from __future__ import annotations
 
+import asyncio
 import logging
+import time
 
 from fastapi import APIRouter, WebSocket
-from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
-from .. import codec, compute
+from .. import codec, compute, metrics
 from ..bodies import check_batch_size, decode, validate
-from ..deps import RegistryDep, SettingsDep
+from ..deps import OFFLOAD_BYTES, RegistryDep, SettingsDep
 from ..errors import ApiError, describe, unknown_model
 from ..registry import ModelRegistry
 from ..settings import Settings
 from ..tracks import TrackTable, parse_track
+from ..work import ClientGone, Ticket, submit, too_much_work
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("iik.service")
 
 _ENVELOPE = ("id", "op", "model")
+# An id is echoed in its answer: one that could not be (nested past the encoder's depth), or
+# that would make every answer huge, is refused (the answer's id is then null).
+MAX_ID_CHARACTERS = 256
+MAX_ID_BYTES = 1024
 
 
 class Job:
@@ -62,37 +68,71 @@ class Job:
             except Exception:  # a bug, not the client's fault: logged, answered, connection kept
                 log.exception("internal error answering a stream request (model %s)", self.entry.id)
                 self.error = ApiError(500, "internal_error", "the service failed to answer; the error has been logged")
+        metrics.ws_error(self.error.code)
         return {"id": self.id, "error": self.error.detail()}
 
 
 class Session:
-    """Turns one connection's messages into answers (encoded JSON text)."""
+    """Turns one connection's messages into answers (encoded JSON text).
 
-    def __init__(self, registry: ModelRegistry, settings: Settings) -> None:
+    With a ``websocket``, heavy work watches it: a message that arrives meanwhile waits in
+    :attr:`incoming` for its turn, a disconnect stops the work.
+    """
+
+    def __init__(self, registry: ModelRegistry, settings: Settings, pool=None, websocket: WebSocket | None = None):
         self.registry = registry
         self.settings = settings
         self.tracks = TrackTable()
+        self.pool = pool
+        self.websocket = websocket
+        self.incoming: asyncio.Future | None = None
+
+    async def receive(self) -> dict:
+        if self.incoming is not None:
+            incoming, self.incoming = self.incoming, None
+            return await incoming
+        return await self.websocket.receive()
 
     async def reply(self, text: str) -> bytes:
-        if len(text) > self.settings.ws_max_message_bytes:
+        limit = self.settings.ws_max_message_bytes
+        # Characters first (bytes are at least as many); UTF-8 bytes only when they could differ.
+        size = len(text) if len(text) > limit or 4 * len(text) <= limit else len(text.encode("utf-8", "replace"))
+        if size > limit:
             return _error(None, ApiError(
-                413, "message_too_large",
-                f"the message has {len(text)} characters; the limit is {self.settings.ws_max_message_bytes}"))
+                413, "message_too_large", f"the message has {size} bytes or more; the limit is {limit}"))
+        if size > OFFLOAD_BYTES and self.pool is not None:
+            parsed = await self._offload(lambda ticket: self.parse(text))
+        else:
+            parsed = self.parse(text)
+        if isinstance(parsed, bytes):  # an error answer already
+            return parsed
+        if type(parsed) is list:
+            return codec.dumps(await self._answer_all(parsed))
+        if parsed.work <= compute.INLINE_WORK:  # the common case: answer right here
+            return codec.dumps(parsed.answer())
+        return codec.dumps(await self._offload(lambda ticket: parsed.answer()))
+
+    def parse(self, text: str) -> Job | list[Job] | bytes:
+        """The message's jobs, or the encoded error answer of a message that has none."""
         try:
             data = decode(text, "the message")
         except ApiError as err:
             return _error(None, err)
-        if type(data) is list:
-            try:
-                check_batch_size(data, self.settings.batch_limit, "message")
-            except ApiError as err:
-                return _error(None, err)
-            jobs = [self.prepare(item) for item in data]
-            return codec.dumps(await _answer_all(jobs))
-        job = self.prepare(data)
-        if job.work <= compute.INLINE_WORK:  # the common case: answer right here
-            return codec.dumps(job.answer())
-        return codec.dumps(await run_in_threadpool(job.answer))
+        if type(data) is not list:
+            job = self.prepare(data)
+            if job.work > self.settings.work_budget:
+                job = Job(job.id, error=too_much_work(job.work, self.settings.work_budget))
+            return job
+        try:
+            check_batch_size(data, self.settings.batch_limit, "message")
+        except ApiError as err:
+            return _error(None, err)
+        jobs = [self.prepare(item) for item in data]
+        total = sum(job.work for job in jobs)
+        if total > self.settings.work_budget:
+            refused = too_much_work(total, self.settings.work_budget, f"the message's {len(jobs)} requests")
+            jobs = [Job(job.id, error=job.error or refused) for job in jobs]
+        return jobs
 
     def prepare(self, item) -> Job:
         """Validate one request object; problems become an error job with whatever id it has."""
@@ -100,6 +140,11 @@ class Session:
             return Job(None, error=ApiError(
                 422, "invalid_request", "a request must be a JSON object with id, op and model"))
         request_id = item.get("id")
+        if type(request_id) is not int and (type(request_id) is not str or len(request_id) > MAX_ID_CHARACTERS):
+            problem = _id_problem(request_id)
+            if problem is not None:
+                return Job(None, error=ApiError(422, "invalid_request", f"id: {problem}",
+                                                [{"field": "id", "message": problem}]))
         op, model_id = item.get("op"), item.get("model")
         if type(op) is not str or op not in compute.OPERATIONS:  # a list or object is not hashable
             known = ", ".join(compute.OPERATIONS)
@@ -120,7 +165,41 @@ class Session:
         if track is not None:
             operation = self.tracks.frame(*track)
             work = max(work, compute.DEFAULT_MAX_ITERATIONS)  # a track's frame is always refined
+        metrics.ws_request(op, model_id)
         return Job(request_id, operation, entry, req, work)
+
+    async def _answer_all(self, jobs: list[Job]) -> list[dict]:
+        if sum(job.work for job in jobs) <= compute.INLINE_WORK or self.pool is None:
+            return [job.answer() for job in jobs]
+
+        def answer_all(ticket: Ticket) -> list[dict]:
+            answers = []
+            for job in jobs:
+                try:
+                    ticket.check()
+                except ApiError as err:  # the deadline: the rest are answered with it
+                    job.error = job.error or err
+                answers.append(job.answer())
+            return answers
+
+        return await self._offload(answer_all)
+
+    async def _offload(self, fn):
+        """``fn(ticket)`` on the heavy-work threads, stopped if the client disconnects meanwhile."""
+        ticket = Ticket(self.settings.request_timeout)
+        future = submit(self.pool, fn, ticket)
+        if self.websocket is None:
+            return await future
+        if self.incoming is None:
+            self.incoming = asyncio.ensure_future(self.websocket.receive())
+        try:
+            done, _ = await asyncio.wait((future, self.incoming), return_when=asyncio.FIRST_COMPLETED)
+            if future not in done and self.incoming.result()["type"] == "websocket.disconnect":
+                raise ClientGone()
+            return await future  # a message that came meanwhile waits in self.incoming
+        except BaseException:
+            ticket.cancel()
+            raise
 
 
 def _no_track(op: str, fields: dict) -> None:
@@ -130,27 +209,35 @@ def _no_track(op: str, fields: dict) -> None:
                        [{"field": field, "message": f"only a solve request can name a track, not {op}"}])
 
 
-async def _answer_all(jobs: list[Job]) -> list[dict]:
-    if sum(job.work for job in jobs) <= compute.INLINE_WORK:
-        return [job.answer() for job in jobs]
-    return await run_in_threadpool(lambda: [job.answer() for job in jobs])
-
-
 @router.websocket("/v1/stream")
 async def stream(websocket: WebSocket, registry: RegistryDep, settings: SettingsDep) -> None:
     await websocket.accept()
-    session = Session(registry, settings)
+    session = Session(registry, settings, websocket.app.state.pool, websocket)
+    metrics.WS_OPEN.inc()
+    metrics.WS_OPENED.inc()
+    tracks = 0
     try:
         while True:
-            message = await websocket.receive()
+            message = await session.receive()
             if message["type"] == "websocket.disconnect":
                 return
+            started = time.perf_counter()
             text = _text_of(message)
             reply = await session.reply(text) if text is not None else _error(
                 None, ApiError(422, "invalid_message", "binary frames must hold UTF-8 JSON text"))
+            metrics.WS_MESSAGES.inc()
+            metrics.WS_SECONDS.observe(time.perf_counter() - started)
+            if len(session.tracks) != tracks:
+                metrics.TRACKS.inc(len(session.tracks) - tracks)
+                tracks = len(session.tracks)
             await websocket.send({"type": "websocket.send", "text": reply.decode()})
-    except (WebSocketDisconnect, OSError):
+    except (ClientGone, WebSocketDisconnect, OSError):
         return  # the client left while we were answering
+    finally:
+        metrics.WS_OPEN.dec()
+        metrics.TRACKS.dec(tracks)
+        if session.incoming is not None:
+            session.incoming.cancel()
 
 
 def _text_of(message: dict) -> str | None:
@@ -164,7 +251,19 @@ def _text_of(message: dict) -> str | None:
         return None
 
 
+def _id_problem(value) -> str | None:
+    """Why an id cannot be echoed, or None (only for ids other than ints and short strings)."""
+    try:
+        size = len(codec.dumps(value))
+    except TypeError:  # orjson's JSONEncodeError: nested deeper than it encodes
+        return "is nested too deeply to be echoed; use a number or a short string"
+    if size > MAX_ID_BYTES:
+        return f"is {size} bytes of JSON, over the {MAX_ID_BYTES} an id may have; use a number or a short string"
+    return None
+
+
 def _error(request_id, err: ApiError) -> bytes:
+    metrics.ws_error(err.code)
     return codec.dumps({"id": request_id, "error": err.detail()})
 
 
