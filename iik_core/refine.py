@@ -696,8 +696,21 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
                 jac[6, c] = hint_root_weight * _dot(tangent, swing) * per_degree / scale
                 for i in range(3):
                     jac[7 + i, c] = hint_root_weight * HINT_DISTANCE_WEIGHT * swing[i] * per_degree / reach
-        gradient = jac.T @ e
-        normal = jac.T @ jac
+        # JᵀJ and Jᵀe by hand over the rows in use: for these sizes a BLAS call costs more than the sums.
+        rows = 10 if hint_weight > 0.0 else (6 if weight > 0.0 else 3)
+        gradient = np.zeros(dof)
+        normal = np.empty((dof, dof))
+        for a in range(dof):
+            g = 0.0
+            for r in range(rows):
+                g += jac[r, a] * e[r]
+            gradient[a] = g
+            for b in range(a, dof):
+                v = 0.0
+                for r in range(rows):
+                    v += jac[r, a] * jac[r, b]
+                normal[a, b] = v
+                normal[b, a] = v
         free = np.ones(dof, dtype=np.bool_)
         for c in range(dof):
             if (q[c] <= lo[c] + 1e-9 and gradient[c] < 0) or (q[c] >= hi[c] - 1e-9 and gradient[c] > 0):

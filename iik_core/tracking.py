@@ -83,49 +83,64 @@ class TrackStep:
 
 
 _WAY_OUT = np.array(WAY_OUT)
-_EYE = np.eye(3)
-_ZERO3 = np.zeros(3)
-_ZERO4 = np.zeros(4)
 
 
 def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal: "Goal",
                tolerance: float, max_iterations: int) -> TrackStep | None:
     """One tracked frame (see the module notes); None when the target jumped (re-seed)."""
-    kin, limb, model = solver.kinematics, solver.limb, solver.model
-    rates = model.motion_rates
+    static = solver.__dict__.get("_track_static") or _static(solver)
+    limb = solver.limb
     oriented = goal.quaternion is not None and goal.orientation_weight > 0.0
     hinted = goal.hint is not None and goal.hint_weight > 0.0 and limb.n_joints >= 2
-    dof = limb.dof
-    dofs = np.empty(dof)
+    # What this frame asks, in one array: a compiled call's cost grows with its argument count.
+    asked = [
+        goal.orientation_weight if oriented else 0.0,
+        (ORIENTATION_SCALE * goal.orientation_weight) ** 2 if oriented else 0.0,
+        goal.hint_weight if hinted else 0.0,
+        (HINT_SCALE * goal.hint_weight) ** 2 if hinted else 0.0,
+        float(tolerance), float(max_iterations),
+    ]
+    asked += goal.quaternion.tolist() if oriented else [0.0] * 4
+    asked += goal.frame.ravel().tolist() if oriented else _EYE_LIST
+    asked += goal.hint.tolist() if hinted else [0.0] * 3
+    dofs = np.empty(limb.dof)
     positions = np.empty((limb.n_joints + 1, 3))
     frame = np.empty((3, 3))
-    neuron, iterations, status = _track(
-        kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi,
-        *solver._scan_args, *solver._cost_scales,
-        goal.quaternion if oriented else _ZERO4, goal.orientation_weight if oriented else 0.0,
-        goal.frame if oriented else _EYE, (ORIENTATION_SCALE * goal.orientation_weight) ** 2 if oriented else 0.0,
-        goal.hint if hinted else _ZERO3, goal.hint_weight if hinted else 0.0,
-        (HINT_SCALE * goal.hint_weight) ** 2 if hinted else 0.0,
-        rates.dof_step, rates.end_effector_step, rates.inner_step,
-        target, np.asarray(previous, dtype=np.float64), float(tolerance), int(max_iterations), limb.limb_length,
-        TELEPORT, CONTINUITY, PULL, INNER_TRAVEL, REROUTE, UNPIN, _WAY_OUT, _ORIENTATION_TOLERANCE,
-        dofs, positions, frame,
-    )
+    neuron, iterations, status = _track(*static, np.array(asked), target, np.asarray(previous, dtype=np.float64),
+                                        dofs, positions, frame)
     if status == 1:
         return None
     return TrackStep(dofs, positions, int(neuron), int(iterations), frame)
 
 
+_EYE_LIST = np.eye(3).ravel().tolist()
+
+
+def _static(solver: "Solver") -> tuple:
+    """The arrays and constants every frame of this solver's tracks passes (kept on the solver)."""
+    kin, rates = solver.kinematics, solver.model.motion_rates
+    fixed = np.array([*solver._cost_scales, rates.end_effector_step, rates.inner_step, solver.limb.limb_length,
+                      TELEPORT, CONTINUITY, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE])
+    static = (kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi, *solver._scan_args,
+              np.ascontiguousarray(rates.dof_step, dtype=np.float64), fixed, _WAY_OUT)
+    solver.__dict__["_track_static"] = static
+    return static
+
+
 @numba.njit(cache=True, nogil=True)
-def _track(offsets, end_offset, axes, starts, lo, hi,
-           ee, orientations, inner, weights, position_scale, orientation_scale, hint_scale, radius,
-           goal_q, w_o, goal_frame, dls_weight, hint, w_h, hint_pull,
-           dof_step, ee_step, inner_step,
-           target, previous, tolerance, max_iterations, length,
-           teleport, continuity, pull, inner_travel, reroute, unpin, way_out, orient_tolerance,
-           out_dofs, out_positions, out_frame):
+def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, weights, dof_step, fixed, way_out,
+           asked, target, previous, out_dofs, out_positions, out_frame):
     """Steps 1 to 6 of the module notes; returns ``(neuron, iterations, status)``, status 1 for
     a jump (re-seed), else 0, the answer in the ``out_`` arrays."""
+    position_scale, orientation_scale, hint_scale, radius = fixed[0], fixed[1], fixed[2], fixed[3]
+    ee_step, inner_step, length = fixed[4], fixed[5], fixed[6]
+    teleport, continuity, pull, inner_travel, reroute, unpin = fixed[7], fixed[8], fixed[9], fixed[10], fixed[11], fixed[12]
+    orient_tolerance = fixed[13]
+    w_o, dls_weight, w_h, hint_pull, tolerance = asked[0], asked[1], asked[2], asked[3], asked[4]
+    max_iterations = int(asked[5])
+    goal_q = asked[6:10].copy()
+    goal_frame = asked[10:19].copy().reshape(3, 3)
+    hint = asked[19:22].copy()
     n = offsets.shape[0]
     last = previous.copy()
     _prepare(last, starts, lo, hi)
