@@ -142,11 +142,18 @@ def _add_train(sub) -> None:
     g.add_argument("--neighbour-decay", type=float, default=defaults.neighbour_decay)
     g.add_argument("--links-per-birth", type=int, default=defaults.links_per_birth)
     g.add_argument("--seed", type=int, default=defaults.seed)
+    d = p.add_argument_group("what the data's numbers mean (BVH records neither; stated in the model detail)")
+    d.add_argument("--units", default=None, metavar="NAME", help="length unit of the data, e.g. metres, centimetres")
+    d.add_argument("--metres-per-unit", type=float, default=None, metavar="X")
+    d.add_argument("--up", default=None, metavar="AXIS", help="the data's up axis: +X -X +Y -Y +Z -Z")
+    d.add_argument("--forward", default=None, metavar="AXIS",
+                   help="the way the character faces at rest (a negative axis as --forward=-X)")
+    d.add_argument("--data", default=None, metavar="TEXT", help="where the data comes from")
     p.set_defaults(handler=_train)
 
 
 def _train(args) -> int:
-    from .model import load_training_data, train_model
+    from .model import DataSource, load_training_data, train_model
 
     skeleton, limb = parse_model_id(f"{args.skeleton}/{args.limb}")
     chain = [name.strip() for name in args.chain.split(",") if name.strip()]
@@ -165,7 +172,12 @@ def _train(args) -> int:
             last = chain[-1] if chain else "JOINT"
             raise UsageError(f"{err}; an End Site is named {END_SITE} (or {last}/{END_SITE}, as the API reports it)") from None
         raise
-    model = train_model(skeleton, limb, data, params, range_override=args.dof_ranges)
+    source = DataSource(args.units, args.metres_per_unit, args.up, args.forward, args.data)
+    try:
+        source.check()
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    model = train_model(skeleton, limb, data, params, range_override=args.dof_ranges, source=source)
     target = model_path(train_models_dir(args), skeleton, limb)
     if target.exists():
         # Say so: the default directory may be the shipped models, and a model is replaced whole.

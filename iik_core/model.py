@@ -95,6 +95,61 @@ class MotionRates:
         return cls(np.full(limb.dof, radius / 4.0), 0.01 * limb.limb_length, 0.02 * limb.limb_length)
 
 
+AXES = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
+
+
+@dataclass(frozen=True)
+class DataSource:
+    """What the training data's numbers mean, as its provider states it: BVH files record no units
+    and no axes. Given at training (``iik train --units ... --up ... --forward ...``); every field
+    may be unknown (None). BVH is right-handed, so the character's right is forward × up.
+    """
+
+    units: str | None = None  # e.g. "metres", "centimetres"
+    metres_per_unit: float | None = None
+    up: str | None = None  # one of AXES
+    forward: str | None = None  # the way the character faces at rest
+    data: str | None = None  # where the data comes from
+
+    @property
+    def given(self) -> bool:
+        return any(v is not None for v in (self.units, self.metres_per_unit, self.up, self.forward, self.data))
+
+    @property
+    def right(self) -> str | None:
+        if self.up is None or self.forward is None:
+            return None
+        vector = np.cross(_axis_vector(self.forward), _axis_vector(self.up))
+        return next((a for a in AXES if np.array_equal(_axis_vector(a), vector)), None)
+
+    def to_dict(self) -> dict:
+        return {"units": self.units, "metres_per_unit": self.metres_per_unit, "up": self.up,
+                "forward": self.forward, "data": self.data}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DataSource":
+        return cls(d.get("units"), d.get("metres_per_unit"), d.get("up"), d.get("forward"), d.get("data"))
+
+    def check(self) -> "DataSource":
+        """ValueError naming the field for an axis that is not one of AXES, a non-positive scale,
+        or up and forward on one line."""
+        for name in ("up", "forward"):
+            value = getattr(self, name)
+            if value is not None and value not in AXES:
+                raise ValueError(f"--{name} must be one of {', '.join(AXES)}, got {value!r}")
+        if self.metres_per_unit is not None and not (self.metres_per_unit > 0 and np.isfinite(self.metres_per_unit)):
+            raise ValueError(f"--metres-per-unit must be a positive number, got {self.metres_per_unit}")
+        if self.up is not None and self.forward is not None and self.right is None:
+            raise ValueError(f"--up {self.up} and --forward {self.forward} lie on one line; give two different axes")
+        return self
+
+
+def _axis_vector(axis: str) -> np.ndarray:
+    v = np.zeros(3, dtype=int)
+    v["XYZ".index(axis[1])] = 1 if axis[0] == "+" else -1
+    return v
+
+
 @dataclass(frozen=True)
 class IKModel:
     skeleton: str
@@ -107,6 +162,7 @@ class IKModel:
     clips: tuple[ClipInfo, ...]
     audit: dict = field(default_factory=dict)
     motion: MotionRates | None = None
+    source: DataSource = DataSource()
 
     @property
     def motion_rates(self) -> MotionRates:
@@ -169,6 +225,7 @@ def train_model(
     params: UPMParams = UPMParams(),
     range_override: str | Path | None = None,
     progress: bool | None = None,
+    source: DataSource = DataSource(),
 ) -> IKModel:
     posture_map = train_upm(data.postures, params, progress=progress)
     ranges = DofRanges.from_data(data.postures)
@@ -185,6 +242,7 @@ def train_model(
         clips=data.clips,
         audit=audit(posture_map, data.postures),
         motion=MotionRates.of(data.limb, data.postures, [c.frames for c in data.clips]),
+        source=source.check(),
     )
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .limits import DofRanges
-from .model import ClipInfo, FKTable, IKModel, MotionRates
+from .model import ClipInfo, DataSource, FKTable, IKModel, MotionRates
 from .posture_map import PostureMap, UPMParams
 from .rotations import matrix_to_quaternion_wxyz
 from .skeleton import Limb
@@ -173,6 +173,7 @@ def _metadata_of(model: IKModel) -> dict:
         "clips": [c.to_dict() for c in model.clips],
         "audit": model.audit,
         "workspace_cell": model.workspace.cell,
+        **({"source": model.source.to_dict()} if model.source.given else {}),
     }
 
 
@@ -222,6 +223,7 @@ def _model_of(meta: dict, a: dict[str, np.ndarray]) -> IKModel:
         clips=tuple(ClipInfo(**c) for c in meta["clips"]),
         audit=meta["audit"],
         motion=_motion(limb, a),
+        source=DataSource.from_dict(meta.get("source") or {}),
     )
 
 

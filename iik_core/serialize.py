@@ -92,10 +92,33 @@ def model_summary(model) -> dict:
 
 
 def model_detail(model) -> dict:
-    """ModelSummary plus channels, DOF ranges and training information."""
+    """ModelSummary plus channels, DOF ranges, training information and limb space."""
     return {
         **model_summary(model),
         "channels": [list(c) for c in model.limb.channels],
         "dof_ranges": model.ranges.as_list(),
         "training": model.training_info(),
+        "space": limb_space(model),
+    }
+
+
+def limb_space(model) -> dict:
+    """What limb space is for this model: its origin and frame, the chain's rest positions, and
+    the units and axes of the data as given at training (null where not given; BVH is
+    right-handed)."""
+    import numpy as np
+
+    limb, source = model.limb, model.source
+    return {
+        "origin": f"the first joint, {limb.joint_names[0]}",
+        "frame": f"the frame of {limb.joint_names[0]}'s parent joint, in the capture data's axes",
+        "rest_positions": limb.forward(np.zeros(limb.dof)).tolist(),
+        "limb_length": limb.limb_length,
+        "units": source.units,
+        "metres_per_unit": source.metres_per_unit,
+        "up": source.up,
+        "forward": source.forward,
+        "right": source.right,
+        "handedness": "right",
+        "data": source.data,
     }
