@@ -223,7 +223,7 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
                 return
             started = time.perf_counter()
             text = _text_of(message)
-            reply = await session.reply(text) if text is not None else _error(
+            reply = await _reply(session, text) if text is not None else _error(
                 None, ApiError(422, "invalid_message", "binary frames must hold UTF-8 JSON text"))
             metrics.WS_MESSAGES.inc()
             metrics.WS_SECONDS.observe(time.perf_counter() - started)
@@ -240,6 +240,17 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
             session.incoming.cancel()
 
 
+async def _reply(session: Session, text: str) -> bytes:
+    """The session's reply; a bug answers an internal error and keeps the connection."""
+    try:
+        return await session.reply(text)
+    except (ClientGone, asyncio.CancelledError):
+        raise
+    except Exception:
+        log.exception("internal error answering a stream message")
+        return _error(None, ApiError(500, "internal_error", "the service failed to answer; the error has been logged"))
+
+
 def _text_of(message: dict) -> str | None:
     text = message.get("text")
     if text is not None:
@@ -254,7 +265,8 @@ def _text_of(message: dict) -> str | None:
 def _id_problem(value) -> str | None:
     """Why an id cannot be echoed, or None (only for ids other than ints and short strings)."""
     try:
-        size = len(codec.dumps(value))
+        # Encoded where it will be: inside an answer object, inside an array answer.
+        size = len(codec.dumps([{"id": value}])) - 9
     except TypeError:  # orjson's JSONEncodeError: nested deeper than it encodes
         return "is nested too deeply to be echoed; use a number or a short string"
     if size > MAX_ID_BYTES:
