@@ -214,14 +214,7 @@ def score(model, run: MethodRun, truth: np.ndarray, true_orientations: np.ndarra
 
 def _timed(fn, targets: np.ndarray):
     """``fn(target)`` for every target, with the wall time of each call in microseconds."""
-    fn(targets[0])  # warm-up: compiled kernels, caches
-    results, micros = [], np.empty(len(targets))
-    clock = time.perf_counter_ns
-    for i, target in enumerate(targets):
-        start = clock()
-        results.append(fn(target))
-        micros[i] = (clock() - start) / 1000.0
-    return results, micros
+    return _timed_indexed(lambda i, target: fn(target), targets)
 
 
 def run_methods(model, targets: np.ndarray, max_iterations: int = DEFAULT_MAX_ITERATIONS,
@@ -298,7 +291,8 @@ def goal_runs(model, targets: np.ndarray, orientations: np.ndarray | None, hints
 
 
 def _timed_indexed(fn, targets: np.ndarray):
-    fn(0, targets[0])
+    """``fn(i, target)`` for every target, with the wall time of each call in microseconds."""
+    fn(0, targets[0])  # warm-up: compiled kernels, caches
     results, micros = [], np.empty(len(targets))
     clock = time.perf_counter_ns
     for i, target in enumerate(targets):
@@ -454,15 +448,18 @@ def run(args) -> int:
 
         results["report"] = write_report(model, clips, results, runs, scored, args.report,
                                          train=args.train, log=log, max_iterations=args.max_iterations)
+    tail = "" if args.report is None else "\n\n" + report_summary(results["report"])
+    return _print(args, results, warnings, markdown_table(results) + tail)
+
+
+def _print(args, results: dict, warnings: list[str], table: str) -> int:
+    """One JSON document with ``--json``, else the hold-out warnings and the table."""
     if args.json:
         print(json.dumps(results, allow_nan=False))
         return 0
     for warning in warnings:
         print(f"**WARNING: not a hold-out test.** {warning}.\n")
-    print(markdown_table(results))
-    if args.report is not None:
-        print()
-        print(report_summary(results["report"]))
+    print(table)
     return 0
 
 
@@ -472,13 +469,7 @@ def _run_stream(args, model, clips, warnings, started) -> int:
     results = evaluate_stream(model, clips, tuple(args.steps), args.noise, args.seed, args.max_iterations)
     results["warnings"] = list(warnings)
     results["seconds"] = time.perf_counter() - started
-    if args.json:
-        print(json.dumps(results, allow_nan=False))
-        return 0
-    for warning in warnings:
-        print(f"**WARNING: not a hold-out test.** {warning}.\n")
-    print(stream_table(results))
-    return 0
+    return _print(args, results, warnings, stream_table(results))
 
 
 def report_summary(report: dict) -> str:

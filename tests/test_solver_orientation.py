@@ -71,15 +71,22 @@ def test_refine_meets_position_and_orientation_inside_the_table(cmu_solver, cmu_
     assert np.mean(met) >= 0.95
 
 
-def test_orientation_makes_the_answer_more_natural(cmu_solver, cmu_model, clip):
-    frames = np.arange(0, len(clip.dofs), 10)
-    truth = clip.positions[frames, 1:-1]
-    plain = np.array([cmu_solver.solve(clip.targets[f], refine=True).positions[1:-1] for f in frames])
-    oriented = np.array([cmu_solver.solve(clip.targets[f], refine=True,
-                                          orientation=true_orientation(cmu_model, clip.dofs[f])).positions[1:-1]
+def inner_errors(solver, model, held, every: int = 10) -> tuple[float, float]:
+    """Mean inner-joint error of refined answers on every ``every``-th held-out frame: position
+    only, and with each frame's true end-effector orientation."""
+    frames = np.arange(0, len(held.dofs), every)
+    truth = held.positions[frames, 1:-1]
+    plain = np.array([solver.solve(held.targets[f], refine=True).positions[1:-1] for f in frames])
+    oriented = np.array([solver.solve(held.targets[f], refine=True,
+                                      orientation=true_orientation(model, held.dofs[f])).positions[1:-1]
                          for f in frames])
-    error = lambda p: np.linalg.norm(p - truth, axis=-1).mean()  # noqa: E731
-    assert error(oriented) <= 0.3 * error(plain), (error(oriented), error(plain))
+    return (float(np.linalg.norm(plain - truth, axis=-1).mean()),
+            float(np.linalg.norm(oriented - truth, axis=-1).mean()))
+
+
+def test_orientation_makes_the_answer_more_natural(cmu_solver, cmu_model, clip):
+    plain, oriented = inner_errors(cmu_solver, cmu_model, clip)
+    assert oriented <= 0.3 * plain, (oriented, plain)
 
 
 def test_lookup_searches_position_and_orientation_together(cmu_solver, cmu_model):
@@ -197,14 +204,8 @@ def test_hand_chain_meets_the_hand_orientation(mocap_file):
     model = train_model("cmu", "right_hand", data, progress=False)
     solver = Solver(model)
     held = load_heldout(model, [mocap_file("cmu", "131_03.bvh")])[0][0]
-    frames = np.arange(0, len(held.dofs), 10)
-    truth = held.positions[frames, 1:-1]
-    plain = np.array([solver.solve(held.targets[f], refine=True).positions[1:-1] for f in frames])
-    oriented = np.array([solver.solve(held.targets[f], refine=True,
-                                      orientation=true_orientation(model, held.dofs[f])).positions[1:-1]
-                         for f in frames])
-    error = lambda p: np.linalg.norm(p - truth, axis=-1).mean()  # noqa: E731
-    assert error(oriented) <= 0.5 * error(plain)
+    plain, oriented = inner_errors(solver, model, held)
+    assert oriented <= 0.5 * plain, (oriented, plain)
 
 
 def test_a_zero_length_end_effector_is_refused(mocap_file):
