@@ -29,7 +29,7 @@ import numba
 import numpy as np
 
 from .limits import DofRanges
-from .rotations import AXIS_INDEX, nearest_euler
+from .rotations import AXIS_INDEX
 from .skeleton import Limb
 
 STALL_GAIN = 0.05  # a CCD sweep that removes less than this share of the error has stalled

@@ -43,7 +43,7 @@ from .model import IKModel
 from .nearest import NearestIndex, nearest_in
 from .refine import (
     Kinematics, end_frames, frame_quaternion, joint_quaternions, prepare_start, quaternion_frame, refine_ccd,
-    refine_dls, rotation_vector,
+    refine_dls,
 )
 from .costs import goal_costs
 from .tracking import TrackStep, track_step
