@@ -55,7 +55,9 @@ CandidateCount = Annotated[int, Field(strict=True, ge=1, le=MAX_CANDIDATES), Bef
 Quaternion = Annotated[list[Number], AfterValidator(_unit_quaternion), Field(
     description="unit quaternion w, x, y, z (|norm - 1| <= 0.001)", json_schema_extra={"minItems": 4, "maxItems": 4})]
 Weight = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=1)]
-LimbLength = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, le=MAX_MAGNITUDE)]
+# Below a micro-unit the scale factor (model length / limb_length) overflows to infinity.
+MIN_LIMB_LENGTH = 1e-6
+LimbLength = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=MIN_LIMB_LENGTH, le=MAX_MAGNITUDE)]
 Dofs = list[Number]
 
 TARGET_EXAMPLE = [1.5, -14.0, 2.0]

@@ -134,8 +134,9 @@ def test_the_client_passes_limb_length(server, solvers):
             assert stream.solve(LEG, [3.0, -28.0, 4.0], refine=True, limb_length=2 * length) == doubled(plain)
 
 
-@pytest.mark.parametrize("value, words", [(0, "greater than 0"), (-1.0, "greater than 0"), ("1", "number"),
-                                          (True, "number"), (1e10, "at most")])
+@pytest.mark.parametrize("value, words", [(0, "at least 1e-06"), (-1.0, "at least 1e-06"), ("1", "number"),
+                                          (True, "number"), (1e10, "at most"),
+                                          (5e-324, "at least 1e-06")])  # would scale by infinity
 def test_bad_limb_length_is_422(http, value, words):
     for route, extra in (("solve", {}), ("candidates", {}), ("refine", {"dofs": [0.0] * 9})):
         response = http.post(f"/v1/models/{LEG}/{route}", json={"target": [1.0, 2.0, 3.0], "limb_length": value, **extra})
