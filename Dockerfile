@@ -45,7 +45,8 @@ USER iik
 # numba recompiles once and caches again; the directory stays writable for that.)
 RUN python -c "from service.registry import ModelRegistry; assert ModelRegistry.load('/opt/iik/models').entries"
 EXPOSE 8000
+# Healthy = alive (/healthz) and ready (/readyz: at least one model loaded, 503 otherwise).
 # Python, not curl: slim images have no curl. urlopen raises on any non-2xx answer.
 HEALTHCHECK --interval=15s --timeout=3s --start-period=120s --retries=3 \
-    CMD python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('IIK_PORT', '8000'), timeout=2)" || exit 1
+    CMD python -c "import os, urllib.request; [urllib.request.urlopen('http://127.0.0.1:%s%s' % (os.environ.get('IIK_PORT', '8000'), p), timeout=1) for p in ('/healthz', '/readyz')]" || exit 1
 ENTRYPOINT ["iik", "serve"]

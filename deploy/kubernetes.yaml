@@ -21,11 +21,14 @@ spec:
   template:
     metadata:
       labels: {app.kubernetes.io/name: iik-pose}
+      # GET /metrics: Prometheus text (one process per pod, so one scrape sees it all).
+      annotations: {prometheus.io/scrape: "true", prometheus.io/port: "8000", prometheus.io/path: /metrics}
     spec:
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
         runAsGroup: 10001
+      # Longer than IIK_SHUTDOWN_TIMEOUT (10 s): in-flight requests finish or are cut off first.
       terminationGracePeriodSeconds: 30
       containers:
         - name: iik
@@ -35,6 +38,7 @@ spec:
             - {name: http, containerPort: 8000}
           env:
             - {name: IIK_LOG_LEVEL, value: info}
+            - {name: IIK_LOG_FORMAT, value: json}  # one JSON object per line, for the log collector
             # - {name: IIK_CORS_ORIGINS, value: "https://your-web-client.example"}
           resources:
             requests: {cpu: 500m, memory: 384Mi}
@@ -48,8 +52,9 @@ spec:
             httpGet: {path: /healthz, port: http}
             periodSeconds: 2
             failureThreshold: 60
+          # Ready once a model is loaded (503 with none); alive while the process answers.
           readinessProbe:
-            httpGet: {path: /healthz, port: http}
+            httpGet: {path: /readyz, port: http}
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 2
