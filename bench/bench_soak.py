@@ -13,16 +13,26 @@ port. Then, twice (without, then with the heavy client), for ``--seconds`` each:
 
 Printed per run: frames sent and answered, answers lost, round-trip p50 / p99 / max, the share
 of frames over the deadline, the heavy requests' status and time, and the server's RSS before
-and after. Usage: ``python bench/bench_soak.py [--seconds 60]`` (the issue's figure is 60 s;
-the default, 20 s, keeps a run short). Loopback only; the script stops its server itself.
+and after.
+
+Then the connections figure: ``--idle`` (default 20,000) TCP connections that send nothing are
+opened against the same server, one after another; then a new client asks ``/healthz``. Printed:
+how many connections were opened and how many of them the server had closed meanwhile, the new
+client's status and time, and the size of the server's log.
+
+Usage: ``python bench/bench_soak.py [--seconds 60]`` (the VR figure is 60 s; the default, 20 s,
+keeps a run short). Loopback only; the script stops its server itself. Run as root, it raises
+its own open-files limit so that it can hold ``--idle`` sockets.
 """
 from __future__ import annotations
 
 import argparse
 import asyncio
 import json
+import multiprocessing
 import os
 import random
+import resource
 import socket
 import statistics
 import subprocess
@@ -57,7 +67,7 @@ def start_server(port: int, log) -> subprocess.Popen:
         if process.poll() is not None:
             raise SystemExit(f"iik serve exited with {process.returncode}")
         try:
-            if httpx.get(f"http://{HOST}:{port}/readyz", timeout=2).status_code == 200:
+            if httpx.get(f"http://{HOST}:{port}/healthz", timeout=2).status_code == 200:
                 return process
         except httpx.TransportError:
             pass
@@ -110,29 +120,39 @@ async def rig(url: str, index: int, hz: float, seconds: float, results: dict) ->
     results["sent"] = results.get("sent", 0) + sent
 
 
-async def heavy_client(base: str, every: float, seconds: float, budget: int, results: dict) -> None:
+def heavy_client(base: str, every: float, seconds: float, budget: int, out) -> None:
+    """Its own process (so that reading its big answers does not delay the rigs' measurements):
+    the heaviest request the budget allows every ``every`` seconds; (status, seconds) to ``out``."""
     count = max(1, budget // 10_000)
     rng = random.Random(7)
-    body = {"targets": [[rng.uniform(-16, 16), rng.uniform(-16, 16), rng.uniform(-16, 16)] for _ in range(count)],
-            "hints": [[rng.uniform(-16, 16), rng.uniform(-16, 16), rng.uniform(-16, 16)] for _ in range(count)],
+    point = lambda: [rng.uniform(-16, 16), rng.uniform(-16, 16), rng.uniform(-16, 16)]  # noqa: E731
+    body = {"targets": [point() for _ in range(count)], "hints": [point() for _ in range(count)],
             "refine": True, "max_iterations": 10_000, "tolerance": 0}
+    done = []
     start = time.perf_counter()
-    async with httpx.AsyncClient(timeout=120) as client:
+    with httpx.Client(timeout=120) as client:
         while time.perf_counter() - start < seconds:
             t0 = time.perf_counter()
-            response = await client.post(f"{base}/v1/models/cmu/right_leg/solve/batch", json=body)
-            results.setdefault("heavy", []).append((response.status_code, time.perf_counter() - t0,
-                                                    response.headers.get("server-timing", "")))
-            await asyncio.sleep(max(0.0, every - (time.perf_counter() - t0)))
+            response = client.post(f"{base}/v1/models/cmu/right_leg/solve/batch", json=body)
+            done.append((response.status_code, time.perf_counter() - t0))
+            time.sleep(max(0.0, every - (time.perf_counter() - t0)))
+    out.put(done)
 
 
 async def soak(port: int, args, heavy: bool) -> dict:
     results: dict = {}
     url = f"ws://{HOST}:{port}/v1/stream"
     tasks = [rig(url, i, args.hz, args.seconds, results) for i in range(args.clients)]
+    process = None
     if heavy:
-        tasks.append(heavy_client(f"http://{HOST}:{port}", args.heavy_every, args.seconds, args.budget, results))
+        out = multiprocessing.Queue()
+        process = multiprocessing.Process(target=heavy_client, args=(
+            f"http://{HOST}:{port}", args.heavy_every, args.seconds, args.budget, out))
+        process.start()
     await asyncio.gather(*tasks)
+    if process is not None:
+        results["heavy"] = out.get(timeout=300)
+        process.join(timeout=60)
     return results
 
 
@@ -142,10 +162,58 @@ def report(name: str, results: dict, deadline: float, rss: tuple[float, float]) 
     late = sum(1 for r in rtts if r > deadline)
     q = statistics.quantiles(rtts, n=100) if len(rtts) > 1 else [float("nan")] * 99
     heavy = results.get("heavy", [])
-    heavy_text = ", ".join(f"{s} in {t:.2f}s" for s, t, _ in heavy[:6]) + (" …" if len(heavy) > 6 else "")
+    heavy_text = ", ".join(f"{s} in {t:.2f}s" for s, t in heavy[:6]) + (" …" if len(heavy) > 6 else "")
     print(f"| {name} | {sent} | {len(rtts)} | {sent - len(rtts)} | {q[49] * 1e3:.2f} | {q[98] * 1e3:.2f} | "
           f"{rtts[-1] * 1e3 if rtts else float('nan'):.1f} | {100 * late / max(1, len(rtts)):.3f} % | "
           f"{results.get('bad', 0)} | {rss[0]:.0f} → {rss[1]:.0f} | {heavy_text or '-'} |")
+
+
+def raise_own_fd_limit(wanted: int) -> int:
+    """Open-files limit of this process (and of the server it starts), as high as allowed."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    try:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, wanted), max(hard, wanted)))
+    except (ValueError, OSError):
+        resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+    return resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+
+
+def idle_connections(port: int, count: int, log_path: Path) -> None:
+    held: list[socket.socket] = []
+    started = time.perf_counter()
+    try:
+        _hold_idle(port, count, log_path, held, started)
+    finally:
+        for sock in held:
+            sock.close()
+
+
+def _hold_idle(port: int, count: int, log_path: Path, held: list, started: float) -> None:
+    refused = 0
+    for _ in range(count):
+        try:
+            held.append(socket.create_connection((HOST, port), timeout=5))
+        except OSError:
+            refused += 1
+    opened = time.perf_counter() - started
+    closed = 0
+    for sock in held:
+        sock.setblocking(False)
+        try:
+            closed += sock.recv(1) == b""
+        except BlockingIOError:
+            pass
+        except OSError:
+            closed += 1
+    t0 = time.perf_counter()
+    try:
+        status = httpx.get(f"http://{HOST}:{port}/healthz", timeout=10).status_code
+    except httpx.HTTPError as err:
+        status = type(err).__name__
+    answered = time.perf_counter() - t0
+    print(f"\n{len(held)} idle TCP connections opened in {opened:.1f} s ({refused} refused), "
+          f"{closed} of them already closed by the server; a new client's /healthz: {status} in "
+          f"{answered * 1e3:.1f} ms; server log {log_path.stat().st_size / 1024:.1f} KiB")
 
 
 def main() -> int:
@@ -155,7 +223,12 @@ def main() -> int:
     parser.add_argument("--hz", type=float, default=90.0)
     parser.add_argument("--heavy-every", type=float, default=5.0)
     parser.add_argument("--budget", type=int, default=1_000_000, help="the server's IIK_WORK_BUDGET (default's)")
+    parser.add_argument("--idle", type=int, default=20_000, help="idle TCP connections for the connections figure")
     args = parser.parse_args()
+    limit = raise_own_fd_limit(args.idle + 1024)  # before the server starts: it inherits the limit
+    if args.idle > limit - 1024:
+        print(f"(open-files limit {limit}: --idle lowered from {args.idle} to {limit - 1024})")
+        args.idle = limit - 1024
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         log_path = Path(tmp) / "server.log"
@@ -172,6 +245,8 @@ def main() -> int:
                 before = rss_mib(server.pid)
                 results = asyncio.run(soak(port, args, heavy))
                 report(name, results, deadline, (before, rss_mib(server.pid)))
+            if args.idle:
+                idle_connections(port, args.idle, log_path)
         finally:
             server.terminate()
             server.wait(timeout=30)

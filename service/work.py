@@ -13,6 +13,8 @@ and stops when the request's deadline (``request_timeout``) has passed or its cl
 from __future__ import annotations
 
 import asyncio
+import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -56,8 +58,21 @@ def too_much_work(work: int, budget: int, what: str = "the request") -> ApiError
                                           f"plain targets, 20 × candidates); the budget is {budget:,}")
 
 
+# The heavy-work threads' nice value: when the machine is busy, the event loop (frame-rate
+# answers) gets the cores first and heavy work what is left.
+HEAVY_NICE = 10
+
+
 def new_pool(threads: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=threads, thread_name_prefix="iik-work")
+    return ThreadPoolExecutor(max_workers=threads, thread_name_prefix="iik-work", initializer=_lower_priority)
+
+
+def _lower_priority() -> None:
+    # On Linux a thread has its own nice value, set through its thread id.
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), HEAVY_NICE)
+    except (AttributeError, OSError):
+        pass
 
 
 async def offload(pool: ThreadPoolExecutor, fn, ticket: Ticket, receive=None):

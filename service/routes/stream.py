@@ -3,16 +3,18 @@
 A message is one request object or an array of them; the answer is one answer object or an
 array in the same order. Each connection is served by its own task and answers its messages
 one after another, so answers come back in the order they were sent while other connections
-go on independently. Heavy messages (large arrays, long refinements) are computed in the
-thread pool so they do not hold up other connections.
+go on independently. A message asking for more work than the budget gets ``too_much_work``
+answers; heavy messages (large arrays, long refinements) and large ones (parsing) are handled
+on the heavy-work threads (see :mod:`..work`) so they do not hold up other connections, and
+their work stops if the client disconnects meanwhile.
 
 A ``solve`` request may name a ``"track"`` (see :mod:`..tracks`): the connection keeps each
 track's last answer and answers its next frame as tracked from it.
 
 A bad message, or a bad request inside an array, gets an error answer (``id`` null when no id
-could be read) and the connection stays open. Messages larger than the configured limit are
-answered with a ``message_too_large`` error without being parsed; frames above the transport's
-hard limit (4× that) close the connection with code 1009.
+could be read or echoed) and the connection stays open. Messages larger than the configured
+limit (in UTF-8 bytes) are answered with a ``message_too_large`` error without being parsed;
+frames above the transport's hard limit (4× that) close the connection with code 1009.
 """
 from __future__ import annotations
 

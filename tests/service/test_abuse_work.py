@@ -120,6 +120,17 @@ def test_work_stops_when_its_client_has_gone(test_models_dir, launch):
     _wait_for_metric(started.url, r'^iik_refused_work_total\{reason="client_gone"\} 1\.0$')
 
 
+def test_stream_work_stops_when_its_client_has_gone(test_models_dir, launch):
+    started = launch(test_models_dir, env={"IIK_WORK_BUDGET": "1000000000", "IIK_REQUEST_TIMEOUT": "3600"})
+    batch = _hinted_batch(4000)
+    message = [{"id": i, "op": "solve", "model": LEG, "target": t, "hint": h, "refine": True, "tolerance": 0,
+                "max_iterations": 10_000} for i, (t, h) in enumerate(zip(batch["targets"], batch["hints"]))]
+    with connect(started.ws_url, max_size=None, open_timeout=30) as ws:
+        ws.send(json.dumps(message))
+        time.sleep(1.0)  # parsed, computing (seconds of work)
+    _wait_for_metric(started.url, r'^iik_refused_work_total\{reason="client_gone"\} 1\.0$')
+
+
 def test_other_clients_are_answered_while_heavy_work_computes(test_models_dir, launch):
     started = launch(test_models_dir, env={"IIK_WORK_BUDGET": "1000000000", "IIK_REQUEST_TIMEOUT": "3600"})
     done = threading.Event()
