@@ -109,10 +109,10 @@ class Session:
         if isinstance(parsed, bytes):  # an error answer already
             return parsed
         if type(parsed) is list:
-            return codec.dumps(await self._answer_all(parsed))
+            return await self._answer_all(parsed)
         if parsed.work <= compute.INLINE_WORK:  # the common case: answer right here
             return codec.dumps(parsed.answer())
-        return codec.dumps(await self._offload(lambda ticket: parsed.answer()))
+        return await self._offload(lambda ticket: codec.dumps(parsed.answer()))
 
     def parse(self, text: str) -> Job | list[Job] | bytes:
         """The message's jobs, or the encoded error answer of a message that has none."""
@@ -170,11 +170,12 @@ class Session:
         metrics.ws_request(op, model_id)
         return Job(request_id, operation, entry, req, work)
 
-    async def _answer_all(self, jobs: list[Job]) -> list[dict]:
+    async def _answer_all(self, jobs: list[Job]) -> bytes:
+        """The array's answers, encoded (on the heavy-work threads, with the computing, when heavy)."""
         if sum(job.work for job in jobs) <= compute.INLINE_WORK or self.pool is None:
-            return [job.answer() for job in jobs]
+            return codec.dumps([job.answer() for job in jobs])
 
-        def answer_all(ticket: Ticket) -> list[dict]:
+        def answer_all(ticket: Ticket) -> bytes:
             answers = []
             for job in jobs:
                 try:
@@ -182,7 +183,7 @@ class Session:
                 except ApiError as err:  # the deadline: the rest are answered with it
                     job.error = job.error or err
                 answers.append(job.answer())
-            return answers
+            return codec.dumps(answers)
 
         return await self._offload(answer_all)
 

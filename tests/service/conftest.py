@@ -112,12 +112,16 @@ def make_models_dir(root: Path) -> Path:
     return models
 
 
-def start_server(models_dir: Path, log_path: Path, *extra: str, env: dict | None = None) -> Server:
+def start_server(models_dir: Path, log_path: Path, *extra: str, env: dict | None = None,
+                 prefix: tuple[str, ...] = (), preexec_fn=None) -> Server:
+    """``iik serve`` on a free port; ``prefix`` runs it under another command (e.g. setpriv),
+    ``preexec_fn`` runs in the child before it starts (e.g. to set resource limits)."""
     port = free_port()
     log = log_path.open("wb")
     process = subprocess.Popen(
-        [*iik_command(), "serve", "--models-dir", str(models_dir), "--port", str(port), *extra],
+        [*prefix, *iik_command(), "serve", "--models-dir", str(models_dir), "--port", str(port), *extra],
         stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})}, cwd=models_dir.parent,
+        preexec_fn=preexec_fn,
     )
     log.close()
     server = Server(f"http://127.0.0.1:{port}", process, log_path, models_dir)
@@ -265,11 +269,14 @@ def test_models_dir(tmp_path) -> Path:
 
 @pytest.fixture
 def launch(tmp_path):
-    """``launch(models_dir, *options, env=...)``: one more ``iik serve``, stopped after the test."""
+    """``launch(models_dir, *options, env=..., prefix=..., preexec_fn=...)``: one more ``iik serve``
+    (see :func:`start_server`), stopped after the test."""
     started: list[Server] = []
 
-    def _launch(models_dir: Path, *options: str, env: dict | None = None) -> Server:
-        server = start_server(models_dir, tmp_path / f"server-{len(started)}.log", *options, env=env)
+    def _launch(models_dir: Path, *options: str, env: dict | None = None, prefix: tuple[str, ...] = (),
+                preexec_fn=None) -> Server:
+        server = start_server(models_dir, tmp_path / f"server-{len(started)}.log", *options, env=env,
+                              prefix=prefix, preexec_fn=preexec_fn)
         started.append(server)
         return server
 

@@ -10,7 +10,6 @@ import contextlib
 import json
 import resource
 import socket
-import subprocess
 import time
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -19,7 +18,6 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from conftest import free_port, iik_command, stop_server, wait_ready, Server
 
 LEG = "cmu/right_leg"
 TARGET = [1.5, -14.0, 2.0]
@@ -28,11 +26,11 @@ WAIT = 30.0  # longest any closing is waited for (the timeouts above are 1 s)
 
 
 @pytest.fixture
-def guarded(test_models_dir, launch) -> Server:
+def guarded(test_models_dir, launch):
     return launch(test_models_dir, env=SHORT)
 
 
-def _connect(server: Server) -> socket.socket:
+def _connect(server) -> socket.socket:
     parts = urlsplit(server.url)
     sock = socket.create_connection((parts.hostname, parts.port), timeout=WAIT)
     return sock
@@ -126,18 +124,23 @@ def test_busy_connections_past_the_limit_get_503(test_models_dir, launch):
     assert httpx.get(f"{started.url}/healthz", timeout=10).status_code == 200
 
 
-def _start_with_file_limits(models_dir: Path, log_path: Path, soft: int, hard: int) -> Server:
-    port = free_port()
-
+def _launch_with_file_limits(launch, models_dir: Path, soft: int, hard: int):
     def limits() -> None:
         resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
 
-    with log_path.open("wb") as log:
-        process = subprocess.Popen([*iik_command(), "serve", "--models-dir", str(models_dir), "--port", str(port)],
-                                   stdout=log, stderr=subprocess.STDOUT, preexec_fn=limits, cwd=models_dir.parent)
-    server = Server(f"http://127.0.0.1:{port}", process, log_path, models_dir)
-    wait_ready(server)
-    return server
+    return launch(models_dir, preexec_fn=limits)
+
+
+def _healthy_again(url: str, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    pytest.fail(f"the server did not answer /healthz within {timeout:.0f} s")
 
 
 def _open_files_limit(pid: int) -> tuple[int, int]:
@@ -148,35 +151,24 @@ def _open_files_limit(pid: int) -> tuple[int, int]:
     raise AssertionError("no open-files line in /proc/PID/limits")
 
 
-def test_the_open_files_soft_limit_is_raised_to_the_hard_one(test_models_dir, tmp_path):
+def test_the_open_files_soft_limit_is_raised_to_the_hard_one(test_models_dir, launch):
     _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     hard = min(hard, 4096)
-    started = _start_with_file_limits(test_models_dir, tmp_path / "server.log", 256, hard)
-    try:
-        assert _open_files_limit(started.process.pid) == (hard, hard)
-    finally:
-        stop_server(started)
+    started = _launch_with_file_limits(launch, test_models_dir, 256, hard)
+    assert _open_files_limit(started.process.pid) == (hard, hard)
 
 
-def test_running_out_of_files_logs_once_per_interval(test_models_dir, tmp_path):
-    started = _start_with_file_limits(test_models_dir, tmp_path / "server.log", 160, 160)
-    held = []
-    try:
+def test_running_out_of_files_logs_once_per_interval(test_models_dir, launch):
+    started = _launch_with_file_limits(launch, test_models_dir, 160, 160)
+    with contextlib.ExitStack() as held:
         for _ in range(400):  # far more than the server can accept
             try:
-                held.append(_connect(started))
+                held.enter_context(_connect(started))
             except OSError:
                 break
         time.sleep(3)  # ~3 retries of asyncio's accept loop, each failing
-        for sock in held:
-            sock.close()
-        held.clear()
-        wait_ready(started, timeout=60)  # it serves again once descriptors are free
-        log = started.log()
-        assert log.count("socket.accept() out of system resource") in (1, 2), log[-3000:]
-        assert "Traceback" not in log
-        assert len(log.encode()) < 64 * 1024
-    finally:
-        for sock in held:
-            sock.close()
-        stop_server(started)
+    _healthy_again(started.url)  # it serves again once descriptors are free
+    log = started.log()
+    assert log.count("socket.accept() out of system resource") in (1, 2), log[-3000:]
+    assert "Traceback" not in log
+    assert len(log.encode()) < 64 * 1024

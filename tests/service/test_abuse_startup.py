@@ -8,15 +8,15 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
+from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
-from conftest import SHIPPED, Server, free_port, iik_command, start_server, stop_server, wait_ready
 from iik_core.model_file import load_model, save_model
 
+SHIPPED = Path(__file__).resolve().parents[2] / "models"
 LEG = "cmu/right_leg"
 GOOD = ("cmu/right_leg", "cmu/left_arm", "deepmimic/right_leg")  # what test_models_dir serves
 # Without these capabilities root obeys file permissions like any user (tests run as root in CI).
@@ -24,11 +24,11 @@ NO_PERMISSION_OVERRIDE = ["setpriv", "--bounding-set=-dac_override,-dac_read_sea
                           "--inh-caps=-dac_override,-dac_read_search"]
 
 
-def served(server: Server) -> set[str]:
+def served(server) -> set[str]:
     return {m["id"] for m in httpx.get(f"{server.url}/v1/models", timeout=30).json()["models"]}
 
 
-def warnings_about(server: Server, name: str) -> list[str]:
+def warnings_about(server, name: str) -> list[str]:
     return [line for line in server.log().splitlines() if name in line and "WARNING" in line]
 
 
@@ -77,47 +77,36 @@ def test_a_model_with_nan_weights_is_refused(test_models_dir, launch):
     assert len(lines) == 1 and "NaN" in lines[0]
 
 
-def _launch_without_override(models_dir, tmp_path) -> Server:
-    """``iik serve`` as root without the capabilities that let it ignore permissions."""
-    command = [*iik_command(), "serve", "--models-dir", str(models_dir), "--port", str(free_port())]
+def _launch_without_override(launch, models_dir):
+    """``iik serve``, as root without the capabilities that let it ignore permissions."""
+    prefix = ()
     if os.geteuid() == 0:
         if shutil.which("setpriv") is None:
             pytest.fail("setpriv (util-linux) is needed to run the server as root without CAP_DAC_OVERRIDE")
-        command = NO_PERMISSION_OVERRIDE + command
-    log_path = tmp_path / "server.log"
-    with log_path.open("wb") as log:
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path)
-    server = Server(f"http://127.0.0.1:{command[-1]}", process, log_path, models_dir)
-    wait_ready(server)
-    return server
+        prefix = NO_PERMISSION_OVERRIDE
+    return launch(models_dir, prefix=prefix)
 
 
-def test_an_unreadable_sub_folder_is_warned_about(test_models_dir, tmp_path):
+def test_an_unreadable_sub_folder_is_warned_about(test_models_dir, launch):
     hidden = test_models_dir / "deepmimic"
     hidden.chmod(0)
     try:
-        started = _launch_without_override(test_models_dir, tmp_path)
-        try:
-            assert served(started) == set(GOOD) - {"deepmimic/right_leg"}
-            lines = warnings_about(started, str(hidden))
-            assert len(lines) == 1 and "cannot read the folder" in lines[0]
-        finally:
-            stop_server(started)
+        started = _launch_without_override(launch, test_models_dir)
+        assert served(started) == set(GOOD) - {"deepmimic/right_leg"}
+        lines = warnings_about(started, str(hidden))
+        assert len(lines) == 1 and "cannot read the folder" in lines[0]
     finally:
         hidden.chmod(0o755)
 
 
-def test_an_unreadable_models_directory_is_not_ready(test_models_dir, tmp_path):
+def test_an_unreadable_models_directory_is_not_ready(test_models_dir, launch):
     test_models_dir.chmod(0)
     try:
-        started = _launch_without_override(test_models_dir, tmp_path)
-        try:
-            assert httpx.get(f"{started.url}/healthz", timeout=10).status_code == 200  # alive
-            ready = httpx.get(f"{started.url}/readyz", timeout=10)
-            assert ready.status_code == 503 and ready.json()["error"]["code"] == "not_ready"
-            assert len(warnings_about(started, f"cannot read the folder {test_models_dir}")) == 1
-        finally:
-            stop_server(started)
+        started = _launch_without_override(launch, test_models_dir)
+        assert httpx.get(f"{started.url}/healthz", timeout=10).status_code == 200  # alive
+        ready = httpx.get(f"{started.url}/readyz", timeout=10)
+        assert ready.status_code == 503 and ready.json()["error"]["code"] == "not_ready"
+        assert len(warnings_about(started, f"cannot read the folder {test_models_dir}")) == 1
     finally:
         test_models_dir.chmod(0o755)
 

@@ -11,14 +11,17 @@ import time
 from pathlib import Path
 
 import httpx
-import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from websockets.sync.client import connect
 
-from conftest import free_port
-
 LEG = "cmu/right_leg"
 TARGET = [1.5, -14.0, 2.0]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def samples(url: str) -> dict[tuple[str, tuple], float]:
