@@ -178,7 +178,7 @@ def test_health_check_fails_when_the_server_does_not_answer(start):
 def test_image_ships_the_projects_models_and_serves_them(default):
     assert listed(default.url) == SHIPPED_IDS
     log = default.log()
-    assert f"6 model(s) ready from {IMAGE_MODELS_DIR}" in log and "0 file(s) skipped" in log
+    assert f"{len(SHIPPED_IDS)} model(s) ready from {IMAGE_MODELS_DIR}" in log and "0 file(s) skipped" in log
     assert f"listening on http://0.0.0.0:{default.url.rsplit(':', 1)[1]} (1 worker)" in log
     # Byte for byte the repository's model files, and nothing else under the models directory.
     paths = [f"{IMAGE_MODELS_DIR}/{model_id}.iikm" for model_id in SHIPPED_IDS]
