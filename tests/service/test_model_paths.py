@@ -70,12 +70,18 @@ def test_space_of_an_unknown_model_is_404(http):
 def test_data_of_unknown_origin_has_no_units():
     import dataclasses
 
-    from iik_core.model import ClipInfo
+    from iik_core.model import DataSource
     from iik_core.model_file import load_model
-    from service.routes.models import space_of
+    from iik_core.serialize import limb_space
 
     model = load_model(SHIPPED / "cmu" / "right_leg.iikm")
-    other = dataclasses.replace(model, clips=[ClipInfo("mine.bvh", 100, "0" * 64)])
-    space = space_of(other)
-    assert space["units"] is None and space["up"] is None and "your BVH files" in space["data"]
-    assert space["rest_positions"] == space_of(model)["rest_positions"]
+    other = dataclasses.replace(model, source=DataSource())  # trained without --units, --up, ...
+    space = limb_space(other)
+    assert space["units"] is None and space["up"] is None and space["right"] is None and space["data"] is None
+    assert space["handedness"] == "right"  # BVH's
+    assert space["rest_positions"] == limb_space(model)["rest_positions"]
+
+
+def test_the_space_route_is_the_details_space(http):
+    for model_id in ("cmu/right_leg", "deepmimic/right_leg"):
+        assert http.get(f"/v1/models/{model_id}/space").json() == http.get(f"/v1/models/{model_id}").json()["space"]
