@@ -19,21 +19,18 @@ import socket
 from pathlib import Path
 
 import uvicorn
-from uvicorn.config import WS_PROTOCOLS
 from uvicorn.supervisors import Multiprocess
 
 from iik_core.cli import UsageError
 
-from . import process
-from .connections import GuardedH11Protocol, raise_fd_limit
+from . import process, stack
+from .connections import raise_fd_limit
 from .logs import log_config
 from .settings import Settings, SettingsError
 
 log = logging.getLogger("iik.service")
 
 APP_FACTORY = "service.app:app_from_env"
-# uvicorn's sans-I/O protocol on `websockets` where this uvicorn has it, else the classic one.
-WS_PROTOCOL = "websockets-sansio" if "websockets-sansio" in WS_PROTOCOLS else "websockets"
 
 
 def register(subparsers) -> None:
@@ -65,8 +62,8 @@ def serve(args: argparse.Namespace) -> int:
     if not registry.entries:
         log.warning("no model could be loaded from %s: the service will list none (serve another directory "
                     "with --models-dir DIR or IIK_MODELS_DIR)", settings.models_dir)
-    log.info("iik serve: listening on http://%s:%d (%d worker%s); OpenAPI at /docs", _host_text(settings.host),
-             port, settings.workers, "" if settings.workers == 1 else "s")
+    log.info("iik serve: listening on http://%s:%d (%d worker%s); OpenAPI at /docs; stack: %s", _host_text(settings.host),
+             port, settings.workers, "" if settings.workers == 1 else "s", stack.choose().describe())
     if settings.workers == 1:
         return _run_single(settings, create_app(settings, registry), sock)
     return _run_workers(settings.model_copy(update={"port": port}), sock)
@@ -97,6 +94,7 @@ def bind(host: str, port: int) -> socket.socket:
 
 
 def uvicorn_config(settings: Settings, app) -> uvicorn.Config:
+    parts = stack.choose()
     return uvicorn.Config(
         app,
         factory=isinstance(app, str),
@@ -108,7 +106,7 @@ def uvicorn_config(settings: Settings, app) -> uvicorn.Config:
         access_log=settings.access_log,
         # The `websockets` package's implementation, named explicitly: without the dependency
         # the server should fail at start, not silently serve no WebSocket.
-        ws=WS_PROTOCOL,
+        ws=parts.ws,
         ws_max_size=settings.ws_hard_limit_bytes,
         # Answers are ~1.5 kB; compressing each one costs more latency than it saves on a LAN.
         ws_per_message_deflate=False,
@@ -116,7 +114,8 @@ def uvicorn_config(settings: Settings, app) -> uvicorn.Config:
         server_header=False,
         # Connections bounded (see service/connections.py): header and body timeouts, idle
         # connections closed after an answer, at most max_connections open (503 past it).
-        http=GuardedH11Protocol,
+        http=parts.http,
+        loop=parts.loop,
         timeout_keep_alive=settings.idle_timeout,
         limit_concurrency=settings.max_connections,
         timeout_graceful_shutdown=settings.shutdown_timeout,

@@ -4,8 +4,9 @@ request, and a full server sheds its idle connections before it refuses a workin
 uvicorn closes a kept-alive connection ``timeout_keep_alive`` seconds after its last answer,
 but never one that has not finished sending a request: a socket that sends nothing, drips its
 headers, or declares a body longer than it sends would stay open forever, and about 20,000 of
-them exhaust the process's file descriptors. :class:`GuardedH11Protocol` adds the missing
-timers, one per connection and phase:
+them exhaust the process's file descriptors. :class:`Guard` adds the missing timers to either
+of uvicorn's HTTP protocols (:class:`GuardedHttpToolsProtocol`, :class:`GuardedH11Protocol`),
+one per connection and phase:
 
 - *headers*: from the connection's start (or its first byte after an answer) to the end of
   the request's headers, at most ``header_timeout`` seconds;
@@ -24,6 +25,11 @@ import time
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+try:  # the C parser, from uvicorn's standard extras; h11 (pure Python) serves where it is missing
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+except ImportError:  # pragma: no cover - depends on the installation
+    HttpToolsProtocol = None
+
 log = logging.getLogger("iik.service")
 
 _HEADERS, _BODY, _WORKING, _WEBSOCKET = "headers", "body", "working", "websocket"
@@ -32,8 +38,12 @@ _HEADERS, _BODY, _WORKING, _WEBSOCKET = "headers", "body", "working", "websocket
 _IDLE: dict = {}
 
 
-class GuardedH11Protocol(H11Protocol):
-    """uvicorn's h11 protocol with header and body timeouts and idle-connection shedding."""
+class Guard:
+    """Header and body timeouts and idle-connection shedding, mixed into a uvicorn HTTP protocol.
+
+    Both of uvicorn's protocols keep the request in ``self.cycle`` (``response_complete``,
+    ``more_body``) and call ``on_response_complete`` after an answer, which is all this needs.
+    """
 
     # Set by configure() in each server process (uvicorn gets the class by name, not an instance).
     header_timeout = 10.0
@@ -59,9 +69,9 @@ class GuardedH11Protocol(H11Protocol):
         if not self.transport.is_closing():
             self._watch()
 
-    def handle_websocket_upgrade(self, event) -> None:
+    def handle_websocket_upgrade(self, *event) -> None:  # h11 passes its event, httptools nothing
         self._enter(_WEBSOCKET)  # the WebSocket protocol takes over the transport and its timers
-        super().handle_websocket_upgrade(event)
+        super().handle_websocket_upgrade(*event)
 
     def connection_lost(self, exc) -> None:
         if self._phase != _WEBSOCKET:
@@ -114,11 +124,22 @@ class GuardedH11Protocol(H11Protocol):
             over -= 1
 
 
+class GuardedH11Protocol(Guard, H11Protocol):
+    """uvicorn's h11 protocol (pure Python), guarded."""
+
+
+if HttpToolsProtocol is not None:
+    class GuardedHttpToolsProtocol(Guard, HttpToolsProtocol):
+        """uvicorn's httptools protocol (C parser), guarded."""
+else:  # pragma: no cover - depends on the installation
+    GuardedHttpToolsProtocol = None
+
+
 def configure(settings) -> None:
-    """This process's connection limits, from its settings."""
-    GuardedH11Protocol.header_timeout = settings.header_timeout
-    GuardedH11Protocol.body_timeout = settings.body_timeout
-    GuardedH11Protocol.max_connections = settings.max_connections
+    """This process's connection limits, from its settings (on the mixin: both protocols read them)."""
+    Guard.header_timeout = settings.header_timeout
+    Guard.body_timeout = settings.body_timeout
+    Guard.max_connections = settings.max_connections
 
 
 def raise_fd_limit() -> tuple[int, int]:

@@ -1,6 +1,7 @@
 """Connections are bounded: sockets that send nothing, drip, or promise a body they never send
 are closed; a full server sheds idle connections; the open-files limit is raised at start and
-accept failures are logged once per interval, not once per attempt.
+accept failures are logged once per interval, not once per attempt (asyncio's loop; uvloop
+closes the connections past the limit at once).
 
 Servers started here with short timeouts (``launch``), over loopback.
 """
@@ -167,8 +168,14 @@ def test_running_out_of_files_logs_once_per_interval(test_models_dir, launch):
             except OSError:
                 break
         time.sleep(3)  # ~3 retries of asyncio's accept loop, each failing
+        on_uvloop = ", uvloop," in started.log()  # the start-up line names the loop
+        if on_uvloop:
+            # libuv keeps a descriptor in reserve: past the limit it accepts and closes the
+            # waiting connections at once (nothing to log), so a client is not left hanging.
+            _closed_by_server(held.enter_context(_connect(started)))
     _healthy_again(started.url)  # it serves again once descriptors are free
     log = started.log()
-    assert log.count("socket.accept() out of system resource") in (1, 2), log[-3000:]
+    if not on_uvloop:
+        assert log.count("socket.accept() out of system resource") in (1, 2), log[-3000:]
     assert "Traceback" not in log
     assert len(log.encode()) < 64 * 1024
