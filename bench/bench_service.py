@@ -6,13 +6,16 @@ Started here, each as its own process on loopback:
   models (only the port is chosen, so the run does not collide with a server already running);
 * the HTTP floor: a bare FastAPI app (no middleware, no access log) whose one POST validates
   a 3-vector and answers ``{"ok": true}``;
-* the WebSocket floor: a bare WebSocket echo on the same stack.
+* the WebSocket floor: a bare WebSocket echo;
+* each floor twice: on uvicorn's default install (h11, asyncio) and on httptools + uvloop (what
+  the service itself runs on where they are installed), so that the service is compared both
+  with what a default install gives and with the fastest stack a user could run.
 
 Measured:
 
 * HTTP throughput and latency (wrk with a Lua POST script when ``wrk`` is installed, else a
-  raw asyncio keep-alive client), solve vs the no-op, at 1 and 8 connections; rounds alternate
-  between the two servers and the median round is reported, so background load hits both;
+  raw asyncio keep-alive client), solve vs the no-op floors, at 1 and 8 connections; rounds
+  alternate between the servers and the median round is reported, so background load hits all;
 * WebSocket round trip (sequential, one message in flight): one solve vs the echo of the
   same message, plus the four limbs of one VR frame in one array message; a tracked solve (a
   ``track`` following a smoothly moving target, frame after frame) and a 6-DOF solve
@@ -48,11 +51,19 @@ TARGET = [1.5, -14.0, 2.0]
 SOLVE_BODY = json.dumps({"target": TARGET})
 FRAME_MODELS = ("cmu/right_leg", "cmu/left_leg", "cmu/right_arm", "cmu/left_arm")
 
-# The figures the service is held to.
-HTTP_RATIO_MIN = 0.8
-WS_RATIO_MAX = 1.25
-BATCH_SOLVE_MS_MAX = 10.0
-BATCH_WHOLE_MS_MAX = 30.0
+# The figures the service is held to (ratios to the floors of the same run).
+HTTP_VS_DEFAULT_MIN = 1.4  # requests/s over the default-install no-op
+HTTP_VS_FAST_MIN = 0.9  # requests/s over the httptools + uvloop no-op
+WS_VS_DEFAULT_ECHO_MAX = 0.85  # one solve's round trip p50 over the default-install echo
+FRAME_VS_DEFAULT_ECHO_MAX = 1.0  # four limbs in one message
+TRACKED_VS_ECHO_MAX = 1.3  # a tracked solve
+BATCH_WHOLE_MS_MAX = 8.0  # 1,000 full Solutions, request sent to last byte received
+
+# How each floor is served: uvicorn's default install, and its fast parts.
+FLOOR_STACKS = {
+    "default": ["--http", "h11", "--loop", "asyncio", "--ws", "websockets-sansio"],
+    "fast": ["--http", "httptools", "--loop", "uvloop", "--ws", "websockets-sansio"],
+}
 
 
 # --- the floor apps (imported by uvicorn from this file) --------------------------------------
@@ -109,6 +120,21 @@ def floor_ws_app():
         except WebSocketDisconnect:
             pass
 
+    @app.websocket("/core-tracked")
+    async def core_tracked(websocket: WebSocket):
+        """The same for a tracked frame: each answer moves on from the last one's dofs."""
+        await websocket.accept()
+        previous = None
+        try:
+            while True:
+                request = codec.loads(await websocket.receive_text())
+                solution = solver.solve(request["target"], True, previous=previous)
+                previous = solution.dofs
+                result = solution_to_dict(solver.limb, solution)
+                await websocket.send_text(codec.dumps({"id": request["id"], "result": result}).decode())
+        except WebSocketDisconnect:
+            pass
+
     return app
 
 
@@ -156,11 +182,12 @@ def start_service(logs: Path) -> Process:
     return start("service", [*command, "serve", "--port", str(port)], port, logs, PROJECT)
 
 
-def start_floor(name: str, factory: str, logs: Path) -> Process:
+def start_floor(name: str, factory: str, stack: str, logs: Path) -> Process:
     port = free_port()
     command = [sys.executable, "-m", "uvicorn", f"bench_service:{factory}", "--factory", "--app-dir",
                str(Path(__file__).resolve().parent), "--host", HOST, "--port", str(port),
-               "--no-access-log", "--log-level", "warning"]
+               "--no-access-log", "--log-level", "warning", "--ws-per-message-deflate", "false",
+               *FLOOR_STACKS[stack]]
     return start(name, command, port, logs, PROJECT)
 
 
@@ -244,18 +271,20 @@ def asyncio_load(url: str, connections: int, seconds: float, body: str) -> Load:
     return Load(len(latencies) / seconds, latencies[len(latencies) // 2], latencies[int(len(latencies) * 0.99)])
 
 
-def http_rounds(floor: Process, service: Process, connections: int, seconds: float, rounds: int,
-                work: Path) -> tuple[Load, Load]:
-    urls = (floor.url + "/noop", f"{service.url}/v1/models/{MODEL}/solve")
+def http_rounds(floors: dict[str, Process], service: Process, connections: int, seconds: float, rounds: int,
+                work: Path) -> dict[str, Load]:
+    """The median round's load of each floor's no-op and of the service's solve."""
+    urls = {name: floor.url + "/noop" for name, floor in floors.items()}
+    urls["solve"] = f"{service.url}/v1/models/{MODEL}/solve"
     script = work / "post.lua"
     script.write_text(WRK_SCRIPT % SOLVE_BODY)
     use_wrk = shutil.which("wrk") is not None
-    results: tuple[list[Load], list[Load]] = ([], [])
+    results: dict[str, list[Load]] = {name: [] for name in urls}
     for _ in range(rounds):
-        for url, out in zip(urls, results):
-            out.append(wrk_load(url, connections, seconds, script) if use_wrk
-                       else asyncio_load(url, connections, seconds, SOLVE_BODY))
-    return _median_round(results[0]), _median_round(results[1])
+        for name, url in urls.items():
+            results[name].append(wrk_load(url, connections, seconds, script) if use_wrk
+                                 else asyncio_load(url, connections, seconds, SOLVE_BODY))
+    return {name: _median_round(loads) for name, loads in results.items()}
 
 
 def _median_round(loads: list[Load]) -> Load:
@@ -311,17 +340,21 @@ def six_dof_message() -> str:
                        "orientation": table.orientations[neuron].tolist(), "refine": True})
 
 
-def ws_rounds(echo: Process, service: Process, count: int, rounds: int) -> dict:
-    echo_url = "ws" + echo.url.removeprefix("http") + "/echo"
-    stream_url = "ws" + service.url.removeprefix("http") + "/v1/stream"
+def ws_rounds(echoes: dict[str, Process], service: Process, count: int, rounds: int) -> dict:
+    def ws(process: Process, path: str) -> str:
+        return "ws" + process.url.removeprefix("http") + path
+
+    stream_url = ws(service, "/v1/stream")
     single = json.dumps({"id": 1, "op": "solve", "model": MODEL, "target": TARGET})
     frame = json.dumps([{"id": i, "op": "solve", "model": m, "target": TARGET} for i, m in enumerate(FRAME_MODELS)])
     tracked, six_dof = tracked_messages(), six_dof_message()
-    core_url = "ws" + echo.url.removeprefix("http") + "/core"
-    runs: dict[str, list] = {"echo": [], "core": [], "solve": [], "frame": [], "tracked": [], "6dof": []}
+    runs: dict[str, list] = {"echo default": [], "echo fast": [], "core": [], "core tracked": [], "solve": [],
+                             "frame": [], "tracked": [], "6dof": []}
     for _ in range(rounds):
-        runs["echo"].append(ws_round_trips(echo_url, single, count))
-        runs["core"].append(ws_round_trips(core_url, single, count))
+        for name, echo in echoes.items():
+            runs[f"echo {name}"].append(ws_round_trips(ws(echo, "/echo"), single, count))
+        runs["core"].append(ws_round_trips(ws(echoes["fast"], "/core"), single, count))
+        runs["core tracked"].append(ws_round_trips(ws(echoes["fast"], "/core-tracked"), tracked, count))
         runs["solve"].append(ws_round_trips(stream_url, single, count))
         runs["frame"].append(ws_round_trips(stream_url, frame, count // 2))
         runs["tracked"].append(ws_round_trips(stream_url, tracked, count))
@@ -367,37 +400,47 @@ def verdict(ok: bool) -> str:
 def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[str]:
     lines = [f"# iik pose service benchmark ({machine}; HTTP load: {tool})", ""]
     lines += ["| HTTP POST | connections | requests/s | p50 ms | p99 ms |", "| --- | ---: | ---: | ---: | ---: |"]
-    for connections, (floor, service) in http.items():
-        lines.append(f"| no-op floor | {connections} | {floor.rps:,.0f} | {floor.p50_ms:.3f} | {floor.p99_ms:.3f} |")
-        lines.append(f"| solve | {connections} | {service.rps:,.0f} | {service.p50_ms:.3f} | {service.p99_ms:.3f} |")
+    labels = {"default": "no-op floor, default install (h11, asyncio)", "fast": "no-op floor, httptools + uvloop",
+              "solve": "solve"}
+    for connections, loads in http.items():
+        for name, label in labels.items():
+            load = loads[name]
+            lines.append(f"| {label} | {connections} | {load.rps:,.0f} | {load.p50_ms:.3f} | {load.p99_ms:.3f} |")
     lines += ["", "| WebSocket round trip | p50 ms | p99 ms |", "| --- | ---: | ---: |"]
-    lines.append(f"| echo floor | {ws['echo'][0]:.3f} | {ws['echo'][1]:.3f} |")
-    lines.append(f"| reference: bare endpoint calling the core (parse, Solver.solve, solution_to_dict, encode) "
-                 f"| {ws['core'][0]:.3f} | {ws['core'][1]:.3f} |")
-    lines.append(f"| solve (one request) | {ws['solve'][0]:.3f} | {ws['solve'][1]:.3f} |")
-    lines.append(f"| four limbs in one array message | {ws['frame'][0]:.3f} | {ws['frame'][1]:.3f} |")
-    lines.append(f"| tracked solve (a track following a moving target) | {ws['tracked'][0]:.3f} | {ws['tracked'][1]:.3f} |")
-    lines.append(f"| 6-DOF solve (position and orientation, refined) | {ws['6dof'][0]:.3f} | {ws['6dof'][1]:.3f} |")
+    rows = (("echo default", "echo floor, default install (h11, asyncio)"),
+            ("echo fast", "echo floor, httptools + uvloop"),
+            ("core", "reference: bare endpoint calling the core (parse, Solver.solve, solution_to_dict, encode)"),
+            ("core tracked", "reference: the same for a tracked frame (Solver.solve with the last answer's dofs)"),
+            ("solve", "solve (one request)"), ("frame", "four limbs in one array message"),
+            ("tracked", "tracked solve (a track following a moving target)"),
+            ("6dof", "6-DOF solve (position and orientation, refined)"))
+    for name, label in rows:
+        lines.append(f"| {label} | {ws[name][0]:.3f} | {ws[name][1]:.3f} |")
     lines += ["", "| batch of 1,000 targets | p50 ms | p90 ms |", "| --- | ---: | ---: |"]
     lines.append(f"| Server-Timing solve | {batch['solve'][0]:.2f} | {batch['solve'][1]:.2f} |")
     lines.append(f"| whole HTTP answer ({batch['bytes'] / 1e6:.1f} MB) | {batch['whole'][0]:.2f} | {batch['whole'][1]:.2f} |")
     lines += ["", "Figures:"]
-    for connections, (floor, service) in http.items():
-        ratio = service.rps / floor.rps
-        lines.append(f"- HTTP solve throughput / no-op at {connections} connection(s): {ratio:.2f} "
-                     f"(target >= {HTTP_RATIO_MIN}): {verdict(ratio >= HTTP_RATIO_MIN)}")
-    ws_ratio = ws["solve"][0] / ws["echo"][0]
-    lines.append(f"- WebSocket round trip p50 / echo p50: {ws_ratio:.2f} (target <= {WS_RATIO_MAX}): "
-                 f"{verdict(ws_ratio <= WS_RATIO_MAX)}; the bare core endpoint alone: "
-                 f"{ws['core'][0] / ws['echo'][0]:.2f}, the service layer adds {1000 * (ws['solve'][0] - ws['core'][0]):.0f} µs")
+    for connections, loads in http.items():
+        for floor, least in (("default", HTTP_VS_DEFAULT_MIN), ("fast", HTTP_VS_FAST_MIN)):
+            ratio = loads["solve"].rps / loads[floor].rps
+            lines.append(f"- HTTP solve requests/s / {labels[floor]} at {connections} connection(s): {ratio:.2f} "
+                         f"(target >= {least}): {verdict(ratio >= least)}")
+    default_echo, fast_echo = ws["echo default"][0], ws["echo fast"][0]
+    for name, label, most in (("solve", "solve", WS_VS_DEFAULT_ECHO_MAX),
+                              ("frame", "four limbs in one message", FRAME_VS_DEFAULT_ECHO_MAX)):
+        ratio = ws[name][0] / default_echo
+        lines.append(f"- WebSocket {label} p50 / default-install echo p50: {ratio:.2f} (target <= {most}): "
+                     f"{verdict(ratio <= most)}; / httptools + uvloop echo: {ws[name][0] / fast_echo:.2f}")
+    lines.append(f"- the service layer over the bare core endpoint (same stack): "
+                 f"{1000 * (ws['solve'][0] - ws['core'][0]):.0f} µs at p50 for a solve, "
+                 f"{1000 * (ws['tracked'][0] - ws['core tracked'][0]):.0f} µs for a tracked frame")
     for name, label in (("tracked", "tracked solve"), ("6dof", "6-DOF solve")):
-        lines.append(f"- WebSocket {label} / echo, same run: p50 {ws[name][0] / ws['echo'][0]:.2f}, "
-                     f"p99 {ws[name][1] / ws['echo'][1]:.2f} ({ws[name][0]:.3f} / {ws['echo'][0]:.3f} ms, "
-                     f"{ws[name][1]:.3f} / {ws['echo'][1]:.3f} ms)")
-    lines.append(f"- batch of 1,000, Server-Timing p50: {batch['solve'][0]:.2f} ms (target <= {BATCH_SOLVE_MS_MAX:.0f}): "
-                 f"{verdict(batch['solve'][0] <= BATCH_SOLVE_MS_MAX)}")
-    lines.append(f"- batch of 1,000, whole answer p50: {batch['whole'][0]:.2f} ms (target <= {BATCH_WHOLE_MS_MAX:.0f}): "
-                 f"{verdict(batch['whole'][0] <= BATCH_WHOLE_MS_MAX)}")
+        lines.append(f"- WebSocket {label} p50 / echo p50: {ws[name][0] / default_echo:.2f} default install, "
+                     f"{ws[name][0] / fast_echo:.2f} httptools + uvloop (target <= {TRACKED_VS_ECHO_MAX}: "
+                     f"{verdict(ws[name][0] / fast_echo <= TRACKED_VS_ECHO_MAX)} against the faster); "
+                     f"p99 / fast echo p99 {ws[name][1] / ws['echo fast'][1]:.2f}")
+    lines.append(f"- batch of 1,000 full Solutions, whole answer p50: {batch['whole'][0]:.2f} ms "
+                 f"(target <= {BATCH_WHOLE_MS_MAX:.0f}): {verdict(batch['whole'][0] <= BATCH_WHOLE_MS_MAX)}")
     return lines
 
 
@@ -419,14 +462,15 @@ def main(argv: list[str] | None = None) -> int:
     machine = machine_text()
     with tempfile.TemporaryDirectory(prefix="iik-bench-") as work_dir:
         work = Path(work_dir)
-        processes = [start_service(work), start_floor("http-floor", "floor_http_app", work),
-                     start_floor("ws-floor", "floor_ws_app", work)]
-        service, floor, echo = processes
+        service = start_service(work)
+        floors = {stack: start_floor(f"http-floor-{stack}", "floor_http_app", stack, work) for stack in FLOOR_STACKS}
+        echoes = {stack: start_floor(f"ws-floor-{stack}", "floor_ws_app", stack, work) for stack in FLOOR_STACKS}
+        processes = [service, *floors.values(), *echoes.values()]
         try:
             for process in processes:
                 wait_listening(process)
-            http = {c: http_rounds(floor, service, c, args.seconds, args.rounds, work) for c in (1, 8)}
-            ws = ws_rounds(echo, service, args.round_trips, args.rounds)
+            http = {c: http_rounds(floors, service, c, args.seconds, args.rounds, work) for c in (1, 8)}
+            ws = ws_rounds(echoes, service, args.round_trips, args.rounds)
             batch = batch_timings(service, args.batches)
         finally:
             for process in processes:

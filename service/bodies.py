@@ -16,7 +16,7 @@ from starlette.requests import Request
 
 from . import codec
 from .errors import ApiError, from_validation, invalid_json
-from .schemas import MAX_MAGNITUDE, SolveRequest
+from .schemas import MAX_MAGNITUDE, UNIT_NORM_TOLERANCE, SolveRequest
 
 # Longest field name or value an error message repeats: past it, a name is cut (with "…"), so a
 # 50,000-character unknown key does not come back in the answer.
@@ -88,6 +88,8 @@ def _non_finite_at(raw: bytes | str, pos: int) -> bool:
 def validate(model: type[BaseModel], data, prefix: tuple = ()) -> BaseModel | PlainSolve:
     if model is SolveRequest:
         plain = _plain_solve(data)
+        if plain is None:
+            plain = _checked_solve(data)
         if plain is not None:
             return plain
     try:
@@ -154,6 +156,58 @@ def _plain_solve(data) -> PlainSolve | None:
         if type(v) is not float and type(v) is not int or abs(v) > MAX_MAGNITUDE or not math.isfinite(v):
             return None
     return PlainSolve([float(v) for v in target])
+
+
+class CheckedSolve(PlainSolve):
+    """A hand-checked solve with some of ``orientation``, ``hint`` and ``refine`` besides its
+    target (a tracked or 6-DOF frame); the other options at their defaults."""
+
+    __slots__ = ("orientation", "hint", "refine")
+
+    def __init__(self, target: list[float], orientation=None, hint=None, refine: bool = False) -> None:
+        super().__init__(target)
+        self.orientation, self.hint, self.refine = orientation, hint, refine
+
+    def model_dump(self) -> dict:
+        return {**super().model_dump(), "orientation": self.orientation, "hint": self.hint, "refine": self.refine}
+
+
+_CHECKED_FIELDS = frozenset(("target", "orientation", "hint", "refine"))
+
+
+def _checked_solve(data) -> CheckedSolve | None:
+    """A solve with a target and any of ``orientation``, ``hint`` and ``refine``, checked by
+    hand as the schema would (numbers finite and within MAX_MAGNITUDE, a unit quaternion of 4
+    numbers, a hint of 3, a true boolean); ``None`` for anything else, a null included, so that
+    pydantic validates it and words its errors as ever."""
+    if type(data) is not dict or not data.keys() <= _CHECKED_FIELDS:
+        return None
+    target = _numbers(data.get("target"), 3)
+    if target is None:
+        return None
+    orientation = hint = None
+    if "orientation" in data:
+        orientation = _numbers(data["orientation"], 4)
+        if orientation is None or abs(math.sqrt(sum(v * v for v in orientation)) - 1.0) > UNIT_NORM_TOLERANCE:
+            return None
+    if "hint" in data:
+        hint = _numbers(data["hint"], 3)
+        if hint is None:
+            return None
+    refine = data.get("refine", False)
+    if type(refine) is not bool:
+        return None
+    return CheckedSolve(target, orientation, hint, refine)
+
+
+def _numbers(values, count: int) -> list[float] | None:
+    """``values`` as floats if they are a list of ``count`` finite JSON numbers within bounds."""
+    if type(values) is not list or len(values) != count:
+        return None
+    for v in values:
+        if type(v) is not float and type(v) is not int or abs(v) > MAX_MAGNITUDE or not math.isfinite(v):
+            return None
+    return [float(v) for v in values]
 
 
 def check_batch_size(data, limit: int, field: str = "targets") -> None:
