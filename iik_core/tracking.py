@@ -149,7 +149,7 @@ def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, w
     _forward(last, offsets, end_offset, axes, starts, before, parents)
     travel = np.sqrt(np.sum((target - before[n]) ** 2))
     goals = (offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance,
-             orient_tolerance, max_iterations, length)
+             orient_tolerance, max_iterations, length)  # what every refinement of this frame aims at
     if travel > teleport * length:  # step 1
         return -1, 0, 1
 
@@ -213,19 +213,19 @@ def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, w
     if n >= 2 and _at_bound(out_dofs, lo, hi):
         limit = max(inner_step, inner_travel * travel)
         if _inner_travel(out_positions, before) > reroute * limit:
-            goal = out_dofs.copy()
+            exact = out_dofs.copy()
             probe = np.empty_like(last)
             probe_positions = np.empty((n + 1, 3))
-            low, high = 0.0, 1.0  # share of the way from last to goal: low keeps within the limit
+            low, high = 0.0, 1.0  # share of the way from last to exact: low keeps within the limit
             for _ in range(16):
                 mid = 0.5 * (low + high)
-                probe[:] = last + mid * (goal - last)
+                probe[:] = last + mid * (exact - last)
                 _forward(probe, offsets, end_offset, axes, starts, probe_positions, parents)
                 if _inner_travel(probe_positions, before) <= limit:
                     low = mid
                 else:
                     high = mid
-            kept = last + low * (goal - last)
+            kept = last + low * (exact - last)
             # the last joint alone closes what it can of the gap: it moves no inner joint
             first = starts[n - 1]
             frozen_lo, frozen_hi = kept.copy(), kept.copy()
