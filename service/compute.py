@@ -26,7 +26,7 @@ import numpy as np
 from iik_core.serialize import batch_to_dicts, solution_to_dict
 from iik_core.solver import DEFAULT_MAX_ITERATIONS
 
-from . import codec
+from . import codec, columns
 from .bodies import PlainSolve
 from .errors import ApiError
 from .registry import FAR_FACTOR, ModelEntry
@@ -77,7 +77,10 @@ def _neuron_answer(entry: ModelEntry, target) -> dict:
 
 # --- batch -----------------------------------------------------------------------------------
 
-def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = None) -> dict:
+def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = None, form: str = "json"):
+    """The batch's answer: ``{"solutions": [...]}`` (all fields, or ``req.fields``), or with
+    ``form="npy"`` the encoded ``.npy`` file (see :mod:`.columns`)."""
+    npy_fields = columns.check_npy_fields(req.fields) if form == "npy" else None
     count = len(req.targets)
     orientations = _per_target(req.orientations, "orientations", count)
     hints = _per_target(req.hints, "hints", count)
@@ -86,6 +89,8 @@ def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = No
         if not req.sequence:
             raise _invalid("previous", "only applies with \"sequence\": true (the frame the sequence moves on from)")
         previous = _posture(entry, "previous", req.previous)
+    if npy_fields is not None and not count:
+        return columns.npy({}, npy_fields, 0, _shapes(entry))
     if not count:
         return {"solutions": []}  # the core's refined batch cannot stack zero answers
     scale = Scale.of(entry, req.limb_length)
@@ -93,7 +98,7 @@ def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = No
     if hints is not None:
         hints = [scale.point(h, f"hints[{i}]") for i, h in enumerate(hints)]
     first_untracked = req.sequence and previous is None
-    solutions = []
+    batches = []
     step = max(1, CHUNK_WORK // max(1, work_of(req) // count))
     for start in range(0, count, step):
         if ticket is not None:
@@ -105,18 +110,31 @@ def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = No
             orientation_weight=req.orientation_weight, hint_weight=req.hint_weight,
             sequence=req.sequence, previous=previous,
         )
-        solutions += batch_to_dicts(entry.limb, batch)
+        batches.append(batch)
         if req.sequence:  # the next chunk moves on from this one's last frame, as one track
             previous = batch.dofs[-1]
-    if first_untracked:
-        # The contract's "first frame untracked": it is the stateless answer (the batch's one
-        # tracked flag covers the frames after it).
-        solutions[0]["tracked"] = False
-    scale.answers(solutions)
+    if npy_fields is not None:
+        return columns.npy(columns.columns(batches, scale, first_untracked), npy_fields, count, _shapes(entry))
+    if req.fields is not None and "joints" not in req.fields:
+        solutions = columns.rows(columns.columns(batches, scale, first_untracked), req.fields)
+    else:
+        solutions = list(chain.from_iterable(batch_to_dicts(entry.limb, batch) for batch in batches))
+        if first_untracked:
+            # The contract's "first frame untracked": it is the stateless answer (the batch's one
+            # tracked flag covers the frames after it).
+            solutions[0]["tracked"] = False
+        scale.answers(solutions)
+        if req.fields is not None:  # in the order asked, as the column path has them
+            keep = list(dict.fromkeys(req.fields))
+            solutions = [{k: s[k] for k in keep} for s in solutions]
     far = np.flatnonzero(np.einsum("ij,ij->i", targets, targets) > entry.far_squared)
     for i in far.tolist():
         solutions[i]["warnings"] = [far_warning(entry, req.targets[i], scale)]
     return {"solutions": solutions}
+
+
+def _shapes(entry: ModelEntry) -> dict[str, tuple]:
+    return columns.shapes(entry.dof, len(entry.limb.joint_names) + 1)
 
 
 # --- candidates and refine -------------------------------------------------------------------
@@ -301,14 +319,15 @@ def encoded_timed(operation: Callable, entry: ModelEntry, req, *extra) -> tuple[
     start = time.perf_counter()
     result = guarded(operation, entry, req, *extra)
     seconds = time.perf_counter() - start
-    return codec.dumps(result), seconds
+    return (result if type(result) is bytes else codec.dumps(result)), seconds  # bytes: encoded already
 
 
-async def run(operation: Callable, call) -> tuple[bytes, float]:
+async def run(operation: Callable, call, *extra) -> tuple[bytes, float]:
     """Answer a compute route's ``call`` inline or, when heavy, on the heavy-work threads
-    (stopped at its deadline or when its client disconnects); returns (JSON, compute seconds)."""
+    (stopped at its deadline or when its client disconnects); returns (the encoded answer,
+    compute seconds). ``extra`` goes to a batch after its ticket (its form)."""
     if call.work <= INLINE_WORK:
-        return encoded_timed(operation, call.entry, call.req)
+        return encoded_timed(operation, call.entry, call.req, *((None, *extra) if extra else ()))
     request = call.request
     settings = request.app.state.settings
     entry, req = call.entry, call.req
@@ -316,7 +335,9 @@ async def run(operation: Callable, call) -> tuple[bytes, float]:
 
     def job(ticket: Ticket) -> tuple[bytes, float]:
         ticket.check()  # it may have waited for a thread past its deadline
-        return encoded_timed(operation, entry, req, ticket) if chunked else encoded_timed(operation, entry, req)
+        if chunked:
+            return encoded_timed(operation, entry, req, ticket, *extra)
+        return encoded_timed(operation, entry, req)
 
     return await offload(request.app.state.pool, job, Ticket(settings.request_timeout), request.receive)
 

@@ -121,6 +121,10 @@ class Guard:
             oldest._phase = None
             if not oldest.transport.is_closing():
                 oldest.transport.close()
+            # Counted out now: its connection_lost comes on a later turn of the loop, and the
+            # request of the connection just made (read on this turn with uvloop) would
+            # otherwise still count it and get 503.
+            oldest.connections.discard(oldest)
             over -= 1
 
 

@@ -14,9 +14,9 @@ Checks that need the model (``dofs`` / ``previous`` against its DOF count) or th
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from typing import Annotated, Literal
 
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, create_model
 from pydantic_core import PydanticCustomError
 
 # Coordinates far beyond any limb only overflow distances into infinity; refusing them keeps
@@ -106,6 +106,11 @@ class SolveRequest(BaseModel):
     limb_length: LimbLength | None = _LIMB_LENGTH
 
 
+# A Solution's fields, as a batch's "fields" may name them (warnings come whenever present).
+SolutionField = Literal["dofs", "joints", "positions", "end_effector", "error", "reachable", "neuron", "refined",
+                        "iterations", "end_effector_orientation_wxyz", "orientation_error_deg", "tracked"]
+
+
 class BatchRequest(BaseModel):
     model_config = ConfigDict(**_STRICT, json_schema_extra={"examples": [
         {"targets": [TARGET_EXAMPLE, [0.0, -15.0, 3.0]], "refine": False},
@@ -132,6 +137,10 @@ class BatchRequest(BaseModel):
         None, description="one per target (null where none is wanted)", examples=[[None, HINT_EXAMPLE]])
     hint_weight: Weight = _HINT_WEIGHT
     limb_length: LimbLength | None = _LIMB_LENGTH
+    fields: list[SolutionField] | None = Field(
+        None, min_length=1, description="only these fields of each Solution in the answer (default: all); "
+                                        "with Accept: application/x-npy, the columns of the array",
+        examples=[["dofs"], ["dofs", "positions"]])
 
 
 class CandidatesRequest(BaseModel):
@@ -196,6 +205,18 @@ class Solution(BaseModel):
 
 class Solutions(BaseModel):
     solutions: list[Solution]
+
+
+# A batch's Solution: every field present, or with the request's "fields" only those.
+BatchSolution = create_model(
+    "BatchSolution",
+    __doc__="A Solution; with the batch request's `fields`, only those fields (and `warnings` when present).",
+    **{name: (info.annotation, Field(None, description=info.description)) for name, info in Solution.model_fields.items()},
+)
+
+
+class BatchSolutions(BaseModel):
+    solutions: list[BatchSolution]
 
 
 class Candidates(BaseModel):

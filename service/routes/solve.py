@@ -10,10 +10,10 @@ from __future__ import annotations
 from fastapi import APIRouter
 from fastapi.responses import Response
 
-from .. import compute, metrics
+from .. import columns, compute, metrics
 from ..deps import BatchCall, CandidatesCall, RefineCall, SolveCall
 from ..schemas import (
-    BatchRequest, Candidates, CandidatesRequest, RefineRequest, Solution, Solutions, SolveRequest,
+    BatchRequest, BatchSolutions, Candidates, CandidatesRequest, RefineRequest, Solution, SolveRequest,
     error_responses, request_body_doc,
 )
 
@@ -38,13 +38,18 @@ async def solve(call: SolveCall) -> Response:
     return timed_json(body, seconds)
 
 
-@router.post("/solve/batch", response_model=Solutions, responses=_ERRORS,
+@router.post("/solve/batch", response_model=BatchSolutions, responses={**_ERRORS, 200: {"content": {columns.NPY: {}}}},
              openapi_extra=request_body_doc(BatchRequest), summary="Many targets, answers in order",
              description="`sequence: true` answers the targets as consecutive frames of one motion (one track); "
-                         "`orientations` and `hints` hold one entry (or null) per target.")
+                         "`orientations` and `hints` hold one entry (or null) per target; `fields` keeps only "
+                         "those fields of each Solution. With `Accept: application/x-npy` the answer is one NumPy "
+                         "structured array (`.npy`), one row per target, one column per field.")
 async def solve_batch(call: BatchCall) -> Response:
-    body, seconds = await compute.run(compute.solve_batch, call)
+    npy = columns.wants_npy(call.request.headers.get("accept"))
+    body, seconds = await compute.run(compute.solve_batch, call, "npy" if npy else "json")
     metrics.answered("solve/batch", call.entry.id, seconds)
+    if npy:
+        return Response(body, media_type=columns.NPY, headers={"Server-Timing": f"solve;dur={seconds * 1000:.3f}"})
     return timed_json(body, seconds)
 
 
