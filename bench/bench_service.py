@@ -2,8 +2,9 @@
 
 Started here, each as its own process on loopback:
 
-* the service exactly as users start it: ``iik serve`` with default settings and the shipped
-  models (only the port is chosen, so the run does not collide with a server already running);
+* the service as users start it: ``iik serve`` with default settings and the shipped models
+  (only the port is chosen, so the run does not collide with a server already running, and the
+  batch limit raised to 100,000 for the clip);
 * the HTTP floor: a bare FastAPI app (no middleware, no access log) whose one POST validates
   a 3-vector and answers ``{"ok": true}``;
 * the WebSocket floor: a bare WebSocket echo;
@@ -22,8 +23,9 @@ Measured:
   (position and orientation, refined), each against the echo floor of the same run; for
   reference, a bare endpoint in the echo's process that parses, calls the core and encodes
   (what the answer costs without any of the service's code);
-* a batch of 1,000 targets: the ``Server-Timing`` solve time and the whole HTTP answer
-  (request sent to last byte received).
+* batches: 1,000 targets as full JSON Solutions, as ``dofs`` only and as ``.npy``; a clip of
+  100,000 targets, ``dofs`` only, as JSON and as ``.npy``: the ``Server-Timing`` solve time
+  and the whole HTTP answer (request sent to last byte received).
 
 Usage (from the project root): ``python bench/bench_service.py [--quick]``. Loopback only;
 every loop is bounded and the script stops its servers by itself.
@@ -58,6 +60,8 @@ WS_VS_DEFAULT_ECHO_MAX = 0.85  # one solve's round trip p50 over the default-ins
 FRAME_VS_DEFAULT_ECHO_MAX = 1.0  # four limbs in one message
 TRACKED_VS_ECHO_MAX = 1.3  # a tracked solve
 BATCH_WHOLE_MS_MAX = 8.0  # 1,000 full Solutions, request sent to last byte received
+CLIP_WHOLE_MS_MAX = 1000.0  # 100,000 targets, dofs only
+CLIP_FRAMES = 100_000
 
 # How each floor is served: uvicorn's default install, and its fast parts.
 FLOOR_STACKS = {
@@ -168,10 +172,11 @@ def clean_env() -> dict:
     return {k: v for k, v in os.environ.items() if not k.startswith("IIK_")}
 
 
-def start(name: str, command: list[str], port: int, logs: Path, cwd: Path) -> Process:
+def start(name: str, command: list[str], port: int, logs: Path, cwd: Path, env: dict | None = None) -> Process:
     log = logs / f"{name}.log"
     with log.open("wb") as out:
-        popen = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=cwd, env=clean_env())
+        popen = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=cwd,
+                                 env={**clean_env(), **(env or {})})
     return Process(name, f"http://{HOST}:{port}", popen, log)
 
 
@@ -179,7 +184,9 @@ def start_service(logs: Path) -> Process:
     port = free_port()
     iik = Path(sys.executable).with_name("iik")
     command = [str(iik)] if iik.exists() else [sys.executable, "-m", "iik_core.cli"]
-    return start("service", [*command, "serve", "--port", str(port)], port, logs, PROJECT)
+    # The one setting changed: a clip of 100,000 frames is over the default batch limit (10,000).
+    return start("service", [*command, "serve", "--port", str(port)], port, logs, PROJECT,
+                 {"IIK_BATCH_LIMIT": str(CLIP_FRAMES)})
 
 
 def start_floor(name: str, factory: str, stack: str, logs: Path) -> Process:
@@ -364,26 +371,42 @@ def ws_rounds(echoes: dict[str, Process], service: Process, count: int, rounds: 
 
 # --- batch of 1,000 ----------------------------------------------------------------------------
 
-def batch_timings(service: Process, requests: int, warm_up: int = 10) -> dict:
+NPY = "application/x-npy"
+# (label, targets, extra body fields, Accept, timed requests): the batch and clip forms measured.
+BATCH_FORMS = (
+    ("1,000 targets, full Solutions, JSON", 1000, {}, "application/json", 1.0),
+    ("1,000 targets, dofs only, JSON", 1000, {"fields": ["dofs"]}, "application/json", 1.0),
+    ("1,000 targets, every numeric field, npy", 1000, {}, NPY, 1.0),
+    ("100,000 targets (a clip, untracked), dofs only, JSON", CLIP_FRAMES, {"fields": ["dofs"]}, "application/json", 0.1),
+    ("100,000 targets (a clip, untracked), dofs only, npy", CLIP_FRAMES, {"fields": ["dofs"]}, NPY, 0.1),
+)
+
+
+def batch_timings(service: Process, requests: int, warm_up: int = 5) -> dict:
+    """Per form: Server-Timing p50/p90, whole answer p50/p90 (request sent to last byte), bytes."""
     import httpx
     import numpy as np
 
     rng = np.random.default_rng(0)
-    targets = (rng.normal(size=(1000, 3)) * 3.0 + [0.0, -12.0, 1.0]).tolist()
-    body = json.dumps({"targets": targets}).encode()
-    solve_ms, whole_ms = [], []
-    with httpx.Client(base_url=service.url, timeout=60) as client:
-        for i in range(warm_up + requests):
-            start_time = time.perf_counter()
-            response = client.post(f"/v1/models/{MODEL}/solve/batch", content=body,
-                                   headers={"content-type": "application/json"})
-            elapsed = (time.perf_counter() - start_time) * 1000
-            if response.status_code != 200:
-                raise SystemExit(f"batch answered {response.status_code}: {response.text[:300]}")
-            if i >= warm_up:
+    out = {}
+    with httpx.Client(base_url=service.url, timeout=120) as client:
+        for label, count, extra, accept, share in BATCH_FORMS:
+            targets = (rng.normal(size=(count, 3)) * 3.0 + [0.0, -12.0, 1.0]).tolist()
+            body = json.dumps({"targets": targets, **extra}).encode()
+            solve_ms, whole_ms = [], []
+            timed = max(3, int(requests * share))
+            for i in range(max(1, int(warm_up * share)) + timed):
+                start_time = time.perf_counter()
+                response = client.post(f"/v1/models/{MODEL}/solve/batch", content=body,
+                                       headers={"content-type": "application/json", "accept": accept})
+                elapsed = (time.perf_counter() - start_time) * 1000
+                if response.status_code != 200:
+                    raise SystemExit(f"batch answered {response.status_code}: {response.text[:300]}")
                 whole_ms.append(elapsed)
                 solve_ms.append(float(response.headers["server-timing"].split("dur=")[1]))
-    return {"solve": _p50_p90(solve_ms), "whole": _p50_p90(whole_ms), "bytes": len(response.content)}
+            out[label] = {"solve": _p50_p90(solve_ms[-timed:]), "whole": _p50_p90(whole_ms[-timed:]),
+                          "bytes": len(response.content)}
+    return out
 
 
 def _p50_p90(values: list[float]) -> tuple[float, float]:
@@ -416,9 +439,11 @@ def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[s
             ("6dof", "6-DOF solve (position and orientation, refined)"))
     for name, label in rows:
         lines.append(f"| {label} | {ws[name][0]:.3f} | {ws[name][1]:.3f} |")
-    lines += ["", "| batch of 1,000 targets | p50 ms | p90 ms |", "| --- | ---: | ---: |"]
-    lines.append(f"| Server-Timing solve | {batch['solve'][0]:.2f} | {batch['solve'][1]:.2f} |")
-    lines.append(f"| whole HTTP answer ({batch['bytes'] / 1e6:.1f} MB) | {batch['whole'][0]:.2f} | {batch['whole'][1]:.2f} |")
+    lines += ["", "| batch answer | bytes | Server-Timing p50 ms | p90 ms | whole answer p50 ms | p90 ms |",
+              "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    for label, found in batch.items():
+        lines.append(f"| {label} | {found['bytes']:,} | {found['solve'][0]:.2f} | {found['solve'][1]:.2f} "
+                     f"| {found['whole'][0]:.2f} | {found['whole'][1]:.2f} |")
     lines += ["", "Figures:"]
     for connections, loads in http.items():
         for floor, least in (("default", HTTP_VS_DEFAULT_MIN), ("fast", HTTP_VS_FAST_MIN)):
@@ -439,8 +464,11 @@ def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[s
                      f"{ws[name][0] / fast_echo:.2f} httptools + uvloop (target <= {TRACKED_VS_ECHO_MAX}: "
                      f"{verdict(ws[name][0] / fast_echo <= TRACKED_VS_ECHO_MAX)} against the faster); "
                      f"p99 / fast echo p99 {ws[name][1] / ws['echo fast'][1]:.2f}")
-    lines.append(f"- batch of 1,000 full Solutions, whole answer p50: {batch['whole'][0]:.2f} ms "
-                 f"(target <= {BATCH_WHOLE_MS_MAX:.0f}): {verdict(batch['whole'][0] <= BATCH_WHOLE_MS_MAX)}")
+    full, clip = batch[BATCH_FORMS[0][0]]["whole"][0], min(batch[form[0]]["whole"][0] for form in BATCH_FORMS[3:])
+    lines.append(f"- batch of 1,000 full Solutions, whole answer p50: {full:.2f} ms "
+                 f"(target <= {BATCH_WHOLE_MS_MAX:.0f}): {verdict(full <= BATCH_WHOLE_MS_MAX)}")
+    lines.append(f"- a 100,000-target clip, dofs only, whole answer p50 (the faster form): {clip:.0f} ms "
+                 f"(target <= {CLIP_WHOLE_MS_MAX:.0f}): {verdict(clip <= CLIP_WHOLE_MS_MAX)}")
     return lines
 
 
