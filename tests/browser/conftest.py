@@ -69,16 +69,8 @@ def clip_files() -> list[Path]:
 
 @pytest.fixture(scope="session")
 def server(tmp_path_factory, clip_files, request):
-    helpers = service_helpers()
-    root = tmp_path_factory.mktemp("viewer")
     env = {"IIK_VIEWER_CLIPS": os.pathsep.join(str(p) for p in clip_files)}
-    started = helpers.start_server(helpers.make_models_dir(root), root / "server.log", env=env)
-    try:
-        yield started
-    finally:
-        helpers.stop_server(started)
-        if request.session.testsfailed:
-            sys.stderr.write(f"\n----- iik serve log ({started.log_path}) -----\n{started.log()}\n")
+    yield from service_helpers().serve_for_tests(tmp_path_factory.mktemp("viewer"), request, env)
 
 
 @pytest.fixture(scope="session")

@@ -14,15 +14,7 @@ from support import make_plan, service_helpers  # noqa: E402
 
 @pytest.fixture(scope="session")
 def server(tmp_path_factory, request):
-    helpers = service_helpers()
-    root = tmp_path_factory.mktemp("clients")
-    started = helpers.start_server(helpers.make_models_dir(root), root / "server.log")
-    try:
-        yield started
-    finally:
-        helpers.stop_server(started)
-    if request.session.testsfailed:
-        sys.stderr.write(f"\n----- iik serve log ({started.log_path}) -----\n{started.log()}\n")
+    yield from service_helpers().serve_for_tests(tmp_path_factory.mktemp("clients"), request)
 
 
 @pytest.fixture(scope="session")

@@ -163,6 +163,18 @@ def stop_server(server: Server) -> None:
         process.wait(timeout=10)
 
 
+def serve_for_tests(root: Path, request, env: dict | None = None):
+    """A local ``iik serve`` on the test models under ``root``, for other test folders' fixtures
+    (``yield from``): stopped at the end, its log printed when a test failed."""
+    started = start_server(make_models_dir(root), root / "server.log", env=env)
+    try:
+        yield started
+    finally:
+        stop_server(started)
+        if request.session.testsfailed:
+            sys.stderr.write(f"\n----- iik serve log ({started.log_path}) -----\n{started.log()}\n")
+
+
 def container_server(image: str, models_dir: Path, request):
     """The image as the server under test (see the module's docstring); removed when done."""
     podman = podman_helpers()
