@@ -15,8 +15,29 @@ def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h,
                position_scale, orientation_scale, hint_scale, radius):
     """Per neuron: squared, scaled, weighted end-effector distance + orientation angle + hint
     angle (+ posture distance to ``previous``)."""
+    out = np.empty(ee.shape[0])
+    _scan(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c, position_scale,
+          orientation_scale, hint_scale, radius, out, False)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def least_cost(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
+               position_scale, orientation_scale, hint_scale, radius):
+    """The neuron of least :func:`goal_costs` (the first of equals), without computing every
+    cost whole: the terms are never negative, so a neuron is dropped as soon as its partial sum
+    reaches the best so far. For most of the map the end-effector distance alone rules it out."""
+    return _scan(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c, position_scale,
+                 orientation_scale, hint_scale, radius, np.empty(0), True)
+
+
+@numba.njit(cache=True, nogil=True)
+def _scan(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c, position_scale,
+          orientation_scale, hint_scale, radius, out, prune):
+    """Every neuron's cost into ``out``; or with ``prune``, only the least one's index (each
+    neuron's sum is cut short once it reaches the best so far). One loop body for both, written
+    inline: a compiled call per neuron would cost more than the neuron's arithmetic."""
     n = ee.shape[0]
-    out = np.empty(n)
     # The hint is judged about the axis from the first joint (the origin) to the target.
     axis_norm = np.sqrt(target[0] ** 2 + target[1] ** 2 + target[2] ** 2)
     use_hint = w_h > 0.0 and axis_norm > 1e-12
@@ -25,9 +46,12 @@ def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h,
     h_norm = np.sqrt(h[0] ** 2 + h[1] ** 2 + h[2] ** 2)
     use_hint = use_hint and h_norm > 1e-12
     hint_distance2 = max(hint[0] ** 2 + hint[1] ** 2 + hint[2] ** 2, 1e-300)
+    best, bound = 0, np.inf
     for i in range(n):
         d2 = (ee[i, 0] - target[0]) ** 2 + (ee[i, 1] - target[1]) ** 2 + (ee[i, 2] - target[2]) ** 2
         cost = d2 / (position_scale * position_scale)
+        if prune and cost >= bound:
+            continue
         if w_o > 0.0:
             # 4 sin²(θ/2) = 4 (1 - cos²(θ/2)): the squared angle θ² for small angles, monotonic
             # up to half a turn, and no arccos per neuron.
@@ -48,10 +72,14 @@ def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h,
             r2 = ((inner[i, 0] - hint[0]) ** 2 + (inner[i, 1] - hint[1]) ** 2
                   + (inner[i, 2] - hint[2]) ** 2) / hint_distance2
             cost += w_h * r2 / (HINT_DISTANCE_SCALE * HINT_DISTANCE_SCALE)
-        if w_c > 0.0:
+        if w_c > 0.0 and not (prune and cost >= bound):
             p2 = 0.0
             for c in range(weights.shape[1]):
                 p2 += (weights[i, c] - previous[c]) ** 2
             cost += w_c * p2 / (radius * radius)
-        out[i] = cost
-    return out
+        if prune:
+            if cost < bound:
+                best, bound = i, cost
+        else:
+            out[i] = cost
+    return best

@@ -544,22 +544,30 @@ def end_frames(kin: Kinematics, dofs: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True)
 def _forward_axes(q, offsets, end_offset, axes, starts, positions, u, end_frame):
-    """Positions, each channel's limb-space rotation axis ``u[c]`` and the last joint's frame."""
+    """Positions, each channel's limb-space rotation axis ``u[c]`` and the last joint's frame.
+
+    ``end_frame`` is the running frame on the way down the chain, so this allocates nothing:
+    it runs several times per damped-least-squares iteration."""
     n = offsets.shape[0]
-    frame = _identity()
+    frame = end_frame
+    frame[:, :] = 0.0
+    frame[0, 0] = frame[1, 1] = frame[2, 2] = 1.0
     for j in range(n):
         if j == 0:
             positions[0, :] = 0.0
         else:
-            positions[j] = positions[j - 1] + _mv(frame, offsets[j])
+            for i in range(3):
+                positions[j, i] = positions[j - 1, i] + (frame[i, 0] * offsets[j, 0] + frame[i, 1] * offsets[j, 1]
+                                                         + frame[i, 2] * offsets[j, 2])
         for c in range(starts[j], starts[j + 1]):
             # The channel turns about its axis as seen after the channels before it.
             u[c, 0] = frame[0, axes[c]]
             u[c, 1] = frame[1, axes[c]]
             u[c, 2] = frame[2, axes[c]]
             _turn(frame, axes[c], np.radians(q[c]))
-    positions[n] = positions[n - 1] + _mv(frame, end_offset)
-    end_frame[:, :] = frame
+    for i in range(3):
+        positions[n, i] = positions[n - 1, i] + (frame[i, 0] * end_offset[0] + frame[i, 1] * end_offset[1]
+                                                 + frame[i, 2] * end_offset[2])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -625,51 +633,25 @@ def _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, sc
 
 
 @numba.njit(cache=True, nogil=True)
-def _cholesky_solve(m, b):
-    """``m⁻¹ b`` for a small symmetric positive definite ``m`` (overwritten)."""
-    n = b.shape[0]
-    for j in range(n):
-        s = m[j, j]
-        for k in range(j):
-            s -= m[j, k] * m[j, k]
-        d = np.sqrt(max(s, 1e-300))
-        m[j, j] = d
-        for i in range(j + 1, n):
-            s = m[i, j]
-            for k in range(j):
-                s -= m[i, k] * m[j, k]
-            m[i, j] = s / d
-    x = b.copy()
-    for i in range(n):
-        s = x[i]
-        for k in range(i):
-            s -= m[i, k] * x[k]
-        x[i] = s / m[i, i]
-    for i in range(n - 1, -1, -1):
-        s = x[i]
-        for k in range(i + 1, n):
-            s -= m[k, i] * x[k]
-        x[i] = s / m[i, i]
-    return x
-
-
-@numba.njit(cache=True, nogil=True)
 def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight, tolerance,
-               orient_tolerance, max_iterations, scale, positions, u, frame, joint_of):
+               orient_tolerance, max_iterations, scale, positions, u, frame, joint_of, work):
     """Levenberg-Marquardt iterations until position and orientation are met or no step helps;
-    returns the count. The hint only shapes the steps: it is a preference, not a goal."""
+    returns the count. The hint only shapes the steps: it is a preference, not a goal.
+
+    Each step is ``(JᵀJ + μI)⁻¹ Jᵀe`` over the DOFs free to move, computed as its equal
+    ``Jᵀ (JJᵀ + μI)⁻¹ e``: the system is as small as the error (3 rows for a position, 6 with
+    an orientation, 10 with a hint) rather than as the DOFs (9 to 12). ``work`` is the
+    :func:`_dls_work` scratch space, so an iteration allocates nothing."""
     dof = q.shape[0]
     n = offsets.shape[0]
+    rows = 10 if hint_weight > 0.0 else (6 if weight > 0.0 else 3)
+    jac, gram, system, e, e_new, tangent, tangent_new, trial, gradient, step, y = work
     root_weight = np.sqrt(weight)
     hint_root_weight = np.sqrt(hint_weight)
-    e = np.empty(10)
-    tangent = np.zeros(3)
-    tangent_new = np.zeros(3)
+    tangent[:] = 0.0
+    tangent_new[:] = 0.0
     _forward_axes(q, offsets, end_offset, axes, starts, positions, u, frame)
     cost = _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, scale, e, tangent)
-    jac = np.zeros((10, dof))
-    trial = np.empty(dof)
-    e_new = np.empty(10)
     reach = max(np.sqrt(_dot(hint, hint)), 1e-300)
     lam = 1e-3
     per_degree = np.pi / 180.0
@@ -684,59 +666,68 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
         if met:
             break
         iterations += 1
+        trace = 0.0
         for c in range(dof):
-            lever = positions[n] - positions[joint_of[c]]
-            col = _cross(u[c], lever)
-            for i in range(3):
-                jac[i, c] = col[i] * per_degree / scale
-                jac[3 + i, c] = root_weight * u[c, i] * per_degree if weight > 0.0 else 0.0
-            jac[6:, c] = 0.0
-            if hint_weight > 0.0 and joint_of[c] == 0:  # only the first joint moves the first inner joint
-                swing = _cross(u[c], positions[1] - positions[0])
-                jac[6, c] = hint_root_weight * _dot(tangent, swing) * per_degree / scale
+            pj = joint_of[c]
+            l0 = positions[n, 0] - positions[pj, 0]
+            l1 = positions[n, 1] - positions[pj, 1]
+            l2 = positions[n, 2] - positions[pj, 2]
+            jac[0, c] = (u[c, 1] * l2 - u[c, 2] * l1) * per_degree / scale
+            jac[1, c] = (u[c, 2] * l0 - u[c, 0] * l2) * per_degree / scale
+            jac[2, c] = (u[c, 0] * l1 - u[c, 1] * l0) * per_degree / scale
+            if rows > 3:
                 for i in range(3):
-                    jac[7 + i, c] = hint_root_weight * HINT_DISTANCE_WEIGHT * swing[i] * per_degree / reach
-        # JᵀJ and Jᵀe by hand over the rows in use: for these sizes a BLAS call costs more than the sums.
-        rows = 10 if hint_weight > 0.0 else (6 if weight > 0.0 else 3)
-        gradient = np.zeros(dof)
-        normal = np.empty((dof, dof))
-        for a in range(dof):
+                    jac[3 + i, c] = root_weight * u[c, i] * per_degree if weight > 0.0 else 0.0
+            if rows > 6:
+                for i in range(6, 10):
+                    jac[i, c] = 0.0
+                if pj == 0:  # only the first joint moves the first inner joint
+                    k0 = positions[1, 0] - positions[0, 0]
+                    k1 = positions[1, 1] - positions[0, 1]
+                    k2 = positions[1, 2] - positions[0, 2]
+                    s0 = u[c, 1] * k2 - u[c, 2] * k1
+                    s1 = u[c, 2] * k0 - u[c, 0] * k2
+                    s2 = u[c, 0] * k1 - u[c, 1] * k0
+                    jac[6, c] = hint_root_weight * (tangent[0] * s0 + tangent[1] * s1 + tangent[2] * s2) \
+                        * per_degree / scale
+                    jac[7, c] = hint_root_weight * HINT_DISTANCE_WEIGHT * s0 * per_degree / reach
+                    jac[8, c] = hint_root_weight * HINT_DISTANCE_WEIGHT * s1 * per_degree / reach
+                    jac[9, c] = hint_root_weight * HINT_DISTANCE_WEIGHT * s2 * per_degree / reach
             g = 0.0
             for r in range(rows):
-                g += jac[r, a] * e[r]
-            gradient[a] = g
-            for b in range(a, dof):
+                g += jac[r, c] * e[r]
+                trace += jac[r, c] * jac[r, c]
+            gradient[c] = g
+            if (q[c] <= lo[c] + 1e-9 and g < 0) or (q[c] >= hi[c] - 1e-9 and g > 0):
+                for r in range(rows):  # a DOF pressed against its bound does not move
+                    jac[r, c] = 0.0
+        # J Jᵀ over the free DOFs, by hand: for these sizes a BLAS call costs more than the sums.
+        for a in range(rows):
+            for b in range(a, rows):
                 v = 0.0
-                for r in range(rows):
-                    v += jac[r, a] * jac[r, b]
-                normal[a, b] = v
-                normal[b, a] = v
-        free = np.ones(dof, dtype=np.bool_)
-        for c in range(dof):
-            if (q[c] <= lo[c] + 1e-9 and gradient[c] < 0) or (q[c] >= hi[c] - 1e-9 and gradient[c] > 0):
-                free[c] = False
-        diag = 0.0
-        for c in range(dof):
-            diag += normal[c, c]
-        diag = max(diag / dof, 1e-300)
+                for c in range(dof):
+                    v += jac[a, c] * jac[b, c]
+                gram[a, b] = v
+                gram[b, a] = v
+        damping = max(trace / dof, 1e-300)
         improved = False
         for _ in range(12):
-            m = normal.copy()
-            rhs = gradient.copy()
+            for a in range(rows):
+                for b in range(rows):
+                    system[a, b] = gram[a, b]
+                system[a, a] += lam * damping
+                y[a] = e[a]
+            _cholesky_solve_into(system, y, rows)
+            biggest = 0.0
             for c in range(dof):
-                m[c, c] += lam * diag
-                if not free[c]:
-                    for k in range(dof):
-                        m[c, k] = 0.0
-                        m[k, c] = 0.0
-                    m[c, c] = 1.0
-                    rhs[c] = 0.0
-            step = _cholesky_solve(m, rhs)
-            biggest = np.max(np.abs(step))
-            if biggest > MAX_STEP_DEG:
-                step *= MAX_STEP_DEG / biggest
+                v = 0.0
+                for r in range(rows):
+                    v += jac[r, c] * y[r]
+                step[c] = v
+                biggest = max(biggest, abs(v))
+            shrink = MAX_STEP_DEG / biggest if biggest > MAX_STEP_DEG else 1.0
             for c in range(dof):
-                trial[c] = min(hi[c], max(lo[c], q[c] + step[c]))
+                trial[c] = min(hi[c], max(lo[c], q[c] + shrink * step[c]))
             _forward_axes(trial, offsets, end_offset, axes, starts, positions, u, frame)
             new_cost = _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, scale, e_new,
                                  tangent_new)
@@ -757,6 +748,40 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
 
 
 @numba.njit(cache=True, nogil=True)
+def _dls_work(dof):
+    """Scratch arrays of :func:`_dls_phase` for a limb of ``dof`` DOFs."""
+    return (np.zeros((10, dof)), np.zeros((10, 10)), np.zeros((10, 10)), np.zeros(10), np.zeros(10), np.zeros(3),
+            np.zeros(3), np.zeros(dof), np.zeros(dof), np.zeros(dof), np.zeros(10))
+
+
+@numba.njit(cache=True, nogil=True)
+def _cholesky_solve_into(m, x, n):
+    """``x ← m⁻¹ x`` over the leading ``n`` rows, for a symmetric positive definite ``m``
+    (overwritten)."""
+    for j in range(n):
+        s = m[j, j]
+        for k in range(j):
+            s -= m[j, k] * m[j, k]
+        d = np.sqrt(max(s, 1e-300))
+        m[j, j] = d
+        for i in range(j + 1, n):
+            s = m[i, j]
+            for k in range(j):
+                s -= m[i, k] * m[j, k]
+            m[i, j] = s / d
+    for i in range(n):
+        s = x[i]
+        for k in range(i):
+            s -= m[i, k] * x[k]
+        x[i] = s / m[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= m[k, i] * x[k]
+        x[i] = s / m[i, i]
+
+
+@numba.njit(cache=True, nogil=True)
 def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight, tolerance,
                 orient_tolerance, max_iterations, scale, positions, frame):
     dof = q.shape[0]
@@ -766,13 +791,14 @@ def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, h
         for c in range(starts[j], starts[j + 1]):
             joint_of[c] = j
     u = np.empty((dof, 3))
+    work = _dls_work(dof)
     iterations = _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight,
-                            tolerance, orient_tolerance, max_iterations, scale, positions, u, frame, joint_of)
+                            tolerance, orient_tolerance, max_iterations, scale, positions, u, frame, joint_of, work)
     if (weight > 0.0 or hint_weight > 0.0) and _distance(positions[n], t) > tolerance and iterations < max_iterations:
         # Position wins: from the compromise, reach the target and let orientation and hint give.
         iterations += _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, 0.0, hint, 0.0, tolerance,
                                  orient_tolerance, max_iterations - iterations, scale, positions, u, frame,
-                                 joint_of)
+                                 joint_of, work)
     return _distance(positions[n], t), iterations
 
 

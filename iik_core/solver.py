@@ -45,7 +45,7 @@ from .refine import (
     Kinematics, end_frames, frame_quaternion, joint_quaternions, prepare_start, quaternion_frame, refine_ccd,
     refine_dls,
 )
-from .costs import goal_costs
+from .costs import goal_costs, least_cost
 from .tracking import TrackStep, track_step
 from .workspace import contains_in
 
@@ -445,9 +445,8 @@ def best_of(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, pr
             position_scale, orientation_scale, hint_scale, radius, origin, cell, occupied):
     """The least-cost neuron of :func:`goal_costs`, its end-effector distance and the target's
     reach test, in one compiled call."""
-    costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
-                       position_scale, orientation_scale, hint_scale, radius)
-    best = int(np.argmin(costs))
+    best = least_cost(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
+                      position_scale, orientation_scale, hint_scale, radius)
     d = np.sqrt((ee[best, 0] - target[0]) ** 2 + (ee[best, 1] - target[1]) ** 2 + (ee[best, 2] - target[2]) ** 2)
     return best, d, contains_in(origin, cell, occupied, target)
 

@@ -56,7 +56,7 @@ from typing import TYPE_CHECKING
 import numba
 import numpy as np
 
-from .costs import goal_costs
+from .costs import least_cost
 from .refine import (
     HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _forward, _prepare, _refine_dls,
 )
@@ -154,9 +154,8 @@ def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, w
         return -1, 0, 1
 
     # step 2: the natural goal
-    costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, continuity,
-                       position_scale, orientation_scale, hint_scale, radius)
-    neuron = int(np.argmin(costs))
+    neuron = least_cost(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, continuity,
+                        position_scale, orientation_scale, hint_scale, radius)
     natural = np.empty_like(last)
     natural_positions = np.empty((n + 1, 3))
     natural_frame = np.empty((3, 3))
@@ -198,9 +197,8 @@ def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, w
             out_positions[:] = natural_positions
             out_frame[:] = natural_frame
             return neuron, used, 0
-        costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, 0.0,
-                           position_scale, orientation_scale, hint_scale, radius)
-        fresh_neuron = int(np.argmin(costs))
+        fresh_neuron = least_cost(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, 0.0,
+                                  position_scale, orientation_scale, hint_scale, radius)
         tried, more = _onto(goals, np.minimum(hi, np.maximum(lo, weights[fresh_neuron])), lo, hi, trial, trial_positions,
                            trial_frame)
         used += more
