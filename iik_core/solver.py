@@ -188,7 +188,7 @@ class Solver:
         goal = NO_GOAL if orientation is None and hint is None else \
             Goal.of(orientation, orientation_weight, hint, hint_weight)
         if previous is not None:
-            return self.track(target, self.check_dofs(previous, "previous"), goal, tolerance, max_iterations)
+            return self.track(target, previous, goal, tolerance, max_iterations)  # it checks previous
         return self._solve(target, goal, refine, tolerance, max_iterations)
 
     def _solve(self, target: np.ndarray, goal: Goal, refine: bool, tolerance, max_iterations) -> Solution:
@@ -288,16 +288,20 @@ class Solver:
     # --- tracking ----------------------------------------------------------------------
     def track(self, target, previous, goal: Goal = NO_GOAL, tolerance: float | None = None,
               max_iterations: int | None = None) -> Solution:
-        """One frame of a track: ``target`` answered from the caller's last answer ``previous``."""
+        """One frame of a track: ``target`` answered from the caller's last answer ``previous``
+        (its ``dofs``: an array of them, as a Solution holds, skips the conversion)."""
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
         target = _vector3(target)
-        step: TrackStep | None = track_step(self, target, np.asarray(previous, dtype=np.float64),
-                                            goal, tolerance, max_iterations)
+        if type(previous) is not np.ndarray or previous.dtype != np.float64 or previous.shape != (self.limb.dof,):
+            previous = self.check_dofs(previous, "previous")
+        step: TrackStep | None = track_step(self, target, previous, goal, tolerance, max_iterations)
         if step is None:  # first frame after a jump: the stateless answer, tracked from here on
             answer = self._solve(target, goal, True, tolerance, max_iterations)
             return dataclasses.replace(answer, tracked=True)
-        return self._assemble(step.dofs, step.positions, target, goal, tolerance, step.neuron,
-                              step.iterations, tracked=True, frame=step.frame)
+        return Solution(
+            step.dofs, step.positions, step.quaternions, step.error, step.error <= tolerance, step.neuron, True,
+            step.iterations, step.orientation, orientation_error(goal, step.orientation), True,
+        )
 
     def check_dofs(self, dofs, name: str = "dofs") -> np.ndarray:
         dofs = np.asarray(dofs, dtype=np.float64)

@@ -58,7 +58,8 @@ import numpy as np
 
 from .costs import least_cost
 from .refine import (
-    HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _forward, _prepare, _refine_dls,
+    HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _distance, _forward, _frame_quaternion, _prepare,
+    _quaternions, _refine_dls,
 )
 
 if TYPE_CHECKING:  # the solver imports this module
@@ -77,9 +78,11 @@ WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when
 class TrackStep:
     dofs: np.ndarray
     positions: np.ndarray
+    quaternions: np.ndarray  # (n_joints, 4) each joint's local rotation
+    orientation: np.ndarray  # (4,) the end-effector frame as a quaternion
+    error: float  # end-effector distance to the target
     neuron: int
     iterations: int
-    frame: np.ndarray  # the end-effector frame (3, 3)
 
 
 _WAY_OUT = np.array(WAY_OUT)
@@ -87,33 +90,42 @@ _WAY_OUT = np.array(WAY_OUT)
 
 def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal: "Goal",
                tolerance: float, max_iterations: int) -> TrackStep | None:
-    """One tracked frame (see the module notes); None when the target jumped (re-seed)."""
+    """One tracked frame (see the module notes); None when the target jumped (re-seed).
+    ValueError when ``previous`` holds a NaN or an infinity."""
     static = solver.__dict__.get("_track_static") or _static(solver)
     limb = solver.limb
     oriented = goal.quaternion is not None and goal.orientation_weight > 0.0
     hinted = goal.hint is not None and goal.hint_weight > 0.0 and limb.n_joints >= 2
     # What this frame asks, in one array: a compiled call's cost grows with its argument count.
-    asked = [
-        goal.orientation_weight if oriented else 0.0,
-        (ORIENTATION_SCALE * goal.orientation_weight) ** 2 if oriented else 0.0,
-        goal.hint_weight if hinted else 0.0,
-        (HINT_SCALE * goal.hint_weight) ** 2 if hinted else 0.0,
-        float(tolerance), float(max_iterations),
-    ]
-    asked += goal.quaternion.tolist() if oriented else [0.0] * 4
-    asked += goal.frame.ravel().tolist() if oriented else _EYE_LIST
-    asked += goal.hint.tolist() if hinted else [0.0] * 3
-    dofs = np.empty(limb.dof)
-    positions = np.empty((limb.n_joints + 1, 3))
-    frame = np.empty((3, 3))
-    neuron, iterations, status = _track(*static, np.array(asked), target, np.asarray(previous, dtype=np.float64),
-                                        dofs, positions, frame)
+    if oriented or hinted:
+        asked = np.array([
+            goal.orientation_weight if oriented else 0.0,
+            (ORIENTATION_SCALE * goal.orientation_weight) ** 2 if oriented else 0.0,
+            goal.hint_weight if hinted else 0.0,
+            (HINT_SCALE * goal.hint_weight) ** 2 if hinted else 0.0,
+            float(tolerance), float(max_iterations),
+            *(goal.quaternion.tolist() if oriented else _ZERO4),
+            *(goal.frame.ravel().tolist() if oriented else _EYE_LIST),
+            *(goal.hint.tolist() if hinted else _ZERO3),
+        ])
+    else:  # the frame-rate case: only the limits change
+        asked = _PLAIN_ASKED.copy()
+        asked[4], asked[5] = tolerance, max_iterations
+    n = limb.n_joints
+    dofs, positions = np.empty(limb.dof), np.empty((n + 1, 3))
+    quaternions, orientation = np.empty((n, 4)), np.empty(4)
+    neuron, iterations, status, error = _track(*static, asked, target, previous, dofs, positions, quaternions,
+                                               orientation)
     if status == 1:
         return None
-    return TrackStep(dofs, positions, int(neuron), int(iterations), frame)
+    if status == 2:
+        raise ValueError("previous must hold finite numbers")
+    return TrackStep(dofs, positions, quaternions, orientation, error, neuron, iterations)
 
 
+_ZERO3, _ZERO4 = [0.0] * 3, [0.0] * 4
 _EYE_LIST = np.eye(3).ravel().tolist()
+_PLAIN_ASKED = np.array([0.0] * 6 + _ZERO4 + _EYE_LIST + _ZERO3)
 
 
 def _static(solver: "Solver") -> tuple:
@@ -129,7 +141,28 @@ def _static(solver: "Solver") -> tuple:
 
 @numba.njit(cache=True, nogil=True)
 def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, weights, dof_step, fixed, way_out,
-           asked, target, previous, out_dofs, out_positions, out_frame):
+           asked, target, previous, out_dofs, out_positions, out_quaternions, out_orientation):
+    """One tracked frame, assembled: ``(neuron, iterations, status, error)``, status 0 with the
+    answer in the ``out_`` arrays, 1 for a jump (re-seed), 2 for a non-finite ``previous``.
+    The joint quaternions and the end-effector orientation are computed here too: one
+    compiled call per frame rather than three."""
+    for c in range(previous.shape[0]):
+        if not np.isfinite(previous[c]):
+            return -1, 0, 2, np.nan
+    frame = np.empty((3, 3))
+    neuron, iterations, status = _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner,
+                                              weights, dof_step, fixed, way_out, asked, target, previous, out_dofs,
+                                              out_positions, frame)
+    if status != 0:
+        return neuron, iterations, status, np.nan
+    out_quaternions[:, :] = _quaternions(out_dofs, axes, starts)
+    out_orientation[:] = _frame_quaternion(frame)
+    return neuron, iterations, 0, _distance(out_positions[out_positions.shape[0] - 1], target)
+
+
+@numba.njit(cache=True, nogil=True)
+def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, weights, dof_step, fixed,
+                 way_out, asked, target, previous, out_dofs, out_positions, out_frame):
     """Steps 1 to 6 of the module notes; returns ``(neuron, iterations, status)``, status 1 for
     a jump (re-seed), else 0, the answer in the ``out_`` arrays."""
     position_scale, orientation_scale, hint_scale, radius = fixed[0], fixed[1], fixed[2], fixed[3]

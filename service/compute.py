@@ -42,21 +42,28 @@ CHUNK_WORK = 20_000
 
 # --- solve ---------------------------------------------------------------------------------------
 
-def solve(entry: ModelEntry, req: SolveRequest, previous=None, track: bool = False) -> dict:
-    """A Solution; tracked from ``req.previous`` or, for a WebSocket track's frame (``track``),
-    from the track's last dofs ``previous``.
-
-    A track's frame is refined always, tracked when the track has a previous answer: its first
-    frame (or the first after a reset) is the stateless refined answer, so what a track starts
-    from does not depend on the request's ``refine`` flag.
-    """
-    if type(req) is PlainSolve and not track:  # the hot path: the neuron's answer is encoded already
+def solve(entry: ModelEntry, req: SolveRequest) -> dict:
+    """A Solution; tracked from ``req.previous`` when it is given."""
+    if type(req) is PlainSolve:  # the hot path: the neuron's answer is encoded already
         return _neuron_answer(entry, req.target)
-    if req.previous is not None:
-        previous = _posture(entry, "previous", req.previous)
-    refined = req.refine or track or previous is not None
+    previous = None if req.previous is None else _posture(entry, "previous", req.previous)
+    refined = req.refine or previous is not None
     if not refined and req.orientation is None and req.hint is None and req.limb_length is None:
         return _neuron_answer(entry, req.target)
+    return _solved(entry, req, refined, previous)[0]
+
+
+def solve_tracked(entry: ModelEntry, req: SolveRequest, previous) -> tuple[dict, object]:
+    """A WebSocket track's frame: tracked from the track's last dofs ``previous`` (as the core
+    returned them), or for its first frame (``previous`` None) the stateless refined answer,
+    so what a track starts from does not depend on the request's ``refine`` flag. Returns the
+    answer and the dofs to keep for the next frame."""
+    if req.previous is not None:  # the request's own previous wins over the track's
+        previous = _posture(entry, "previous", req.previous)
+    return _solved(entry, req, True, previous)
+
+
+def _solved(entry: ModelEntry, req, refined: bool, previous) -> tuple[dict, object]:
     scale = Scale.of(entry, req.limb_length)
     target = scale.point(req.target, "target")
     solution = entry.solver.solve(
@@ -64,7 +71,7 @@ def solve(entry: ModelEntry, req: SolveRequest, previous=None, track: bool = Fal
         orientation=req.orientation, orientation_weight=req.orientation_weight,
         hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight, previous=previous,
     )
-    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution))
+    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution)), solution.dofs
 
 
 def _neuron_answer(entry: ModelEntry, target) -> dict:

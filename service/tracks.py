@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
+
 from . import compute
 from .errors import ApiError, describe
 
@@ -38,11 +40,12 @@ def parse_track(fields: dict) -> tuple[str, bool] | None:
 
 
 class TrackTable:
-    """One connection's tracks: ``(model id, track name)`` → the last answer's dofs."""
+    """One connection's tracks: ``(model id, track name)`` → the last answer's dofs (the
+    core's own array, so the next frame needs no conversion or check of it)."""
 
     def __init__(self, limit: int = MAX_TRACKS) -> None:
         self.limit = limit
-        self._last: dict[tuple[str, str], list[float]] = {}
+        self._last: dict[tuple[str, str], np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self._last)
@@ -51,14 +54,14 @@ class TrackTable:
         """The operation answering one frame of track ``name``."""
         return TrackedSolve(self, name, reset)
 
-    def previous(self, key: tuple[str, str], reset: bool) -> list[float] | None:
+    def previous(self, key: tuple[str, str], reset: bool) -> np.ndarray | None:
         if key not in self._last and len(self._last) >= self.limit:
             raise ApiError(422, "too_many_tracks",
                            f"this connection already has {self.limit} tracks, the most it may keep; reuse a "
                            "track's name (with \"reset\": true to start it afresh) or open another connection")
         return None if reset else self._last.get(key)
 
-    def store(self, key: tuple[str, str], dofs: list[float]) -> None:
+    def store(self, key: tuple[str, str], dofs: np.ndarray) -> None:
         self._last[key] = dofs
 
 
@@ -76,8 +79,8 @@ class TrackedSolve:
 
     def __call__(self, entry, req) -> dict:
         key = (entry.id, self.name)
-        answer = compute.solve(entry, req, self.table.previous(key, self.reset), track=True)
-        self.table.store(key, answer["dofs"])  # only once answered: an error leaves the track as it was
+        answer, dofs = compute.solve_tracked(entry, req, self.table.previous(key, self.reset))
+        self.table.store(key, dofs)  # only once answered: an error leaves the track as it was
         return answer
 
 
