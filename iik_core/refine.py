@@ -784,14 +784,27 @@ def _cholesky_solve_into(m, x, n):
 @numba.njit(cache=True, nogil=True)
 def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight, tolerance,
                 orient_tolerance, max_iterations, scale, positions, frame):
-    dof = q.shape[0]
-    n = offsets.shape[0]
+    return _refine_dls_in(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight,
+                          tolerance, orient_tolerance, max_iterations, scale, positions, frame,
+                          _dls_scratch(starts, q.shape[0]))
+
+
+@numba.njit(cache=True, nogil=True)
+def _dls_scratch(starts, dof):
+    """What :func:`_refine_dls_in` works in: each DOF's joint, the channel axes and the
+    :func:`_dls_work` arrays (a caller refining several times per call allocates them once)."""
     joint_of = np.empty(dof, dtype=np.int64)
-    for j in range(n):
+    for j in range(starts.shape[0] - 1):
         for c in range(starts[j], starts[j + 1]):
             joint_of[c] = j
-    u = np.empty((dof, 3))
-    work = _dls_work(dof)
+    return joint_of, np.empty((dof, 3)), _dls_work(dof)
+
+
+@numba.njit(cache=True, nogil=True)
+def _refine_dls_in(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight, tolerance,
+                   orient_tolerance, max_iterations, scale, positions, frame, scratch):
+    n = offsets.shape[0]
+    joint_of, u, work = scratch
     iterations = _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hint, hint_weight,
                             tolerance, orient_tolerance, max_iterations, scale, positions, u, frame, joint_of, work)
     if (weight > 0.0 or hint_weight > 0.0) and _distance(positions[n], t) > tolerance and iterations < max_iterations:

@@ -46,7 +46,7 @@ from .refine import (
     refine_dls,
 )
 from .costs import goal_costs, least_cost
-from .tracking import TrackStep, track_step
+from .tracking import track_step
 from .workspace import contains_in
 
 DEFAULT_MAX_ITERATIONS = 100
@@ -188,7 +188,7 @@ class Solver:
         goal = NO_GOAL if orientation is None and hint is None else \
             Goal.of(orientation, orientation_weight, hint, hint_weight)
         if previous is not None:
-            return self.track(target, previous, goal, tolerance, max_iterations)  # it checks previous
+            return self._track(target, previous, goal, tolerance, max_iterations)  # it checks previous
         return self._solve(target, goal, refine, tolerance, max_iterations)
 
     def _solve(self, target: np.ndarray, goal: Goal, refine: bool, tolerance, max_iterations) -> Solution:
@@ -267,7 +267,7 @@ class Solver:
         solved = []
         for t, g in zip(targets, goals):
             answer = self._solve(t, g, True, tolerance, max_iterations) if previous is None else \
-                self.track(t, previous, g, tolerance, max_iterations)
+                self._track(t, previous, g, tolerance, max_iterations)
             previous = answer.dofs
             solved.append(answer)
         return BatchSolution.stack(solved, self.limb.dof, self.limb.n_joints, True, True)
@@ -290,18 +290,19 @@ class Solver:
               max_iterations: int | None = None) -> Solution:
         """One frame of a track: ``target`` answered from the caller's last answer ``previous``
         (its ``dofs``: an array of them, as a Solution holds, skips the conversion)."""
+        return self._track(_vector3(target), previous, goal, tolerance, max_iterations)
+
+    def _track(self, target: np.ndarray, previous, goal: Goal, tolerance, max_iterations) -> Solution:
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
-        target = _vector3(target)
         if type(previous) is not np.ndarray or previous.dtype != np.float64 or previous.shape != (self.limb.dof,):
             previous = self.check_dofs(previous, "previous")
-        step: TrackStep | None = track_step(self, target, previous, goal, tolerance, max_iterations)
+        step = track_step(self, target, previous, goal, tolerance, max_iterations)
         if step is None:  # first frame after a jump: the stateless answer, tracked from here on
             answer = self._solve(target, goal, True, tolerance, max_iterations)
             return dataclasses.replace(answer, tracked=True)
-        return Solution(
-            step.dofs, step.positions, step.quaternions, step.error, step.error <= tolerance, step.neuron, True,
-            step.iterations, step.orientation, orientation_error(goal, step.orientation), True,
-        )
+        dofs, positions, quaternions, orientation, error, neuron, iterations = step
+        return Solution(dofs, positions, quaternions, error, error <= tolerance, neuron, True, iterations,
+                        orientation, orientation_error(goal, orientation), True)
 
     def check_dofs(self, dofs, name: str = "dofs") -> np.ndarray:
         dofs = np.asarray(dofs, dtype=np.float64)

@@ -50,8 +50,7 @@ cost more than the steps.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numba
 import numpy as np
@@ -59,7 +58,7 @@ import numpy as np
 from .costs import least_cost
 from .refine import (
     HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _distance, _forward, _frame_quaternion, _prepare,
-    _quaternions, _refine_dls,
+    _quaternions, _dls_scratch, _refine_dls_in,
 )
 
 if TYPE_CHECKING:  # the solver imports this module
@@ -74,8 +73,9 @@ UNPIN = 0.2  # share of its range a DOF stuck on a bound is moved inward when th
 WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when the table walls a frame off
 
 
-@dataclass(frozen=True)
-class TrackStep:
+class TrackStep(NamedTuple):
+    """One tracked frame's answer (a named tuple: one is built per frame)."""
+
     dofs: np.ndarray
     positions: np.ndarray
     quaternions: np.ndarray  # (n_joints, 4) each joint's local rotation
@@ -120,7 +120,7 @@ def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal:
         return None
     if status == 2:
         raise ValueError("previous must hold finite numbers")
-    return TrackStep(dofs, positions, quaternions, orientation, error, neuron, iterations)
+    return TrackStep(dofs, positions, quaternions, orientation, float(error), int(neuron), int(iterations))
 
 
 _ZERO3, _ZERO4 = [0.0] * 3, [0.0] * 4
@@ -182,7 +182,7 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
     _forward(last, offsets, end_offset, axes, starts, before, parents)
     travel = np.sqrt(np.sum((target - before[n]) ** 2))
     goals = (offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance,
-             orient_tolerance, max_iterations, length)  # what every refinement of this frame aims at
+             orient_tolerance, max_iterations, length, _dls_scratch(starts, last.shape[0]))  # every refinement's aim
     if travel > teleport * length:  # step 1
         return -1, 0, 1
 
@@ -272,10 +272,10 @@ def _onto(goals, start, lo, hi, q, positions, frame):
     """Damped least squares from ``start`` onto the frame's goals, into ``q``, ``positions`` and
     ``frame``; ``(error, iterations)``."""
     offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance, \
-        orient_tolerance, max_iterations, length = goals
+        orient_tolerance, max_iterations, length, scratch = goals
     q[:] = start
-    return _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, target, goal_frame, dls_weight, hint, hint_pull,
-                       tolerance, orient_tolerance, max_iterations, length, positions, frame)
+    return _refine_dls_in(offsets, end_offset, axes, starts, lo, hi, q, target, goal_frame, dls_weight, hint,
+                          hint_pull, tolerance, orient_tolerance, max_iterations, length, positions, frame, scratch)
 
 
 @numba.njit(cache=True, nogil=True)
