@@ -101,12 +101,23 @@ class Page:
     errors: list[str] = field(default_factory=list)
     external: list[str] = field(default_factory=list)
     sent_frames: list[str] = field(default_factory=list)
+    # Every WebSocket frame in the order the browser reported it: ("sent" | "received", payload).
+    frames: list[tuple[str, str]] = field(default_factory=list)
     checked: bool = False
 
     def assert_clean(self) -> None:
         self.checked = True
         assert not self.external, f"the page tried to reach the network: {self.external}"
         assert not self.errors, f"the console logged errors: {self.errors}"
+
+
+def watch_frames(ws, opened: Page) -> None:
+    def sent(payload):
+        opened.sent_frames.append(payload)
+        opened.frames.append(("sent", payload))
+
+    ws.on("framesent", sent)
+    ws.on("framereceived", lambda payload: opened.frames.append(("received", payload)))
 
 
 @pytest.fixture
@@ -127,7 +138,7 @@ def browser_page(browser, server, tmp_path):
     page = opened.page
     page.on("console", lambda msg: msg.type == "error" and opened.errors.append(f"{msg.text} ({msg.location})"))
     page.on("pageerror", lambda exc: opened.errors.append(f"uncaught: {exc}"))
-    page.on("websocket", lambda ws: ws.on("framesent", lambda payload: opened.sent_frames.append(payload)))
+    page.on("websocket", lambda ws: watch_frames(ws, opened))
     try:
         yield opened
     finally:

@@ -27,14 +27,18 @@ export async function postJson(path, body) {
   return readJson(response, `POST ${path}`);
 }
 
-// One WebSocket; `send(request)` resolves with { answer, rtt } where `answer` is the server's
-// answer object (or array of them) and `rtt` the milliseconds from send to answer.
+// One WebSocket; `send(request)` resolves with { answer, rtt, id, sentAt, receivedAt } where
+// `answer` is the server's answer object (or array of them), `id` the id given to the request
+// (its first item's, for an array), and `rtt` the milliseconds from the socket's send to the
+// answer's arrival in the page (`performance.now()` times). `mostInFlight` is the largest
+// number of requests that were ever out at once.
 export class Stream {
   constructor(onStatus) {
     this.onStatus = onStatus;
     this.nextId = 1;
     this.waiting = new Map();
     this.sent = 0;
+    this.mostInFlight = 0;
     this.opened = this._open();
   }
 
@@ -60,10 +64,12 @@ export class Stream {
     const items = Array.isArray(request) ? request : [request];
     const key = this.nextId++;
     items.forEach((item, i) => { item.id = `${key}.${i}`; });
+    const text = JSON.stringify(request);
     return new Promise((resolve, reject) => {
-      const started = performance.now();
-      this.waiting.set(`${key}.0`, { resolve, reject, started, many: Array.isArray(request) });
-      this.socket.send(JSON.stringify(request));
+      const id = `${key}.0`;
+      this.waiting.set(id, { resolve, reject, id, sentAt: performance.now() });
+      this.mostInFlight = Math.max(this.mostInFlight, this.waiting.size);
+      this.socket.send(text);
       this.sent += 1;
     });
   }
@@ -80,7 +86,7 @@ export class Stream {
     }
     const entry = this.waiting.get(key);
     this.waiting.delete(key);
-    entry.resolve({ answer, rtt: now - entry.started });
+    entry.resolve({ answer, rtt: now - entry.sentAt, id: entry.id, sentAt: entry.sentAt, receivedAt: now });
   }
 }
 

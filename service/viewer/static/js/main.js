@@ -2,6 +2,7 @@
 // play a clip. Every posture comes from the service's public API; `window.iikViewer` exposes
 // what is drawn and the measured times, for the browser tests and for the curious.
 import { getJson, postJson, resultOf, Stream } from "./api.js";
+import { afterFrame } from "./frames.js";
 import { formatNumber, LimbScene, THREE } from "./scene.js";
 import { ChangePlot, largestRotationChange } from "./plot.js";
 
@@ -21,9 +22,13 @@ const state = {
   pending: null,       // the newest target not yet sent: { target, at }
   clip: null,
   resetTrack: true,    // the next tracked drag request starts its track afresh
-  redrawFrom: null,    // the input time of the oldest answer not yet drawn
+  redrawFrom: null,    // the input time of the oldest answer not yet in a frame handed over
+  undrawn: [],         // records of the answers set in the scene that no frame has drawn yet
 };
-const stats = { rtt: [], redraw: [], render: [], solves: 0 };
+let plotChanged = false;
+// Times in ms. `answers`: one record per answer drawn (request id, performance.now() times of
+// the input, the send, the answer's arrival and the end of the frame that drew it).
+const stats = { rtt: [], redraw: [], render: [], frame: [], answers: [], solves: 0 };
 let view = null;  // the LimbScene, made in start() (it needs WebGL)
 const plot = new ChangePlot($("plot"), $("plot-legend"));
 const stream = new Stream((s) => setConnection(s));
@@ -33,6 +38,7 @@ window.iikViewer = {
   state, stats,
   get view() { return view; },
   get requestsSent() { return stream.sent; },
+  get mostInFlight() { return stream.mostInFlight; },
   drawnLimb: () => view.limb && view.limb.drawn(),
   drawnGhosts: () => view.drawnGhosts(),
   drawnCaptured: () => view.captured && view.captured.drawn(),
@@ -136,14 +142,30 @@ async function loadReach(id, L) {
 }
 
 // --- the target and the solve loop -------------------------------------------------------------
-// The target moves in the frame that draws its answer, so that target and limb move together;
-// only an answer slower than a few frames lets the target be drawn alone first.
+// As in an engine's frame loop: at most one solve is in flight; moves made while it is out
+// only replace the newest target, and that target goes out once the answer before it has been
+// drawn, right after the frame that drew it (see frames.js). So a fast drag never queues stale
+// targets, and the page's drawing never stands between a request and its answer.
 function setTarget(target, at) {
   view.setTarget(target, false);
   showTargetInputs(target);
   state.pending = { target, at };
-  if (!state.inFlight && state.redrawFrom === null) pump();
+  sendWhenFree();
+  // The target moves in the frame that draws its answer, so that target and limb move
+  // together; only an answer slower than a few frames lets the target be drawn alone first.
   setTimeout(() => { if (view.lastRender < at) view.requestRender(); }, TARGET_ALONE_MS);
+}
+
+// Nothing in flight and nothing waiting to be drawn: send after the current task (or frame).
+// Otherwise the frame that draws the outstanding answer sends next (nextAfterFrame).
+function sendWhenFree() {
+  if (!state.inFlight && state.redrawFrom === null && !view.renderPending) afterFrame(sendNext);
+}
+
+function sendNext() {
+  if (state.inFlight || state.redrawFrom !== null || view.renderPending) return;
+  if (state.pending) pump();
+  else if (state.clip) sendDueClipFrames();
 }
 
 function showTargetInputs(target) {
@@ -164,10 +186,6 @@ function solveOptions() {
 
 function readVector(ids) { return ids.map((id) => Number($(id).value)); }
 
-// One request in flight at a time; while it is out, only the newest target waits, and it is
-// sent once the answer before it has been drawn: one solve per displayed frame, and a fast drag
-// never queues stale targets. (Sending while a frame is drawn would also count the drawing in
-// the next round trip: a software renderer holds the page's thread for most of a frame.)
 async function pump() {
   const job = state.pending;
   if (!job || !state.model) return;
@@ -175,10 +193,10 @@ async function pump() {
   state.inFlight = true;
   const model = state.model.id;
   try {
-    const { answer, rtt } = await stream.send({ op: "solve", model, target: job.target, ...solveOptions() });
+    const sent = await stream.send({ op: "solve", model, target: job.target, ...solveOptions() });
     if (state.model.id === model) {
-      const result = resultOf(answer);
-      draw(result, { rtt, at: job.at });
+      const result = resultOf(sent.answer);
+      draw(result, { ...sent, at: job.at });
       if ($("auto-candidates").checked && !state.dragging) showCandidates().catch(showError);
     }
   } catch (err) {
@@ -186,34 +204,47 @@ async function pump() {
   } finally {
     state.inFlight = false;
   }
-  if (state.pending && state.redrawFrom === null) pump();  // nothing to draw first (an error, a stale answer)
+  sendWhenFree();  // nothing to draw first (an error, a stale answer)
 }
 
-// An answer changes the scene at once and is drawn at the next animation frame: drawing it
-// inside the message handler made the browser composite an extra frame per answer, which held
-// up the next answer's handling (measured in headless Chromium: round trip 27 ms instead of 2).
-function draw(result, { rtt, at, label = "solve" }) {
+// An answer changes the scene at once and is drawn at the next animation frame (drawing it
+// inside the message handler made the browser composite an extra frame per answer). `sent` is
+// what Stream.send resolved with; a picked candidate has no request (rtt null).
+function draw(result, { rtt = null, id = null, sentAt = null, receivedAt = null, at, label = "solve" }) {
   state.answer = result;
   view.setLimb(result.positions);
   stats.solves += 1;
-  keep(stats.rtt, rtt);
-  stats.lastRtt = rtt;
+  if (rtt !== null) {
+    keep(stats.rtt, rtt);
+    stats.lastRtt = rtt;
+  }
   if (state.redrawFrom === null || at < state.redrawFrom) state.redrawFrom = at;
+  state.undrawn.push({ id, label, inputAt: at, sentAt, receivedAt, rtt });
   view.requestRender();
   showNumbers(result, label);
   $("refine-here").disabled = false;
 }
 
-// Input to redraw: from the input event that asked for the answer to the frame that drew it.
+// Input to redraw: from the input event that asked for the answer to the end of the frame that
+// drew it (handed to the compositor: its drawing, style, layout, paint and commit done). The
+// next request goes out from there.
 function onRender(started, finished) {
   keep(stats.render, finished - started);
-  if (state.redrawFrom === null) return;
-  stats.lastRedraw = finished - state.redrawFrom;
-  keep(stats.redraw, stats.lastRedraw);
-  state.redrawFrom = null;
-  $("n-redraw").textContent = `${stats.lastRedraw.toFixed(2)} ms · median ${median(stats.redraw).toFixed(2)}`;
-  if (state.pending && !state.inFlight) pump();
-  else if (state.clip) sendDueClipFrames();
+  if (plotChanged) { plot.draw(); plotChanged = false; }
+  const drawn = state.undrawn;
+  state.undrawn = [];
+  afterFrame(() => {
+    const now = performance.now();
+    if (drawn.length) {
+      keep(stats.frame, now - started);
+      stats.lastRedraw = now - Math.min(...drawn.map((r) => r.inputAt));
+      keep(stats.redraw, stats.lastRedraw);
+      for (const r of drawn) keep(stats.answers, { ...r, drawnAt: now, redraw: now - r.inputAt });
+      $("n-redraw").textContent = `${stats.lastRedraw.toFixed(2)} ms · median ${median(stats.redraw).toFixed(2)}`;
+    }
+    state.redrawFrom = state.undrawn.length ? Math.min(...state.undrawn.map((r) => r.inputAt)) : null;
+    sendNext();
+  });
 }
 
 function showNumbers(r, label) {
@@ -225,7 +256,7 @@ function showNumbers(r, label) {
   $("n-neuron").textContent = r.neuron === null ? "—" : String(r.neuron);
   $("n-kind").textContent = `${label}${r.refined ? ", refined" : ""}${r.tracked ? ", tracked" : ""}`;
   $("n-orientation").textContent = r.orientation_error_deg == null ? "—" : `${r.orientation_error_deg.toFixed(2)}°`;
-  $("n-rtt").textContent = `${stats.lastRtt.toFixed(2)} ms · median ${median(stats.rtt).toFixed(2)}`;
+  if (stats.lastRtt !== undefined) $("n-rtt").textContent = `${stats.lastRtt.toFixed(2)} ms · median ${median(stats.rtt).toFixed(2)}`;
   if (!state.clip) setStatus(r.reachable ? "" : "the target is out of reach: the closest natural posture is shown", r.reachable ? "info" : "warn");
 }
 
@@ -245,13 +276,17 @@ function installDrag() {
     canvas.setPointerCapture(event.pointerId);
     canvas.classList.add("dragging");
   }, { capture: true });
-  canvas.addEventListener("pointermove", (event) => {
-    if (!plane) {
-      canvas.classList.toggle("over-target", !!(state.model && view.rayAt(event).intersectObject(view.target).length));
-      return;
-    }
+  const move = (event) => {
     const hit = view.rayAt(event).ray.intersectPlane(plane, new THREE.Vector3());
     if (hit) setTarget(hit.toArray(), event.timeStamp);
+  };
+  // pointerrawupdate (secure contexts, such as loopback) comes as soon as the pointer moves;
+  // pointermove waits for the next frame, which would hold the drag's request back by one.
+  const raw = "onpointerrawupdate" in window;
+  if (raw) canvas.addEventListener("pointerrawupdate", (event) => { if (plane) move(event); });
+  canvas.addEventListener("pointermove", (event) => {
+    if (plane) { if (!raw) move(event); return; }
+    canvas.classList.toggle("over-target", !!(state.model && view.rayAt(event).intersectObject(view.target).length));
   });
   const end = (event) => {
     if (!plane) return;
@@ -296,7 +331,7 @@ function pickCandidate(i) {
   state.picked = i;
   view.markPicked(i);
   [...$("candidate-list").children].forEach((b, n) => b.classList.toggle("picked", n === i));
-  draw(c, { rtt: 0, at, label: `candidate #${i + 1}` });
+  draw(c, { at, label: `candidate #${i + 1}` });
   setStatus(`candidate #${i + 1} picked: "refine from here" refines it onto the target`);
 }
 
@@ -306,8 +341,8 @@ async function refineFromHere() {
   const request = { op: "refine", model: state.model.id, target: view.targetPosition(), dofs: state.answer.dofs };
   if ($("orient").checked) request.orientation = readVector(["ow", "ox", "oy", "oz"]);
   if ($("use-hint").checked) request.hint = readVector(["hx", "hy", "hz"]);
-  const { answer, rtt } = await stream.send(request);
-  draw(resultOf(answer), { rtt, at, label: "refined from the picked posture" });
+  const sent = await stream.send(request);
+  draw(resultOf(sent.answer), { ...sent, at, label: "refined from the picked posture" });
 }
 
 // --- clips --------------------------------------------------------------------------------------
@@ -341,11 +376,12 @@ async function playClip() {
   plot.start(tracked ? "tracked" : "stateless");
   $("stop").disabled = false;
   setStatus(`playing ${name}: ${clip.frames} frames at ${(1 / clip.frame_time).toFixed(0)} fps, ${tracked ? "tracked" : "stateless"}`);
-  requestAnimationFrame(clipTick);
+  sendWhenFree();
 }
 
 function stopClip() {
   if (!state.clip) return;
+  clearTimeout(state.clip.timer);
   state.clip = null;
   state.resetTrack = true;  // dragging again starts from wherever the clip left the limb
   $("stop").disabled = true;
@@ -355,28 +391,35 @@ function stopClip() {
   setStatus("clip stopped");
 }
 
-// Every clip frame that is due goes out as one array message, in order: right after the
-// previous answer was drawn, or at an animation frame when nothing is being drawn.
+// Every clip frame that is due goes out as one array message, in order, once the previous
+// answer has been drawn (sendNext); when none is due yet, a timer waits for the next one.
+// No animation loop: a frame is drawn only when an answer came.
 function sendDueClipFrames() {
   const clip = state.clip;
   if (!clip || state.inFlight) return;
-  const due = Math.min(clip.frames - 1, Math.floor((performance.now() - clip.startedAt) / 1000 / clip.frame_time));
-  if (clip.next > due) return;
+  if (clip.next >= clip.frames) { clipEnded(clip); return; }
+  const now = performance.now();
+  const due = Math.min(clip.frames - 1, Math.floor((now - clip.startedAt) / 1000 / clip.frame_time));
+  if (clip.next > due) {
+    clearTimeout(clip.timer);
+    clip.timer = setTimeout(sendWhenFree, clip.startedAt + clip.next * clip.frame_time * 1000 - now);
+    return;
+  }
   const first = clip.next;
   const last = Math.min(due, first + MAX_FRAMES_PER_MESSAGE - 1);
   clip.next = last + 1;
   sendClipFrames(clip, first, last);
 }
 
-function clipTick() {
-  const clip = state.clip;
-  if (!clip) return;
-  if (!view.renderPending) sendDueClipFrames();
-  if (clip.next >= clip.frames && !state.inFlight) {
-    if ($("loop").checked) { clip.startedAt = performance.now(); clip.next = 0; clip.previous = null; clip.restart = true; }
-    else { $("clip-info").textContent = `${clip.clip}: done, ${clip.frames} frames`; state.clip = null; $("stop").disabled = true; return; }
+function clipEnded(clip) {
+  if ($("loop").checked) {
+    clip.startedAt = performance.now(); clip.next = 0; clip.previous = null;
+    sendWhenFree();
+    return;
   }
-  requestAnimationFrame(clipTick);
+  $("clip-info").textContent = `${clip.clip}: done, ${clip.frames} frames`;
+  state.clip = null;
+  $("stop").disabled = true;
 }
 
 async function sendClipFrames(clip, first, last) {
@@ -390,7 +433,8 @@ async function sendClipFrames(clip, first, last) {
   state.inFlight = true;
   const at = performance.now();
   try {
-    const { answer, rtt } = await stream.send(requests);
+    const sent = await stream.send(requests);
+    const { answer } = sent;
     if (state.clip !== clip) return;
     answer.forEach((a, n) => {
       const result = resultOf(a);
@@ -400,17 +444,17 @@ async function sendClipFrames(clip, first, last) {
         clip.shown = first + n;
         view.setTarget(clip.targets[clip.shown]);
         view.setCaptured(clip.positions[clip.shown]);
-        draw(result, { rtt, at, label: `clip frame ${clip.shown + 1}` });
+        draw(result, { ...sent, at, label: `clip frame ${clip.shown + 1}` });
       }
     });
-    plot.draw();
+    plotChanged = true;  // drawn with the frame
     $("clip-info").textContent = `${clip.clip}: frame ${clip.shown + 1} / ${clip.frames} · ${answer.length} per message`;
   } catch (err) {
     showError(err);
     stopClip();
   } finally {
     state.inFlight = false;
-    if (state.pending && state.redrawFrom === null) pump();
+    sendWhenFree();
   }
 }
 
