@@ -24,6 +24,7 @@ numba and works on plain arrays, so a refinement costs microseconds, not millise
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -68,6 +69,31 @@ class RefineResult:
     error: float
     iterations: int
     frame: np.ndarray | None = None  # the end-effector frame (3, 3), where the refinement had it
+
+
+class Posed(NamedTuple):
+    """A refined posture with everything an answer reports, from one compiled call."""
+
+    dofs: np.ndarray
+    positions: np.ndarray  # (n_joints + 1, 3)
+    quaternions: np.ndarray  # (n_joints, 4) each joint's local rotation, w x y z
+    orientation: np.ndarray  # (4,) the end-effector frame as a quaternion, w x y z
+    error: float
+    iterations: int
+
+
+def refine_ccd_posed(kin: Kinematics, start: np.ndarray, target: np.ndarray, tolerance: float,
+                     max_iterations: int) -> Posed:
+    """:func:`refine_ccd` from ``start`` clipped into the table, with the answer's joint
+    quaternions and end-effector orientation computed in the same compiled call: the solver's
+    per-target path, where three calls' overhead would cost as much as the refinement."""
+    q = np.array(start, dtype=np.float64)
+    n = kin.offsets.shape[0]
+    positions, quaternions, orientation = np.empty((n + 1, 3)), np.empty((n, 4)), np.empty(4)
+    error, iterations = _refine_posed(kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi,
+                                      q, np.asarray(target, dtype=np.float64), float(tolerance), int(max_iterations),
+                                      positions, quaternions, orientation)
+    return Posed(q, positions, quaternions, orientation, float(error), int(iterations))
 
 
 def prepare_start(kin: Kinematics, limb: Limb, dofs: np.ndarray) -> np.ndarray:
@@ -210,23 +236,31 @@ def _local(q, axes, first, last):
 
 @numba.njit(cache=True, nogil=True)
 def _forward(q, offsets, end_offset, axes, starts, positions, parents):
-    """Positions into ``positions``; ``parents[j]`` = global frame of joint j's parent."""
+    """Positions into ``positions``; ``parents[j]`` = global frame of joint j's parent.
+
+    One small allocation and no temporaries: CCD calls it after every joint it turns."""
     n = offsets.shape[0]
-    frame = _identity()
+    frame = np.empty((3, 3))
+    frame[:, :] = 0.0
+    frame[0, 0] = frame[1, 1] = frame[2, 2] = 1.0
     for j in range(n):
-        parents[j] = frame
+        parents[j, :, :] = frame
         if j == 0:
             positions[0, :] = 0.0
         else:
-            positions[j] = positions[j - 1] + _mv(frame, offsets[j])
+            for i in range(3):
+                positions[j, i] = positions[j - 1, i] + (frame[i, 0] * offsets[j, 0] + frame[i, 1] * offsets[j, 1]
+                                                         + frame[i, 2] * offsets[j, 2])
         for c in range(starts[j], starts[j + 1]):
             _turn(frame, axes[c], np.radians(q[c]))
-    positions[n] = positions[n - 1] + _mv(frame, end_offset)
+    for i in range(3):
+        positions[n, i] = positions[n - 1, i] + (frame[i, 0] * end_offset[0] + frame[i, 1] * end_offset[1]
+                                                 + frame[i, 2] * end_offset[2])
 
 
 @numba.njit(cache=True, nogil=True)
 def _distance(a, b):
-    return np.sqrt(np.sum((a - b) ** 2))
+    return np.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -278,11 +312,11 @@ def _ccd_ball(q, j, offsets, end_offset, axes, starts, lo, hi, t, positions, par
     first = starts[j]
     a = positions[-1] - positions[j]
     b = t - positions[j]
-    na, nb = np.sqrt(np.sum(a * a)), np.sqrt(np.sum(b * b))
+    na, nb = np.sqrt(_dot(a, a)), np.sqrt(_dot(b, b))
     if na < 1e-12 or nb < 1e-12:
         return
     cross = _cross(a, b)
-    ncross = np.sqrt(np.sum(cross * cross))
+    ncross = np.sqrt(_dot(cross, cross))
     angle = np.arccos(min(1.0, max(-1.0, _dot(a, b) / (na * nb))))
     if ncross < 1e-15 or angle < 1e-12:
         return
@@ -312,7 +346,7 @@ def _ccd_hinge(q, j, offsets, end_offset, axes, starts, lo, hi, t, positions, pa
         b = t - positions[j]
         a = a - _dot(a, u) * u
         b = b - _dot(b, u) * u
-        if np.sum(a * a) < 1e-24 or np.sum(b * b) < 1e-24:
+        if _dot(a, a) < 1e-24 or _dot(b, b) < 1e-24:
             continue
         step = np.degrees(np.arctan2(_dot(u, _cross(a, b)), _dot(a, b)))
         one = np.empty(1)
@@ -356,12 +390,22 @@ def _ccd_sweep(q, offsets, end_offset, axes, starts, lo, hi, t, positions, paren
 def _jacobian(q, axes, starts, positions, parents):
     """d(end effector)/d(channel) in units per degree, ``(3, dof)``."""
     dof = q.shape[0]
-    jac = np.zeros((3, dof))
+    jac = np.empty((3, dof))
+    frame = np.empty((3, 3))
+    end = positions.shape[0] - 1
+    per_degree = np.pi / 180.0
     for j in range(starts.shape[0] - 1):
+        # Each channel turns about its axis as seen after the joint's channels before it.
+        frame[:, :] = parents[j]
+        l0 = positions[end, 0] - positions[j, 0]
+        l1 = positions[end, 1] - positions[j, 1]
+        l2 = positions[end, 2] - positions[j, 2]
         for c in range(starts[j], starts[j + 1]):
-            frame = _mm(parents[j], _local(q, axes, starts[j], c))
-            u = frame[:, axes[c]].copy()
-            jac[:, c] = _cross(u, positions[-1] - positions[j]) * (np.pi / 180.0)
+            u0, u1, u2 = frame[0, axes[c]], frame[1, axes[c]], frame[2, axes[c]]
+            jac[0, c] = (u1 * l2 - u2 * l1) * per_degree
+            jac[1, c] = (u2 * l0 - u0 * l2) * per_degree
+            jac[2, c] = (u0 * l1 - u1 * l0) * per_degree
+            _turn(frame, axes[c], np.radians(q[c]))
     return jac
 
 
@@ -388,25 +432,39 @@ def _solve3(m, v):
 @numba.njit(cache=True, nogil=True)
 def _polish(q, offsets, end_offset, axes, starts, lo, hi, t, positions, parents, damping):
     """One projected damped-least-squares step; returns the new damping, or -1 when nothing helps."""
+    dof = q.shape[0]
     before = _distance(positions[-1], t)
     residual = t - positions[-1]
     jac = _jacobian(q, axes, starts, positions, parents)
-    gradient = jac.T @ residual
-    for c in range(q.shape[0]):
-        pinned = (q[c] <= lo[c] + 1e-9 and gradient[c] < 0) or (q[c] >= hi[c] - 1e-9 and gradient[c] > 0)
-        if pinned:
+    for c in range(dof):
+        gradient = jac[0, c] * residual[0] + jac[1, c] * residual[1] + jac[2, c] * residual[2]
+        if (q[c] <= lo[c] + 1e-9 and gradient < 0) or (q[c] >= hi[c] - 1e-9 and gradient > 0):  # pinned
             jac[:, c] = 0.0
-    normal = jac @ jac.T
-    scale = max(np.trace(normal) / 3.0, 1e-300)
+    # J Jᵀ (3×3) by hand: a BLAS call costs more than these sums.
+    normal = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            v = 0.0
+            for c in range(dof):
+                v += jac[a, c] * jac[b, c]
+            normal[a, b] = v
+    scale = max((normal[0, 0] + normal[1, 1] + normal[2, 2]) / 3.0, 1e-300)
     saved = q.copy()
+    damped = np.empty((3, 3))
+    step = np.empty(dof)
     lam = damping
     for _ in range(12):
-        step = jac.T @ _solve3(normal + lam * scale * np.eye(3), residual)
-        biggest = np.max(np.abs(step))
-        if biggest > 30.0:
-            step *= 30.0 / biggest
-        for c in range(q.shape[0]):
-            q[c] = min(hi[c], max(lo[c], saved[c] + step[c]))
+        damped[:, :] = normal
+        for a in range(3):
+            damped[a, a] += lam * scale
+        y = _solve3(damped, residual)
+        biggest = 0.0
+        for c in range(dof):
+            step[c] = jac[0, c] * y[0] + jac[1, c] * y[1] + jac[2, c] * y[2]
+            biggest = max(biggest, abs(step[c]))
+        shrink = 30.0 / biggest if biggest > 30.0 else 1.0
+        for c in range(dof):
+            q[c] = min(hi[c], max(lo[c], saved[c] + shrink * step[c]))
         _forward(q, offsets, end_offset, axes, starts, positions, parents)
         if _distance(positions[-1], t) < before:
             return max(lam / 3.0, 1e-9)
@@ -437,6 +495,21 @@ def _refine(offsets, end_offset, axes, starts, lo, hi, q, t, tolerance, max_iter
             polishing = polish and error - new_error < STALL_GAIN * error
         error = new_error
     return _distance(positions[-1], t), iterations
+
+
+@numba.njit(cache=True, nogil=True)
+def _refine_posed(offsets, end_offset, axes, starts, lo, hi, q, t, tolerance, max_iterations, positions, quaternions,
+                  orientation):
+    for c in range(q.shape[0]):
+        q[c] = min(hi[c], max(lo[c], q[c]))
+    error, iterations = _refine(offsets, end_offset, axes, starts, lo, hi, q, t, tolerance, max_iterations, HALVINGS,
+                                True, positions)
+    scratch = np.empty_like(positions)
+    frame = np.empty((3, 3))
+    _forward_axes(q, offsets, end_offset, axes, starts, scratch, np.empty((q.shape[0], 3)), frame)
+    quaternions[:, :] = _quaternions(q, axes, starts)
+    orientation[:] = _frame_quaternion(frame)
+    return error, iterations
 
 
 def joint_quaternions(kin: Kinematics, dofs: np.ndarray) -> np.ndarray:

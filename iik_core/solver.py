@@ -42,7 +42,7 @@ import numba
 from .model import IKModel
 from .nearest import NearestIndex, nearest_in
 from .refine import (
-    Kinematics, end_frames, frame_quaternion, joint_quaternions, prepare_start, quaternion_frame, refine_ccd,
+    Kinematics, end_frames, frame_quaternion, joint_quaternions, prepare_start, quaternion_frame, refine_ccd_posed,
     refine_dls,
 )
 from .costs import goal_costs, least_cost
@@ -193,8 +193,9 @@ class Solver:
 
     def _solve(self, target: np.ndarray, goal: Goal, refine: bool, tolerance, max_iterations) -> Solution:
         neuron, distance, reachable = self._lookup(target) if goal.plain else self.best(target, goal)
-        if refine:
-            start = np.clip(self._weights[neuron], self.kinematics.lo, self.kinematics.hi)
+        if refine:  # from the neuron's posture, clipped into the table (by the refinement itself when plain)
+            start = self._weights[neuron] if goal.plain else \
+                np.clip(self._weights[neuron], self.kinematics.lo, self.kinematics.hi)
             return self._refined(start, target, goal, tolerance, max_iterations, neuron)
         return self._neuron_solution(neuron, distance, reachable, goal)
 
@@ -369,7 +370,10 @@ class Solver:
     def _refined(self, start, target, goal: Goal, tolerance, max_iterations, neuron) -> Solution:
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
         if goal.plain:
-            result = refine_ccd(self.kinematics, start, target, tolerance, max_iterations)
+            dofs, positions, quaternions, orientation, error, iterations = refine_ccd_posed(
+                self.kinematics, start, target, tolerance, max_iterations)
+            return Solution(dofs, positions, quaternions, error, error <= tolerance, neuron, True, iterations,
+                            orientation, orientation_error(goal, orientation))
         else:
             result = refine_dls(self.kinematics, start, target, tolerance, max_iterations, self.limb.limb_length,
                                 goal.frame, goal.orientation_weight, goal.hint, goal.hint_weight)

@@ -70,6 +70,7 @@ PULL = 0.25  # share of the way to the natural goal taken per frame, before the 
 INNER_TRAVEL = 1.2  # an inner joint may travel this many times the target's travel in one frame
 REROUTE = 1.25  # ... and a frame counts as a re-route only when it asks for this many times more
 UNPIN = 0.2  # share of its range a DOF stuck on a bound is moved inward when the table walls a frame off
+RATE_FLOOR = 1.0  # the rate caps never fall below this many training frames' worth
 WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when the table walls a frame off
 
 
@@ -132,7 +133,7 @@ def _static(solver: "Solver") -> tuple:
     """The arrays and constants every frame of this solver's tracks passes (kept on the solver)."""
     kin, rates = solver.kinematics, solver.model.motion_rates
     fixed = np.array([*solver._cost_scales, rates.end_effector_step, rates.inner_step, solver.limb.limb_length,
-                      TELEPORT, CONTINUITY, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE])
+                      TELEPORT, CONTINUITY, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE, RATE_FLOOR])
     static = (kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi, *solver._scan_args,
               np.ascontiguousarray(rates.dof_step, dtype=np.float64), fixed, _WAY_OUT)
     solver.__dict__["_track_static"] = static
@@ -168,7 +169,7 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
     position_scale, orientation_scale, hint_scale, radius = fixed[0], fixed[1], fixed[2], fixed[3]
     ee_step, inner_step, length = fixed[4], fixed[5], fixed[6]
     teleport, continuity, pull, inner_travel, reroute, unpin = fixed[7], fixed[8], fixed[9], fixed[10], fixed[11], fixed[12]
-    orient_tolerance = fixed[13]
+    orient_tolerance, rate_floor = fixed[13], fixed[14]
     w_o, dls_weight, w_h, hint_pull, tolerance = asked[0], asked[1], asked[2], asked[3], asked[4]
     max_iterations = int(asked[5])
     goal_q = asked[6:10].copy()
@@ -195,7 +196,7 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
     natural_error, used = _onto(goals, np.minimum(hi, np.maximum(lo, weights[neuron])), lo, hi, natural,
                                natural_positions, natural_frame)
     # step 3: a rate-limited step toward it
-    scale = max(1.0, travel / ee_step)
+    scale = max(rate_floor, travel / ee_step)
     stepped = np.empty_like(last)
     for c in range(last.shape[0]):
         cap = dof_step[c] * scale
