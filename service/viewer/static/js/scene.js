@@ -105,14 +105,15 @@ export class LimbScene {
     // Chromium on SwiftShader, the solve round trip shown went from 23 ms to 10 ms without it.
     this.software = softwareRenderer();
     this.renderer = new THREE.WebGLRenderer({ antialias: !this.software });
-    this.renderer.setPixelRatio(window.devicePixelRatio || 1);
+    // Likewise a high-density screen's extra pixels: one drawing-buffer pixel per CSS pixel there.
+    this.renderer.setPixelRatio(this.software ? 1 : window.devicePixelRatio || 1);
     container.appendChild(this.renderer.domElement);
     this.labels = new CSS2DRenderer();
     this.labels.domElement.className = "labels";
     container.appendChild(this.labels.domElement);
     this.controls = new OrbitControls(this.camera, this.renderer.domElement);
     this.controls.enableDamping = false;
-    this.controls.addEventListener("change", () => this.requestRender());
+    this.controls.addEventListener("change", () => { this.labelsMoved = true; this.requestRender(); });
     this.scene.add(new THREE.HemisphereLight(0xffffff, 0x8894a0, 2.2));
     const sun = new THREE.DirectionalLight(0xffffff, 1.6);
     sun.position.set(3, 5, 4);
@@ -122,6 +123,9 @@ export class LimbScene {
     this.ghosts = [];
     this.renderPending = false;
     this.lastRender = 0;
+    // The labels are page elements: placed again only when the camera or the labels changed,
+    // not for every answer (the limb moves, the labels do not).
+    this.labelsMoved = true;
     new ResizeObserver(() => this.resize()).observe(container);
     this.resize();
   }
@@ -129,6 +133,7 @@ export class LimbScene {
   // Rebuild the model-dependent scene for a limb of length `L`.
   setModel(L) {
     this.clearGhosts();
+    this.labelsMoved = true;
     for (const child of [...this.world.children]) this.world.remove(child);
     this.L = L;
     const step = niceStep(L / 5);
@@ -193,6 +198,7 @@ export class LimbScene {
   setLimb(positions) { this.limb.set(positions); }
 
   setCaptured(positions) {
+    if (!positions !== !this.captured.group.visible) this.labelsMoved = true;  // its label shows or hides
     if (positions) this.captured.set(positions); else this.captured.hide();
   }
 
@@ -218,6 +224,7 @@ export class LimbScene {
   // Candidates as translucent limbs, each labelled with its end-effector error; `onPick(i)`.
   setGhosts(solutions, units, onPick) {
     this.clearGhosts();
+    this.labelsMoved = true;
     solutions.forEach((s, i) => {
       const figure = new LimbFigure(this.world, { color: COLORS.ghost, opacity: 0.3, radius: 0.018 * this.L });
       figure.set(s.positions);
@@ -249,6 +256,7 @@ export class LimbScene {
       g.label.element.remove();
     }
     this.ghosts = [];
+    this.labelsMoved = true;
   }
 
   drawnGhosts() { return this.ghosts.map((g) => g.figure.drawn()); }
@@ -282,8 +290,11 @@ export class LimbScene {
     const started = performance.now();
     this.renderPending = false;
     this.renderer.render(this.scene, this.camera);
-    this.labels.render(this.scene, this.camera);
-    if (this.ghosts.length > 1) this._separateLabels();
+    if (this.labelsMoved) {
+      this.labelsMoved = false;
+      this.labels.render(this.scene, this.camera);
+      if (this.ghosts.length > 1) this._separateLabels();
+    }
     this.lastRender = performance.now();
     if (this.onRender) this.onRender(started, this.lastRender);
   }
@@ -315,6 +326,7 @@ export class LimbScene {
     this.labels.setSize(w, h);
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
+    this.labelsMoved = true;
     this.requestRender();
   }
 

@@ -1,0 +1,234 @@
+"""The viewer's own figures while its target is dragged, in headless Chromium on loopback.
+
+Started here: ``iik serve`` with the shipped models (its defaults, on a free port) and Debian's
+Chromium driven by Playwright (``IIK_CHROMIUM`` names another binary), headless with the browser
+tests' flags. The page ``/viewer`` is opened on one model and its target dragged with real
+mouse events for ``--seconds``. Printed:
+
+* the page's own **solve round trip** (WebSocket send to the answer's arrival in the page) and
+  **input to redraw** (the pointer event to the end of the frame that drew its answer), p50 and
+  p90, as the page records them per answer (``window.iikViewer.stats.answers``), and the two
+  waits around the round trip (input to send; answer to the end of the frame that drew it);
+* the page's frame: rAF start to the frame handed to the compositor, and the display's frame
+  interval;
+* for reference, a bare WebSocket in the same page: the same solve request sent 400 times in a
+  row, with nothing drawn (half before the drag, half after);
+* verdicts against the measure: a solve round trip of at most 2 ms, and input to redraw within
+  one frame interval plus the round trip.
+
+Usage (from the project root): ``python bench/bench_viewer.py [--seconds 10] [--model cmu/right_leg]``.
+Loopback only; every loop is bounded and the script stops its server and browser by itself.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+PROJECT = Path(__file__).resolve().parents[1]
+HOST = "127.0.0.1"
+RTT_MAX_MS = 2.0
+# As tests/browser/conftest.py: headless, no GPU (WebGL on SwiftShader), nothing fetched.
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]
+VIEWPORT = {"width": 1280, "height": 800}
+COLLECT_EVERY_S = 1.5  # the page keeps its last 200 answers: read them well before they roll over
+
+BARE_LOOP = """async ([model, target, count]) => {
+  const url = new URL("v1/stream", document.baseURI); url.protocol = "ws:";
+  const socket = new WebSocket(url);
+  await new Promise((ok, fail) => { socket.onopen = ok; socket.onerror = () => fail(new Error("cannot open " + url)); });
+  const times = [];
+  for (let i = 0; i < count; i++) {
+    const text = JSON.stringify({ op: "solve", model, target, id: String(i) });
+    const answered = new Promise((ok) => { socket.onmessage = ok; });
+    const sent = performance.now();
+    socket.send(text);
+    await answered;
+    times.push(performance.now() - sent);
+  }
+  socket.close();
+  return times;
+}"""
+
+FRAME_INTERVAL = """async () => {
+  const stamps = [];
+  await new Promise((done) => {
+    const tick = (t) => { stamps.push(t); if (stamps.length < 61) requestAnimationFrame(tick); else done(); };
+    requestAnimationFrame(tick);
+  });
+  const gaps = stamps.slice(1).map((t, i) => t - stamps[i]).sort((a, b) => a - b);
+  return gaps[Math.floor(gaps.length / 2)];
+}"""
+
+RENDERER = """(() => { const gl = window.iikViewer.view.renderer.getContext();
+  const info = gl.getExtension("WEBGL_debug_renderer_info");
+  return String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER)); })()"""
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind((HOST, 0))
+        return sock.getsockname()[1]
+
+
+def start_service(logs: Path) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    iik = Path(sys.executable).with_name("iik")
+    command = [str(iik)] if iik.exists() else [sys.executable, "-m", "iik_core.cli"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IIK_")}
+    env["IIK_VIEWER_CLIPS"] = ""  # no clip is played here
+    log = (logs / "service.log").open("wb")
+    process = subprocess.Popen([*command, "serve", "--port", str(port)], stdout=log, stderr=subprocess.STDOUT,
+                               cwd=PROJECT, env=env)
+    log.close()
+    return process, f"http://{HOST}:{port}"
+
+
+def wait_listening(process: subprocess.Popen, url: str, logs: Path, timeout: float = 180.0) -> None:
+    port = int(url.rsplit(":", 1)[1])
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise SystemExit(f"iik serve exited early:\n{(logs / 'service.log').read_text(errors='replace')}")
+        try:
+            with socket.create_connection((HOST, port), timeout=1):
+                return
+        except OSError:
+            time.sleep(0.2)
+    raise SystemExit(f"iik serve did not start listening in {timeout:.0f} s")
+
+
+def stop(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=5)
+
+
+def chromium() -> str:
+    path = os.environ.get("IIK_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(path).exists():
+        raise SystemExit(f"Chromium not found at {path}: apt-get install -y chromium (or set IIK_CHROMIUM)")
+    return path
+
+
+def percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, math.floor(q * len(ordered)))]
+
+
+def open_viewer(page, url: str, model: str) -> None:
+    page.goto(f"{url}/viewer?model={model}")
+    page.wait_for_function("window.iikViewer && window.iikViewer.ready", timeout=120_000)
+    page.wait_for_function(f"window.iikViewer.state.model && window.iikViewer.state.model.id === '{model}'")
+    page.wait_for_function("(() => { const v = window.iikViewer; return v.stats.solves > 0 && !v.state.inFlight "
+                           "&& !v.state.pending && v.state.redrawFrom === null; })()", timeout=60_000)
+    time.sleep(1.0)  # the reach batch and its frame are done
+
+
+def drag(page, seconds: float) -> tuple[int, dict[str, dict]]:
+    """Drag the target round a small loop; the mouse moves made and the page's answer records."""
+    records: dict[str, dict] = {}
+
+    def collect() -> None:
+        for r in page.evaluate("window.iikViewer.stats.answers"):
+            if r["id"] is not None:
+                records[r["id"]] = r
+
+    collect()
+    before = set(records)
+    handle = page.evaluate("window.iikViewer.targetScreen()")
+    page.mouse.move(handle["x"], handle["y"])
+    page.mouse.down()
+    moves, started, collected = 0, time.monotonic(), time.monotonic()
+    while time.monotonic() - started < seconds:
+        angle = 0.2 * moves
+        page.mouse.move(handle["x"] + 60 * math.sin(angle), handle["y"] + 40 * math.sin(1.3 * angle))
+        moves += 1
+        if time.monotonic() - collected > COLLECT_EVERY_S:
+            collect()
+            collected = time.monotonic()
+    page.mouse.up()
+    page.wait_for_function("window.iikViewer.state.dragging === false && window.iikViewer.state.redrawFrom === null "
+                           "&& !window.iikViewer.state.inFlight")
+    collect()
+    return moves, {k: r for k, r in records.items() if k not in before}
+
+
+def verdict(ok: bool) -> str:
+    return "met" if ok else "NOT met"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=10.0, help="how long the target is dragged")
+    parser.add_argument("--model", default="cmu/right_leg")
+    parser.add_argument("--bare", type=int, default=400, help="bare WebSocket round trips (half before, half after)")
+    parser.add_argument("--chromium-arg", action="append", default=[], help="one more Chromium flag (repeatable)")
+    args = parser.parse_args(argv)
+    from playwright.sync_api import sync_playwright
+
+    load = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="iik-bench-viewer-") as work_dir:
+        logs = Path(work_dir)
+        process, url = start_service(logs)
+        try:
+            wait_listening(process, url, logs)
+            with sync_playwright() as playwright:
+                browser = playwright.chromium.launch(executable_path=chromium(), args=CHROMIUM_ARGS + args.chromium_arg)
+                try:
+                    page = browser.new_page(viewport=VIEWPORT)
+                    open_viewer(page, url, args.model)
+                    target = page.evaluate("window.iikViewer.state.answer.end_effector")
+                    bare = page.evaluate(BARE_LOOP, [args.model, target, args.bare // 2])
+                    interval = page.evaluate(FRAME_INTERVAL)
+                    renderer = page.evaluate(RENDERER)
+                    moves, records = drag(page, args.seconds)
+                    frames = page.evaluate("window.iikViewer.stats.frame")
+                    bare += page.evaluate(BARE_LOOP, [args.model, target, args.bare - args.bare // 2])
+                    version = browser.version
+                finally:
+                    browser.close()
+        finally:
+            stop(process)
+
+    if not records:
+        raise SystemExit("the page drew no answer while dragging")
+    rtt = [r["rtt"] for r in records.values()]
+    redraw = [r["redraw"] for r in records.values()]
+    print(f"viewer bench: {args.model}, {args.seconds:.0f} s of dragging; Chromium {version} headless "
+          f"({renderer}); {os.cpu_count()} CPUs, load average {load:.2f} at start")
+    print(f"  mouse moves {moves}, solves answered and drawn {len(records)} ({len(records) / args.seconds:.0f}/s)")
+    print(f"  page solve round trip:   p50 {percentile(rtt, .5):6.2f} ms   p90 {percentile(rtt, .9):6.2f} ms")
+    print(f"  page input to redraw:    p50 {percentile(redraw, .5):6.2f} ms   p90 {percentile(redraw, .9):6.2f} ms")
+    waits = {"input to send": [r["sentAt"] - r["inputAt"] for r in records.values()],
+             "answer to drawn": [r["drawnAt"] - r["receivedAt"] for r in records.values()]}
+    for name, values in waits.items():
+        print(f"    of which {name + ':':17s} p50 {percentile(values, .5):6.2f} ms   p90 {percentile(values, .9):6.2f} ms")
+    print(f"  page frame (rAF to handed over), last {len(frames)}: p50 {percentile(frames, .5):6.2f} ms   "
+          f"p90 {percentile(frames, .9):6.2f} ms; display frame interval {interval:.2f} ms")
+    print(f"  bare WebSocket, same page, nothing drawn ({len(bare)}): p50 {percentile(bare, .5):6.2f} ms   "
+          f"p90 {percentile(bare, .9):6.2f} ms")
+    p50_rtt, p50_redraw = percentile(rtt, .5), percentile(redraw, .5)
+    print(f"  solve round trip p50 <= {RTT_MAX_MS:.0f} ms: {p50_rtt:.2f} ms, {verdict(p50_rtt <= RTT_MAX_MS)}")
+    print(f"  input to redraw p50 <= one frame + the round trip ({interval:.1f} + {p50_rtt:.2f} ms): "
+          f"{p50_redraw:.2f} ms, {verdict(p50_redraw <= interval + p50_rtt)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
