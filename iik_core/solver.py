@@ -210,6 +210,11 @@ class Solver:
     def _lookup(self, target: np.ndarray) -> tuple[int, float, bool]:
         return _lookup_kernel(*self._lookup_args, target)
 
+    def lookup_batch(self, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`lookup` for ``(n, 3)`` finite targets: ``(neurons, distances, reachable)``."""
+        distances, neurons = self._index.query_batch(targets)
+        return neurons, np.asarray(distances, dtype=np.float64), self.model.workspace.contains(targets)
+
     def _cost_args(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None, continuity: float) -> tuple:
         goal_q = _ZERO4 if goal.quaternion is None else goal.quaternion
         hint = _ZERO3 if goal.hint is None else goal.hint
@@ -251,10 +256,10 @@ class Solver:
             return self._sequence(targets, goals, tolerance, max_iterations,
                                   None if previous is None else self.check_dofs(previous, "previous"))
         if goals is None and not refine:
-            distances, neurons = self._index.query_batch(targets)
+            neurons, distances, reachable = self.lookup_batch(targets)
             return BatchSolution(
                 self._weights[neurons], self._table.positions[neurons], self._table.quaternions[neurons],
-                np.asarray(distances, dtype=np.float64), self.model.workspace.contains(targets), neurons,
+                distances, reachable, neurons,
                 False, np.zeros(len(neurons), dtype=np.int64), self._table.orientations[neurons],
                 np.full(len(neurons), np.nan),
             )

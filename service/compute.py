@@ -102,6 +102,9 @@ def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = No
         return {"solutions": []}  # the core's refined batch cannot stack zero answers
     scale = Scale.of(entry, req.limb_length)
     targets = scale.points(_stack(req.targets), "targets")
+    if (npy_fields is None and req.fields is None and not req.refine and not req.sequence and scale is IDENTITY
+            and orientations is None and hints is None):
+        return _neuron_answers(entry, req.targets, targets)
     if hints is not None:
         hints = [scale.point(h, f"hints[{i}]") for i, h in enumerate(hints)]
     first_untracked = req.sequence and previous is None
@@ -137,6 +140,18 @@ def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = No
     far = np.flatnonzero(np.einsum("ij,ij->i", targets, targets) > entry.far_squared)
     for i in far.tolist():
         solutions[i]["warnings"] = [far_warning(entry, req.targets[i], scale)]
+    return {"solutions": solutions}
+
+
+def _neuron_answers(entry: ModelEntry, caller_targets, targets: np.ndarray) -> dict:
+    """An unrefined batch from the neurons' ready-encoded answers, as a single solve is: most of
+    a 1,000-target answer is then spliced in rather than built float by float."""
+    neurons, distances, reachable = entry.solver.lookup_batch(targets)
+    answer = entry.neuron_answer
+    solutions = [answer(n, d, r) for n, d, r in zip(neurons.tolist(), distances.tolist(), reachable.tolist())]
+    far = np.flatnonzero(np.einsum("ij,ij->i", targets, targets) > entry.far_squared)
+    for i in far.tolist():
+        solutions[i]["warnings"] = [far_warning(entry, caller_targets[i], IDENTITY)]
     return {"solutions": solutions}
 
 
