@@ -149,12 +149,13 @@ def test_workers_exit_when_their_master_is_killed(test_models_dir, launch):
 
 
 def test_graceful_shutdown_is_bounded(test_models_dir, launch):
-    started = launch(test_models_dir, env={"IIK_SHUTDOWN_TIMEOUT": "1", "IIK_WORK_BUDGET": "1000000000",
-                                           "IIK_REQUEST_TIMEOUT": "3600"})
-    # Minutes of work: 10,000 hinted targets at up to 10,000 iterations each.
+    started = launch(test_models_dir, env={"IIK_SHUTDOWN_TIMEOUT": "1", "IIK_WORK_BUDGET": "100000000000",
+                                           "IIK_REQUEST_TIMEOUT": "3600", "IIK_BATCH_LIMIT": "100000",
+                                           "IIK_MAX_BODY_BYTES": str(64 * 1024 * 1024)})
+    # Tens of seconds of work: 100,000 hinted targets at up to 10,000 iterations each.
     rng = random.Random(1)
     point = lambda: [rng.uniform(-16.0, 16.0) for _ in range(3)]  # noqa: E731
-    body = {"targets": [point() for _ in range(10_000)], "hints": [point() for _ in range(10_000)],
+    body = {"targets": [point() for _ in range(100_000)], "hints": [point() for _ in range(100_000)],
             "refine": True, "tolerance": 0, "max_iterations": 10_000}
     outcome = {}
 
