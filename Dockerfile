@@ -40,10 +40,11 @@ COPY --from=build /opt/venv /opt/venv
 COPY models/ /opt/iik/models/
 WORKDIR /opt/iik
 USER iik
-# Compile the numerical kernels now, into the image's numba cache: a container then starts in
-# about a second instead of compiling on its first start. (On a CPU unlike the build machine's
-# numba recompiles once and caches again; the directory stays writable for that.)
-RUN python -c "from service.registry import ModelRegistry; assert ModelRegistry.load('/opt/iik/models').entries"
+# Compile every numerical kernel now, into the image's numba cache: a container then starts in
+# about a second, its background warm-up reading the cache in a fraction of one, instead of
+# compiling for half a minute. (On a CPU unlike the build machine's numba recompiles once and
+# caches again; the directory stays writable for that.)
+RUN python -c "from service.registry import ModelRegistry; r = ModelRegistry.load('/opt/iik/models'); assert r.entries; r.warm_up()"
 EXPOSE 8000
 # Healthy = alive (/healthz) and ready (/readyz: at least one model loaded, 503 otherwise).
 # Python, not curl: slim images have no curl. urlopen raises on any non-2xx answer.

@@ -2,10 +2,17 @@
 
 Start-up order, so that every failure is one line before anything is served:
 settings (options over ``IIK_*``) → the models directory exists → the listening socket is bound
-(port in use fails here) → the models are loaded and warmed up, logged one line each →
-uvicorn serves on the already-bound socket. With ``--workers N`` the parent does all of this
-too, so the numerical kernels are compiled (and cached) once, then N worker processes share the
-socket and each loads the models from their files.
+(port in use fails here) → the models are loaded and warmed up for plain solves, logged one
+line each → uvicorn serves on the already-bound socket while the other entry points warm up in
+the background (see service/registry.py).
+
+With ``--workers N`` the parent loads no model: it checks that the models directory holds model
+files, then becomes a lean supervisor (see :func:`service.process.become_lean_master`: a fresh
+interpreter without numpy or numba, :func:`supervise`) whose N worker processes share the
+socket; each worker loads, logs and warms up the models itself.
+
+Nothing at the top of this module imports ``iik_core``: run as ``python -m service.cli`` it is
+that lean supervisor.
 """
 from __future__ import annotations
 
@@ -16,12 +23,11 @@ import logging
 import logging.config
 import os
 import socket
+import sys
 from pathlib import Path
 
 import uvicorn
 from uvicorn.supervisors import Multiprocess
-
-from iik_core.cli import UsageError
 
 from . import process, stack
 from .connections import raise_fd_limit
@@ -31,6 +37,7 @@ from .settings import Settings, SettingsError
 log = logging.getLogger("iik.service")
 
 APP_FACTORY = "service.app:app_from_env"
+MODEL_EXTENSION = ".iikm"  # iik_core.model_file.EXTENSION, which the supervisor does not import
 
 
 def register(subparsers) -> None:
@@ -50,30 +57,68 @@ def register(subparsers) -> None:
 def serve(args: argparse.Namespace) -> int:
     settings = _settings_of(args)
     if not settings.models_dir.is_dir():
-        raise UsageError(f"models directory {settings.models_dir} does not exist (set --models-dir or IIK_MODELS_DIR)")
+        raise _usage_error(f"models directory {settings.models_dir} does not exist (set --models-dir or IIK_MODELS_DIR)")
     logging.config.dictConfig(log_config(settings))
     raise_fd_limit()  # the workers inherit it
     sock = bind(settings.host, settings.port)
-    port = sock.getsockname()[1]
-    from .app import create_app  # imported late: `iik --help` need not load the web stack
-    from .registry import ModelRegistry
-
-    registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
-    if not registry.entries:
-        log.warning("no model could be loaded from %s: the service will list none (serve another directory "
-                    "with --models-dir DIR or IIK_MODELS_DIR)", settings.models_dir)
-    log.info("iik serve: listening on http://%s:%d (%d worker%s); OpenAPI at /docs; stack: %s", _host_text(settings.host),
-             port, settings.workers, "" if settings.workers == 1 else "s", stack.choose().describe())
+    settings = settings.model_copy(update={"port": sock.getsockname()[1]})
     if settings.workers == 1:
+        from .app import create_app  # imported late: `iik --help` need not load the web stack
+        from .registry import ModelRegistry
+
+        registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
+        _log_listening(settings)
         return _run_single(settings, create_app(settings, registry), sock)
-    return _run_workers(settings.model_copy(update={"port": port}), sock)
+    _log_listening(settings)
+    _check_model_files(settings.models_dir)
+    # The workers are new interpreters: they rebuild these settings from the environment.
+    os.environ.update(settings.to_env())
+    process.become_lean_master(sock, __spec__.name)  # returns only where it cannot
+    return _run_workers(settings, sock)
+
+
+def supervise() -> int:
+    """The lean parent of ``iik serve --workers N`` (``python -m service.cli``, exec'd by :func:`serve`
+    once it has checked everything): its settings come from the environment serve() set."""
+    try:
+        settings = Settings.from_env()
+    except SettingsError as err:  # serve() validated them: only a tampered environment gets here
+        print(f"iik serve: {err}", file=sys.stderr)
+        return 2
+    logging.config.dictConfig(log_config(settings))
+    return _run_workers(settings, process.inherited_socket())
+
+
+def _log_listening(settings: Settings) -> None:
+    log.info("iik serve: listening on http://%s:%d (%d worker%s); OpenAPI at /docs; stack: %s",
+             _host_text(settings.host), settings.port, settings.workers, "" if settings.workers == 1 else "s",
+             stack.choose().describe())
+
+
+def _check_model_files(models_dir: Path) -> None:
+    """What the parent of several workers checks itself (it loads no model): that the directory
+    holds model files. Each worker logs every model it loads or skips."""
+    count = sum(1 for _ in models_dir.rglob(f"*{MODEL_EXTENSION}"))
+    if not count:
+        log.warning("no model file (*%s) under %s: the service will list none (serve another directory "
+                    "with --models-dir DIR or IIK_MODELS_DIR)", MODEL_EXTENSION, models_dir)
+    else:
+        log.info("%d model file(s) under %s: each worker loads and warms them up", count, models_dir)
 
 
 def _settings_of(args: argparse.Namespace) -> Settings:
     try:
         return Settings.from_env(models_dir=args.models_dir, host=args.host, port=args.port, workers=args.workers)
     except SettingsError as err:
-        raise UsageError(str(err)) from None
+        raise _usage_error(str(err)) from None
+
+
+def _usage_error(message: str) -> Exception:
+    """``iik``'s one-line error; imported here, since the supervisor must not import ``iik_core.cli``
+    (only :func:`serve`, run by it, raises one)."""
+    from iik_core.cli import UsageError
+
+    return UsageError(message)
 
 
 def bind(host: str, port: int) -> socket.socket:
@@ -88,7 +133,7 @@ def bind(host: str, port: int) -> socket.socket:
     except OSError as err:
         sock.close()
         reason = "the port is in use" if err.errno == errno.EADDRINUSE else (err.strerror or str(err))
-        raise UsageError(f"cannot listen on {_host_text(host)}:{port}: {reason}") from None
+        raise _usage_error(f"cannot listen on {_host_text(host)}:{port}: {reason}") from None
     sock.set_inheritable(True)  # the worker processes serve on it too
     return sock
 
@@ -126,12 +171,13 @@ def _run_single(settings: Settings, app, sock: socket.socket) -> int:
     server = uvicorn.Server(uvicorn_config(settings, app))
     process.exit_cleanly_on_sigterm()
     server.run(sockets=[sock])
-    return 0 if server.started else 1
+    status = 0 if server.started else 1
+    if not app.state.registry.warming.done:  # stopped during the warm-up: see service/process.py
+        process.exit_now(status)
+    return status
 
 
 def _run_workers(settings: Settings, sock: socket.socket) -> int:
-    # The workers are new interpreters: they rebuild these settings from the environment.
-    os.environ.update(settings.to_env())
     process.mark_master()
     config = uvicorn_config(settings, APP_FACTORY)
     if "target" in inspect.signature(Multiprocess).parameters:  # older uvicorn releases
@@ -143,3 +189,7 @@ def _run_workers(settings: Settings, sock: socket.socket) -> int:
 
 def _host_text(host: str) -> str:
     return f"[{host}]" if ":" in host else host
+
+
+if __name__ == "__main__":
+    sys.exit(supervise())

@@ -4,16 +4,26 @@ Every ``*.iikm`` file under the models directory is tried. One that cannot be us
 truncated, an unsupported version, a name that is not a valid ``SKELETON/LIMB`` id) is logged
 with its path and the reason and skipped; the others serve.
 
-Each model gets a warm-up (every entry point, with and without orientation, hint and
-``previous``, a tracked sequence) before the service accepts traffic: the numerical kernels
-are compiled on their first call (or read from numba's cache), and that cost belongs to
-start-up, not to the first user's request.
+The numerical kernels are compiled on their first call (or read from numba's cache). With an
+empty cache that takes about 30 s, nearly all of it for refinement and tracking; the plain
+lookup takes about a second. So the warm-up is in two parts:
+
+* at load, before the service accepts traffic: the plain solve and the plain batch (the map
+  lookup), which also checks that each model answers a test target;
+* then, on a background thread while the service already answers (:meth:`ModelRegistry.warm_up_in_background`),
+  every other entry point in each of its forms, named by :data:`WARM_UP_STEPS`. The
+  application holds any request that needs them until this is done (see
+  ``service.app.WarmUpGate``), so a request waits for the compiler rather than failing or
+  holding the event loop; ``/readyz`` lists the steps still running.
+
+:meth:`ModelRegistry.warm_up` does the second part at once (the image build fills its cache so).
 """
 from __future__ import annotations
 
 import logging
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,24 +80,109 @@ class Skipped:
     reason: str
 
 
+class Warming:
+    """The background warm-up's progress: the steps still to run, and who to tell when it ends.
+
+    Written by the warm-up thread, read by ``/readyz`` and the application's gate; a lock keeps
+    a callback from being registered just as the warm-up finishes (and then never called).
+    """
+
+    def __init__(self, steps: tuple[str, ...]) -> None:
+        self._lock = threading.Lock()
+        self._pending = list(steps)
+        self._callbacks: list = []
+        self.done = not steps
+        self.started = False
+        self.seconds: dict[str, float] = {}
+
+    @property
+    def pending(self) -> list[str]:
+        """The steps not yet compiled, in the order they run."""
+        with self._lock:
+            return list(self._pending)
+
+    def when_done(self, callback) -> None:
+        """``callback()`` once the warm-up has ended: now if it has, else from the warm-up's thread."""
+        with self._lock:
+            if not self.done:
+                self._callbacks.append(callback)
+                return
+        callback()
+
+    def step_done(self, name: str, seconds: float) -> None:
+        with self._lock:
+            self._pending.remove(name)
+            self.seconds[name] = seconds
+
+    def finish(self) -> None:
+        with self._lock:
+            self.done, callbacks, self._callbacks = True, self._callbacks, []
+            self._pending.clear()
+        for callback in callbacks:
+            callback()
+
+
 @dataclass
 class ModelRegistry:
     models_dir: Path
     entries: dict[str, ModelEntry] = field(default_factory=dict)
     skipped: list[Skipped] = field(default_factory=list)
     listing_json: bytes = b'{"models":[]}'
+    warming: Warming = field(default_factory=lambda: Warming(()))
 
     @classmethod
     def load(cls, models_dir: str | Path, max_bytes: int | None = None, announce: bool = True) -> "ModelRegistry":
-        """Load every model under ``models_dir`` (files of at most ``max_bytes``); ``announce``
-        logs one line per model."""
+        """Load every model under ``models_dir`` (files of at most ``max_bytes``), warmed up for
+        plain solves; ``announce`` logs one line per model. The other entry points are warmed
+        by :meth:`warm_up` or :meth:`warm_up_in_background`."""
         registry = cls(Path(models_dir))
         started = time.perf_counter()
         for path in _model_files(Path(models_dir)):
             registry._add(path, max_bytes)
         registry.listing_json = codec.dumps({"models": [e.summary for e in registry.entries.values()]})
+        if registry.entries:
+            registry.warming = Warming(tuple(WARM_UP_STEPS))
         registry._report(time.perf_counter() - started, announce)
         return registry
+
+    def warm_up(self) -> None:
+        """Compile every remaining entry point of every model now (once; later calls return at once)."""
+        warming = self.warming
+        with _WARM_UP_LOCK:
+            if warming.started:
+                return
+            warming.started = True
+        started = time.perf_counter()
+        try:
+            for name, calls in WARM_UP_STEPS.items():
+                step_started = time.perf_counter()
+                for entry in self.entries.values():
+                    _warm_step(entry, name, calls)
+                seconds = time.perf_counter() - step_started
+                warming.step_done(name, seconds)
+                log.info("warm-up: %s ready in %.1f s%s", name, seconds, _still(warming.pending))
+        finally:
+            warming.finish()  # whatever happened: a request waiting for the warm-up must not wait forever
+        if self.entries:
+            steps = ", ".join(f"{name} {seconds:.1f} s" for name, seconds in warming.seconds.items())
+            log.info("warm-up done: every entry point of %d model(s) ready in %.1f s (%s)",
+                     len(self.entries), time.perf_counter() - started, steps)
+
+    def warm_up_in_background(self) -> threading.Thread | None:
+        """:meth:`warm_up` on a daemon thread (at a lower priority, like the heavy work), so the
+        service answers meanwhile; None when there is nothing to warm."""
+        if self.warming.done or self.warming.started:
+            return None
+        thread = threading.Thread(target=self._warm_up_lowered, name="iik-warm-up", daemon=True)
+        thread.start()
+        return thread
+
+    def _warm_up_lowered(self) -> None:
+        try:  # on Linux a thread has its own nice value, set through its thread id
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WARM_UP_NICE)
+        except (AttributeError, OSError):
+            pass
+        self.warm_up()
 
     def get(self, model_id: str) -> ModelEntry | None:
         return self.entries.get(model_id)
@@ -112,7 +207,7 @@ class ModelRegistry:
             return
         solver = Solver(model)
         try:
-            _warm_up(solver)
+            _warm_plain(solver, _Probe.of(solver))
         except (ValueError, ArithmeticError) as err:
             self._skip(path, f"the model does not answer a test target ({err})")
             return
@@ -132,8 +227,12 @@ class ModelRegistry:
                 s = entry.summary
                 log.info("loaded model %s: %d DOF, %d neurons, limb length %.4g (%s)",
                          entry.id, s["dof"], s["neurons"], s["limb_length"], entry.path)
-        log.info("%d model(s) ready from %s in %.1f s, %d file(s) skipped",
-                 len(self.entries), self.models_dir, seconds, len(self.skipped))
+        warming = self.warming.pending
+        log.info("%d model(s) ready from %s in %.1f s, %d file(s) skipped%s", len(self.entries), self.models_dir,
+                 seconds, len(self.skipped), f"; plain solves warm, warming {', '.join(warming)}" if warming else "")
+        if not self.entries:
+            log.warning("no model could be loaded from %s: the service will list none (serve another directory "
+                        "with --models-dir DIR or IIK_MODELS_DIR)", self.models_dir)
 
 
 def _model_files(models_dir: Path) -> list[Path]:
@@ -175,26 +274,79 @@ def _encoded_neurons(model: IKModel) -> list[tuple]:
     return [tuple(codec.fragment(row[key]) for key in keys) for row in batch_to_dicts(model.limb, every)]
 
 
-def _warm_up(solver: Solver) -> None:
-    """Call every entry point once, in each of its forms, so that compilation happens now
-    rather than on a request."""
-    table = solver.model.fk_table
-    reachable = table.end_effectors[0]
-    targets = np.vstack([reachable, reachable + 0.01 * solver.limb.limb_length])
-    orientation, hint = table.orientations[0], table.positions[0, 1]
-    start = solver.model.posture_map.weights[0]
-    six_dof = {"orientation": orientation, "hint": hint}
-    solver.solve(reachable)
-    solver.solve(targets[1], refine=True)
-    solver.solve(targets[1], refine=True, **six_dof)
-    solver.solve(targets[1], previous=start)
-    solver.solve(targets[1], previous=start, **six_dof)
-    solver.refine(targets[1], start)
-    solver.refine(targets[1], start, **six_dof)
-    solver.candidates(reachable)
-    solver.candidates(reachable, **six_dof)
-    solver.solve_batch(targets)
-    solver.solve_batch(targets, refine=True)
-    solver.solve_batch(targets, refine=True, orientations=[orientation, None], hints=[None, hint])
-    solver.solve_batch(targets, sequence=True)
-    solver.solve_batch(targets, sequence=True, previous=start, orientations=[orientation, orientation])
+@dataclass(frozen=True)
+class _Probe:
+    """Test inputs for one model, from its own FK table: a target it reaches, one just off it,
+    the two as a batch, an orientation and hint it can meet, and a posture to start from."""
+    reachable: np.ndarray
+    near: np.ndarray
+    targets: np.ndarray
+    orientation: np.ndarray
+    hint: np.ndarray
+    start: np.ndarray
+
+    @classmethod
+    def of(cls, solver: Solver) -> "_Probe":
+        table = solver.model.fk_table
+        reachable = table.end_effectors[0]
+        targets = np.vstack([reachable, reachable + 0.01 * solver.limb.limb_length])
+        return cls(reachable, targets[1], targets, table.orientations[0], table.positions[0, 1],
+                   solver.model.posture_map.weights[0])
+
+    @property
+    def six_dof(self) -> dict:
+        return {"orientation": self.orientation, "hint": self.hint}
+
+
+def _warm_plain(s: Solver, p: _Probe) -> None:
+    """What a plain solve and a plain batch run (the map lookup): compiled before serving."""
+    s.solve(p.reachable)
+    s.solve_batch(p.targets)
+
+
+def _warm_refine(s: Solver, p: _Probe) -> None:
+    s.solve(p.near, refine=True)
+    s.refine(p.near, p.start)
+    s.solve_batch(p.targets, refine=True)
+
+
+def _warm_six_dof(s: Solver, p: _Probe) -> None:
+    s.solve(p.near, refine=True, **p.six_dof)
+    s.refine(p.near, p.start, **p.six_dof)
+    s.solve_batch(p.targets, refine=True, orientations=[p.orientation, None], hints=[None, p.hint])
+
+
+def _warm_tracking(s: Solver, p: _Probe) -> None:
+    s.solve(p.near, previous=p.start)
+    s.solve(p.near, previous=p.start, **p.six_dof)
+    s.solve_batch(p.targets, sequence=True)
+    s.solve_batch(p.targets, sequence=True, previous=p.start, orientations=[p.orientation, p.orientation])
+
+
+def _warm_candidates(s: Solver, p: _Probe) -> None:
+    s.candidates(p.reachable)
+    s.candidates(p.reachable, **p.six_dof)
+
+
+# The background warm-up, in order (refinement first: tracking and 6-DOF reuse most of its
+# kernels). With an empty cache, measured on 2 cores: refine 17 s, 6-DOF 9 s, tracking 9 s,
+# candidates 1 s; the first model compiles, the others reuse its kernels (milliseconds each).
+WARM_UP_STEPS = {"refine": _warm_refine, "6-DOF": _warm_six_dof, "tracking": _warm_tracking,
+                 "candidates": _warm_candidates}
+WARM_UP_NICE = 10  # as the heavy-work threads: the event loop gets the cores first
+_WARM_UP_LOCK = threading.Lock()
+
+
+def _warm_step(entry: ModelEntry, name: str, calls) -> None:
+    """One step for one model; a failure is logged and the warm-up goes on (the model's plain
+    solves were checked at load; a request of this kind would meet the same error)."""
+    try:
+        calls(entry.solver, _Probe.of(entry.solver))
+    except (ValueError, ArithmeticError) as err:
+        log.warning("warm-up: model %s does not answer its %s test target (%s)", entry.id, name, err)
+    except Exception:  # a bug: logged with its traceback, the other steps still run
+        log.exception("warm-up: model %s failed its %s step", entry.id, name)
+
+
+def _still(pending: list[str]) -> str:
+    return f"; still warming {', '.join(pending)}" if pending else ""

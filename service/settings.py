@@ -16,11 +16,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from iik_core import cli
-
 ENV_PREFIX = "IIK_"
 MIB = 1024 * 1024
-SHIPPED_MODELS_DIR = cli.SHIPPED_MODELS_DIR
 
 LogLevel = Literal["critical", "error", "warning", "info", "debug"]
 LogFormat = Literal["text", "json"]
@@ -33,7 +30,12 @@ class SettingsError(ValueError):
 
 def default_models_dir() -> Path:
     """``./models`` when it exists (the contract's default), else the shipped models: the same
-    default as every other ``iik`` command (one definition, in ``iik_core.cli``)."""
+    default as every other ``iik`` command (one definition, in ``iik_core.cli``).
+
+    Imported here, when the default is needed: the lean parent of ``iik serve --workers N``
+    reads its settings without importing the numerical modules that ``iik_core.cli`` brings."""
+    from iik_core import cli
+
     return cli.fallback_models_dir()
 
 

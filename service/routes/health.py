@@ -4,17 +4,33 @@
 ``/healthz`` is liveness: 200 whenever the process answers, so an orchestrator restarts only a
 stuck process. ``/readyz`` is readiness: 503 while no model is loaded (an empty or unreadable
 models directory), so no traffic is sent to a server that could answer none of it.
+
+A server is ready as soon as it serves, while the background warm-up (see service/registry.py)
+may still be compiling: plain solves are answered at full speed, any other request is answered
+too, once the compiler is done (it waits, it does not fail). While that lasts the answer lists
+the steps still warming, ``{"status": "ready", "warming": ["refine", ...]}``, for a client or
+orchestrator that would rather wait for them; afterwards it is ``{"status": "ready"}``.
 """
 from __future__ import annotations
 
 from fastapi import APIRouter
 from fastapi.responses import Response
+from pydantic import BaseModel, Field
 from starlette.requests import Request
 
-from .. import metrics
+from .. import codec, metrics
 from ..schemas import ErrorBody, Health
 
 router = APIRouter(tags=["health"])
+
+
+class Readiness(BaseModel):
+    status: str = Field(examples=["ready"])
+    warming: list[str] | None = Field(
+        None, examples=[["refine", "6-DOF", "tracking", "candidates"]],
+        description="present during the start-up's background warm-up: the kinds of request whose kernels are "
+                    "still compiling (such requests wait for them; plain solves do not)")
+
 
 _OK = b'{"status":"ok"}'
 _READY = b'{"status":"ready"}'
@@ -27,12 +43,16 @@ async def healthz() -> Response:
     return Response(_OK, media_type="application/json")
 
 
-@router.get("/readyz", response_model=Health, summary="Readiness: at least one model is loaded",
+@router.get("/readyz", response_model=Readiness, summary="Readiness: at least one model is loaded",
             responses={503: {"model": ErrorBody, "description": "no model is loaded"}})
 async def readyz(request: Request) -> Response:
-    if request.app.state.registry.entries:
+    registry = request.app.state.registry
+    if not registry.entries:
+        return Response(_NOT_READY, status_code=503, media_type="application/json")
+    warming = registry.warming.pending
+    if not warming:
         return Response(_READY, media_type="application/json")
-    return Response(_NOT_READY, status_code=503, media_type="application/json")
+    return Response(codec.dumps({"status": "ready", "warming": warming}), media_type="application/json")
 
 
 @router.get("/metrics", summary="Prometheus metrics of this server process",

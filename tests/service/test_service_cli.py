@@ -48,16 +48,18 @@ def test_access_log_can_be_turned_on(launch, test_models_dir):
 
 def test_several_workers_serve(launch, test_models_dir):
     server = launch(test_models_dir, "--workers", "2")
-    # /healthz answers once the first worker is up; wait (bounded) for the parent and both workers.
+    # /healthz answers once the first worker is up; wait (bounded) for both workers.
     deadline = time.monotonic() + 180
-    while server.log().count("model(s) ready from") < 3 and time.monotonic() < deadline:
+    while server.log().count("model(s) ready from") < 2 and time.monotonic() < deadline:
         time.sleep(0.2)
     with httpx.Client(base_url=server.url) as client:
         for _ in range(20):  # new connections are spread over the workers
             answer = client.post("/v1/models/cmu/left_arm/solve", json={"target": [0.0, -7.0, 0.5]},
                                  headers={"connection": "close"})
             assert answer.status_code == 200
-    assert server.log().count("model(s) ready from") >= 3  # the parent and each worker
+    log = server.log()
+    assert log.count("model(s) ready from") == 2  # each worker; the parent loads none
+    assert "5 model file(s) under" in log  # what the parent checks: the three models and the two bad files
 
 
 def test_settings_come_from_the_environment(launch, test_models_dir):
