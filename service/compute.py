@@ -58,6 +58,10 @@ def solve_tracked(entry: ModelEntry, req: SolveRequest, previous) -> tuple[dict,
     returned them), or for its first frame (``previous`` None) the stateless refined answer,
     so what a track starts from does not depend on the request's ``refine`` flag. Returns the
     answer and the dofs to keep for the next frame."""
+    if type(req) is PlainSolve and previous is not None:  # a rig's every frame: nothing to scale or weigh
+        solution = entry.solver.track(req.target, previous)
+        return _warn_if_far(entry, IDENTITY, req.target, req.target, solution_to_dict(entry.limb, solution)), \
+            solution.dofs
     if req.previous is not None:  # the request's own previous wins over the track's
         previous = _posture(entry, "previous", req.previous)
     return _solved(entry, req, True, previous)
