@@ -113,9 +113,11 @@ def make_models_dir(root: Path) -> Path:
 
 
 def start_server(models_dir: Path, log_path: Path, *extra: str, env: dict | None = None,
-                 prefix: tuple[str, ...] = (), preexec_fn=None) -> Server:
+                 prefix: tuple[str, ...] = (), preexec_fn=None, warm: bool = True) -> Server:
     """``iik serve`` on a free port; ``prefix`` runs it under another command (e.g. setpriv),
-    ``preexec_fn`` runs in the child before it starts (e.g. to set resource limits)."""
+    ``preexec_fn`` runs in the child before it starts (e.g. to set resource limits). With
+    ``warm`` (the default) it returns once the server's background warm-up is over, as if every
+    kernel had been compiled before serving; else as soon as it answers."""
     port = free_port()
     log = log_path.open("wb")
     process = subprocess.Popen(
@@ -126,7 +128,22 @@ def start_server(models_dir: Path, log_path: Path, *extra: str, env: dict | None
     log.close()
     server = Server(f"http://127.0.0.1:{port}", process, log_path, models_dir)
     wait_ready(server)
+    if warm:
+        wait_warm(server)
     return server
+
+
+def wait_warm(server: Server, timeout: float = STARTUP_TIMEOUT) -> None:
+    """Until ``/readyz`` lists no step still warming (see service/routes/health.py); a server
+    with no model (503) has nothing to warm."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready = httpx.get(server.url + "/readyz", timeout=10)
+        if ready.status_code != 200 or "warming" not in ready.json():
+            return
+        time.sleep(0.2)
+    stop_server(server)
+    pytest.fail(f"iik serve was still warming up after {timeout:.0f} s:\n{server.log()}")
 
 
 def wait_ready(server: Server, timeout: float = STARTUP_TIMEOUT) -> None:
@@ -187,6 +204,7 @@ def container_server(image: str, models_dir: Path, request):
         podman.run_container(image, port, models_dir, env={"IIK_HOST": "127.0.0.1"}, name=name)
         started = Server(f"http://127.0.0.1:{port}", models_dir=CONTAINER_MODELS_DIR, container=name)
         wait_ready(started)
+        wait_warm(started)
         yield started
         if request.session.testsfailed:
             sys.stderr.write(f"\n----- podman logs {name} ({image}) -----\n{started.log()}\n")
@@ -202,6 +220,7 @@ def server(tmp_path_factory, request) -> Server:
             pytest.fail("IIK_TEST_SERVER_URL and --container both name a server under test; give one", pytrace=False)
         remote = Server(REMOTE_URL)
         wait_ready(remote, timeout=60)
+        wait_warm(remote, timeout=60)
         yield remote
         return
     root = tmp_path_factory.mktemp("service")
@@ -281,14 +300,14 @@ def test_models_dir(tmp_path) -> Path:
 
 @pytest.fixture
 def launch(tmp_path):
-    """``launch(models_dir, *options, env=..., prefix=..., preexec_fn=...)``: one more ``iik serve``
-    (see :func:`start_server`), stopped after the test."""
+    """``launch(models_dir, *options, env=..., prefix=..., preexec_fn=..., warm=...)``: one more
+    ``iik serve`` (see :func:`start_server`), stopped after the test."""
     started: list[Server] = []
 
     def _launch(models_dir: Path, *options: str, env: dict | None = None, prefix: tuple[str, ...] = (),
-                preexec_fn=None) -> Server:
+                preexec_fn=None, warm: bool = True) -> Server:
         server = start_server(models_dir, tmp_path / f"server-{len(started)}.log", *options, env=env,
-                              prefix=prefix, preexec_fn=preexec_fn)
+                              prefix=prefix, preexec_fn=preexec_fn, warm=warm)
         started.append(server)
         return server
 
