@@ -16,7 +16,8 @@ mouse events for ``--seconds``. Printed:
 * verdicts against the measure: a solve round trip of at most 2 ms, and input to redraw within
   one frame interval plus the round trip.
 
-Usage (from the project root): ``python bench/bench_viewer.py [--seconds 10] [--model cmu/right_leg]``.
+Usage (from the project root): ``python bench/bench_viewer.py [--seconds 10] [--model cmu/right_leg]``;
+``--drop-arg FLAG`` and ``--chromium-arg FLAG`` change the browser's flags (to compare renderers).
 Loopback only; every loop is bounded and the script stops its server and browser by itself.
 """
 from __future__ import annotations
@@ -179,9 +180,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", default="cmu/right_leg")
     parser.add_argument("--bare", type=int, default=400, help="bare WebSocket round trips (half before, half after)")
     parser.add_argument("--chromium-arg", action="append", default=[], help="one more Chromium flag (repeatable)")
+    parser.add_argument("--drop-arg", action="append", default=[], help="leave out one of the default flags (repeatable)")
     args = parser.parse_args(argv)
     from playwright.sync_api import sync_playwright
 
+    unknown = set(args.drop_arg) - set(CHROMIUM_ARGS)
+    if unknown:
+        parser.error(f"--drop-arg {sorted(unknown)[0]}: not a default flag ({' '.join(CHROMIUM_ARGS)})")
+    flags = [f for f in CHROMIUM_ARGS if f not in args.drop_arg] + args.chromium_arg
     load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="iik-bench-viewer-") as work_dir:
         logs = Path(work_dir)
@@ -189,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             wait_listening(process, url, logs)
             with sync_playwright() as playwright:
-                browser = playwright.chromium.launch(executable_path=chromium(), args=CHROMIUM_ARGS + args.chromium_arg)
+                browser = playwright.chromium.launch(executable_path=chromium(), args=flags)
                 try:
                     page = browser.new_page(viewport=VIEWPORT)
                     open_viewer(page, url, args.model)
@@ -212,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     redraw = [r["redraw"] for r in records.values()]
     print(f"viewer bench: {args.model}, {args.seconds:.0f} s of dragging; Chromium {version} headless "
           f"({renderer}); {os.cpu_count()} CPUs, load average {load:.2f} at start")
+    if flags != CHROMIUM_ARGS:
+        print(f"  Chromium flags: {' '.join(flags)}")
     print(f"  mouse moves {moves}, solves answered and drawn {len(records)} ({len(records) / args.seconds:.0f}/s)")
     print(f"  page solve round trip:   p50 {percentile(rtt, .5):6.2f} ms   p90 {percentile(rtt, .9):6.2f} ms")
     print(f"  page input to redraw:    p50 {percentile(redraw, .5):6.2f} ms   p90 {percentile(redraw, .9):6.2f} ms")

@@ -157,7 +157,7 @@ function setTarget(target, at) {
 }
 
 // Nothing in flight and nothing waiting to be drawn: send after the current task (or frame).
-// Otherwise the frame that draws the outstanding answer sends next (nextAfterFrame).
+// Otherwise the frame that draws the outstanding answer sends next (onRender).
 function sendWhenFree() {
   if (!state.inFlight && state.redrawFrom === null && !view.renderPending) afterFrame(sendNext);
 }
