@@ -25,10 +25,17 @@ Measured:
   (what the answer costs without any of the service's code);
 * batches: 1,000 targets as full JSON Solutions, as ``dofs`` only and as ``.npy``; a clip of
   100,000 targets, ``dofs`` only, as JSON and as ``.npy``: the ``Server-Timing`` solve time
-  and the whole HTTP answer (request sent to last byte received).
+  and the whole HTTP answer (request sent to last byte received);
+* start-up, first, with nothing else running: from starting ``iik serve`` to its first plain
+  solve answer (a POST polled every 20 ms) cold, with ``NUMBA_CACHE_DIR`` a fresh empty
+  directory (numba then reads and writes only there, never the checkout's ``__pycache__``, so
+  no stale cache helps), and until its background warm-up is over (``/readyz`` lists nothing
+  warming); then warm, the same again with the cache that run filled; the resident memory
+  (VmRSS) of the single process and, with ``--workers 2``, of the parent and of each worker,
+  once every process has finished its warm-up.
 
-Usage (from the project root): ``python bench/bench_service.py [--quick]``. Loopback only;
-every loop is bounded and the script stops its servers by itself.
+Usage (from the project root): ``python bench/bench_service.py [--quick] [--start-only]``.
+Loopback only; every loop is bounded and the script stops its servers by itself.
 """
 
 import argparse
@@ -43,6 +50,8 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.error
+import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,6 +71,11 @@ TRACKED_VS_ECHO_MAX = 1.3  # a tracked solve
 BATCH_WHOLE_MS_MAX = 8.0  # 1,000 full Solutions, request sent to last byte received
 CLIP_WHOLE_MS_MAX = 1000.0  # 100,000 targets, dofs only
 CLIP_FRAMES = 100_000
+COLD_START_S_MAX = 15.0  # `iik serve` to its first answer, empty numba cache
+WARM_START_S_MAX = 2.0  # the same with the cache filled
+PARENT_RSS_MB_MAX = 80.0  # the parent of `--workers 2`
+WORKER_RSS_VS_SINGLE_MAX = 1.1  # each worker near the single process
+START_TIMEOUT = 300.0  # seconds any start-up wait may take (a cold compile on a busy machine)
 
 # How each floor is served: uvicorn's default install, and its fast parts.
 FLOOR_STACKS = {
@@ -414,6 +428,114 @@ def _p50_p90(values: list[float]) -> tuple[float, float]:
     return statistics.median(values), values[int(len(values) * 0.9)]
 
 
+# --- start-up and memory ----------------------------------------------------------------------
+
+@dataclass
+class Start:
+    first_answer_s: float  # `iik serve` started -> first plain solve answered
+    warm_s: float  # -> /readyz lists nothing warming (every process, with workers)
+    rss_mb: dict[str, float]  # per process: "single", or "parent", "worker 1", ...
+
+
+def start_timed(logs: Path, name: str, cache: Path, workers: int = 1) -> Start:
+    """One ``iik serve`` with ``cache`` as its numba cache, timed to its first answer and to the
+    end of its warm-up, its processes' memory read then; stopped before returning."""
+    port = free_port()
+    iik = Path(sys.executable).with_name("iik")
+    command = [str(iik)] if iik.exists() else [sys.executable, "-m", "iik_core.cli"]
+    started = time.perf_counter()
+    process = start(name, [*command, "serve", "--port", str(port), "--workers", str(workers)], port, logs, PROJECT,
+                    {"NUMBA_CACHE_DIR": str(cache)})
+    try:
+        first = _first_answer(process) - started
+        _wait_log(process, "warm-up done", workers)
+        warm = time.perf_counter() - started
+        time.sleep(0.5)  # the warm-up thread's last objects freed
+        return Start(first, warm, _memory(process.popen.pid, workers))
+    finally:
+        process.stop()
+
+
+def _first_answer(process: Process) -> float:
+    request = urllib.request.Request(f"{process.url}/v1/models/{MODEL}/solve", SOLVE_BODY.encode(),
+                                     {"Content-Type": "application/json"})
+    deadline = time.monotonic() + START_TIMEOUT
+    while time.monotonic() < deadline:
+        if process.popen.poll() is not None:
+            raise SystemExit(f"{process.name} exited early:\n{process.log.read_text(errors='replace')}")
+        try:
+            with urllib.request.urlopen(request, timeout=START_TIMEOUT) as answer:
+                answer.read()
+                return time.perf_counter()
+        except (urllib.error.URLError, ConnectionError):
+            time.sleep(0.02)
+    raise SystemExit(f"{process.name} did not answer in {START_TIMEOUT:.0f} s")
+
+
+def _wait_log(process: Process, text: str, count: int) -> None:
+    deadline = time.monotonic() + START_TIMEOUT
+    while process.log.read_text(errors="replace").count(text) < count:
+        if time.monotonic() > deadline:
+            raise SystemExit(f"{process.name}: {text!r} not logged {count} time(s) in {START_TIMEOUT:.0f} s")
+        time.sleep(0.1)
+
+
+def _memory(pid: int, workers: int) -> dict[str, float]:
+    if workers == 1:
+        return {"single": _rss_mb(pid)}
+    spawned = [child for child in _children(pid) if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes()]
+    return {"parent": _rss_mb(pid), **{f"worker {i}": _rss_mb(child) for i, child in enumerate(spawned, 1)}}
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    found.append(int(entry.name))
+            except (OSError, IndexError, ValueError):
+                continue
+    return found
+
+
+def start_figures(logs: Path) -> dict[str, Start]:
+    """Cold (a fresh, empty numba cache), then warm and with two workers (the cache it filled)."""
+    cache = Path(tempfile.mkdtemp(prefix="numba-cache-", dir=logs))
+    return {"cold": start_timed(logs, "start-cold", cache), "warm": start_timed(logs, "start-warm", cache),
+            "workers": start_timed(logs, "start-workers", cache, workers=2)}
+
+
+def start_report(starts: dict[str, Start]) -> list[str]:
+    lines = ["| start-up (`iik serve`, 8 models) | first plain answer s | warm-up over s | RSS MB per process |",
+             "| --- | ---: | ---: | --- |"]
+    labels = {"cold": "cold: empty numba cache", "warm": "warm: cache filled",
+              "workers": "warm, `--workers 2`"}
+    for name, found in starts.items():
+        memory = ", ".join(f"{process} {mb:.0f}" for process, mb in found.rss_mb.items())
+        lines.append(f"| {labels[name]} | {found.first_answer_s:.2f} | {found.warm_s:.2f} | {memory} |")
+    cold, warm, workers = starts["cold"], starts["warm"], starts["workers"]
+    single = warm.rss_mb["single"]
+    parent = workers.rss_mb.get("parent", float("nan"))
+    heaviest = max((mb for process, mb in workers.rss_mb.items() if process.startswith("worker")), default=float("nan"))
+    return lines + ["", "Start-up figures:",
+                    f"- cold start, first answer: {cold.first_answer_s:.2f} s (target <= {COLD_START_S_MAX:.0f}): "
+                    f"{verdict(cold.first_answer_s <= COLD_START_S_MAX)}",
+                    f"- warm start, first answer: {warm.first_answer_s:.2f} s (target <= {WARM_START_S_MAX:.0f}): "
+                    f"{verdict(warm.first_answer_s <= WARM_START_S_MAX)}",
+                    f"- `--workers 2` parent RSS: {parent:.0f} MB (target <= {PARENT_RSS_MB_MAX:.0f}): "
+                    f"{verdict(parent <= PARENT_RSS_MB_MAX)}",
+                    f"- `--workers 2` largest worker RSS / single process: {heaviest / single:.2f} "
+                    f"(target <= {WORKER_RSS_VS_SINGLE_MAX}): {verdict(heaviest / single <= WORKER_RSS_VS_SINGLE_MAX)}"]
+
+
 # --- report ----------------------------------------------------------------------------------
 
 def verdict(ok: bool) -> str:
@@ -484,12 +606,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--round-trips", type=int, default=3000, help="WebSocket round trips per run")
     parser.add_argument("--batches", type=int, default=50, help="batch requests timed")
     parser.add_argument("--quick", action="store_true", help="1 round, 2 s runs (a smoke test)")
+    parser.add_argument("--start-only", action="store_true", help="only the start-up and memory figures")
     args = parser.parse_args(argv)
     if args.quick:
         args.seconds, args.rounds, args.round_trips, args.batches = 2.0, 1, 1000, 15
     machine = machine_text()
     with tempfile.TemporaryDirectory(prefix="iik-bench-") as work_dir:
         work = Path(work_dir)
+        # First, alone: the start-up times are what a user waits, not what a busy machine adds.
+        starts = start_figures(work)
+        if args.start_only:
+            print("\n".join([f"# iik pose service start-up ({machine})", "", *start_report(starts)]))
+            return 0
         service = start_service(work)
         floors = {stack: start_floor(f"http-floor-{stack}", "floor_http_app", stack, work) for stack in FLOOR_STACKS}
         echoes = {stack: start_floor(f"ws-floor-{stack}", "floor_ws_app", stack, work) for stack in FLOOR_STACKS}
@@ -504,7 +632,7 @@ def main(argv: list[str] | None = None) -> int:
             for process in processes:
                 process.stop()
     tool = "wrk" if shutil.which("wrk") else "asyncio client (wrk not installed)"
-    print("\n".join(report(http, ws, batch, tool, machine)))
+    print("\n".join([*report(http, ws, batch, tool, machine), "", *start_report(starts)]))
     return 0
 
 
