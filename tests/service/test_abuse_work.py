@@ -30,7 +30,7 @@ HEAVY = {"targets": [[1.5 + 0.01 * i, -14.0, 2.0] for i in range(300)], "refine"
 
 def _hinted_batch(count: int, **fields) -> dict:
     """Refined targets with hints, anywhere in the leg's reach, tolerance 0: the slowest kind of
-    refinement (~300 iterations and ~1 ms a target on average)."""
+    refinement (~250 iterations and ~0.2 ms a target on average)."""
     rng = random.Random(1)
     point = lambda: [rng.uniform(-16.0, 16.0) for _ in range(3)]  # noqa: E731
     return {"targets": [point() for _ in range(count)], "hints": [point() for _ in range(count)],
@@ -108,9 +108,10 @@ def test_a_request_past_its_deadline_is_stopped(test_models_dir, launch):
 
 
 def test_work_stops_when_its_client_has_gone(test_models_dir, launch):
-    # Minutes of work (10,000 hinted targets × up to 10,000 iterations) allowed by a large budget.
-    started = launch(test_models_dir, env={"IIK_WORK_BUDGET": "1000000000", "IIK_REQUEST_TIMEOUT": "3600"})
-    body = json.dumps(_hinted_batch(10_000, max_iterations=10_000)).encode()
+    # Seconds of work (40,000 hinted targets × up to 10,000 iterations) allowed by a large budget.
+    started = launch(test_models_dir, env={"IIK_WORK_BUDGET": "100000000000", "IIK_REQUEST_TIMEOUT": "3600",
+                                           "IIK_BATCH_LIMIT": "40000"})
+    body = json.dumps(_hinted_batch(40_000, max_iterations=10_000)).encode()
     parts = urlsplit(started.url)
     with socket.create_connection((parts.hostname, parts.port), timeout=30) as sock:
         sock.sendall(b"POST /v1/models/cmu/right_leg/solve/batch HTTP/1.1\r\nHost: x\r\n"
@@ -121,8 +122,9 @@ def test_work_stops_when_its_client_has_gone(test_models_dir, launch):
 
 
 def test_stream_work_stops_when_its_client_has_gone(test_models_dir, launch):
-    started = launch(test_models_dir, env={"IIK_WORK_BUDGET": "1000000000", "IIK_REQUEST_TIMEOUT": "3600"})
-    batch = _hinted_batch(4000)
+    started = launch(test_models_dir, env={"IIK_WORK_BUDGET": "100000000000", "IIK_REQUEST_TIMEOUT": "3600",
+                                           "IIK_BATCH_LIMIT": "40000", "IIK_WS_MAX_MESSAGE_BYTES": str(32 * 1024 * 1024)})
+    batch = _hinted_batch(40_000)  # seconds of work
     message = [{"id": i, "op": "solve", "model": LEG, "target": t, "hint": h, "refine": True, "tolerance": 0,
                 "max_iterations": 10_000} for i, (t, h) in enumerate(zip(batch["targets"], batch["hints"]))]
     with connect(started.ws_url, max_size=None, open_timeout=30) as ws:
