@@ -36,6 +36,15 @@ def same_positions(drawn, expected) -> None:
     np.testing.assert_allclose(np.array(drawn, dtype=float), np.array(expected, dtype=float), rtol=1e-12, atol=1e-12)
 
 
+def most_out(frames) -> int:
+    """The most WebSocket requests out at once, from the (direction, payload) frames in order."""
+    out = most = 0
+    for way, _ in frames:
+        out += 1 if way == "sent" else -1
+        most = max(most, out)
+    return most
+
+
 def shown_number(page, cell: str) -> str:
     return page.locator(f"#{cell}").inner_text().strip()
 
@@ -180,6 +189,7 @@ def test_a_clip_plays(browser_page, http, screenshot, spread):
     assert names == [c["name"] for c in http.get("/viewer/clips").json()["clips"]]
     page.select_option("#clip", "131_03")
     frames_before = len(browser_page.sent_frames)
+    traffic_before = len(browser_page.frames)
     page.click("#play")
     page.wait_for_function("window.iikViewer.state.clip && window.iikViewer.state.clip.shown >= 0")
     time.sleep(1.0)
@@ -198,6 +208,7 @@ def test_a_clip_plays(browser_page, http, screenshot, spread):
     streamed = [json.loads(f) for f in browser_page.sent_frames[frames_before:]]
     targets = [r["target"] for m in streamed if isinstance(m, list) for r in m]
     np.testing.assert_allclose(targets[: now["shown"] + 1], clip["targets"][: now["shown"] + 1], rtol=1e-12)
+    assert most_out(browser_page.frames[traffic_before:]) == 1, "a clip message went out while another was in flight"
     print_times(page, f"clip ({now['shown'] + 1} frames in about a second)")
 
     png = screenshot(page.locator("#view"), "viewer-clip-view.png", docs=False)

@@ -153,8 +153,12 @@ function setTarget(target, at) {
   sendWhenFree();
   // The target moves in the frame that draws its answer, so that target and limb move
   // together; only an answer slower than a few frames lets the target be drawn alone first.
-  setTimeout(() => { if (view.lastRender < at) view.requestRender(); }, TARGET_ALONE_MS);
+  // One timer for the oldest move not yet drawn (raw pointer events can come at 1 kHz).
+  if (targetTimer === null) {
+    targetTimer = setTimeout(() => { targetTimer = null; if (view.lastRender < at) view.requestRender(); }, TARGET_ALONE_MS);
+  }
 }
+let targetTimer = null;
 
 // Nothing in flight and nothing waiting to be drawn: send after the current task (or frame).
 // Otherwise the frame that draws the outstanding answer sends next (onRender).
@@ -240,11 +244,18 @@ function onRender(started, finished) {
       stats.lastRedraw = now - Math.min(...drawn.map((r) => r.inputAt));
       keep(stats.redraw, stats.lastRedraw);
       for (const r of drawn) keep(stats.answers, { ...r, drawnAt: now, redraw: now - r.inputAt });
-      $("n-redraw").textContent = `${stats.lastRedraw.toFixed(2)} ms · median ${median(stats.redraw).toFixed(2)}`;
     }
     state.redrawFrom = state.undrawn.length ? Math.min(...state.undrawn.map((r) => r.inputAt)) : null;
     sendNext();
+    // Changing the page now would make the browser start a frame while the request just sent
+    // is out: then the figure is shown with its answer (showNumbers).
+    if (drawn.length && !state.inFlight) showRedraw();
   });
+}
+
+function showRedraw() {
+  if (stats.lastRedraw === undefined || !stats.redraw.length) return;
+  $("n-redraw").textContent = `${stats.lastRedraw.toFixed(2)} ms · median ${median(stats.redraw).toFixed(2)}`;
 }
 
 function showNumbers(r, label) {
@@ -257,6 +268,7 @@ function showNumbers(r, label) {
   $("n-kind").textContent = `${label}${r.refined ? ", refined" : ""}${r.tracked ? ", tracked" : ""}`;
   $("n-orientation").textContent = r.orientation_error_deg == null ? "—" : `${r.orientation_error_deg.toFixed(2)}°`;
   if (stats.lastRtt !== undefined) $("n-rtt").textContent = `${stats.lastRtt.toFixed(2)} ms · median ${median(stats.rtt).toFixed(2)}`;
+  showRedraw();  // the answer drawn before this one
   if (!state.clip) setStatus(r.reachable ? "" : "the target is out of reach: the closest natural posture is shown", r.reachable ? "info" : "warn");
 }
 
