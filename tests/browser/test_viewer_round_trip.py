@@ -43,6 +43,11 @@ def shown_times(text: str) -> tuple[float, float]:
     return float(found.group(1)), float(found.group(2))
 
 
+def shown_as(shown: float, value: float) -> bool:
+    """``value`` written with two decimals (the page's toFixed(2)) reads as ``shown``."""
+    return abs(shown - value) <= 0.005 + 1e-9
+
+
 def test_a_drag_keeps_one_solve_in_flight_and_shows_each_round_trip(browser_page):
     page = open_viewer(browser_page, MODEL)
     first_frame = len(browser_page.frames)
@@ -87,9 +92,9 @@ def test_a_drag_keeps_one_solve_in_flight_and_shows_each_round_trip(browser_page
     assert stats["rtt"][-len(dragged):] == [r["rtt"] for r in dragged]
     rtt, rtt_median = shown_times(page.locator("#n-rtt").inner_text())
     redraw, redraw_median = shown_times(page.locator("#n-redraw").inner_text())
-    assert rtt == round(dragged[-1]["rtt"], 2) and redraw == round(dragged[-1]["redraw"], 2)
-    assert rtt_median == round(sorted(stats["rtt"])[len(stats["rtt"]) // 2], 2)
-    assert redraw_median == round(sorted(stats["redraw"])[len(stats["redraw"]) // 2], 2)
+    assert shown_as(rtt, dragged[-1]["rtt"]) and shown_as(redraw, dragged[-1]["redraw"])
+    assert shown_as(rtt_median, sorted(stats["rtt"])[len(stats["rtt"]) // 2])
+    assert shown_as(redraw_median, sorted(stats["redraw"])[len(stats["redraw"]) // 2])
 
     # The limb drawn is the last answer that arrived, and it answers where the mouse let go.
     same_positions(page.evaluate("window.iikViewer.drawnLimb()"), answers[-1]["result"]["positions"])
