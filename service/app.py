@@ -227,7 +227,7 @@ class WarmUpGate:
         if operation in ("solve", "solve/batch") and length is not None and length <= PEEK_BYTES:
             messages, body = await _read_body(receive)
             receive = _replay(messages, receive)
-            if _plain(operation, _parsed(body)):
+            if body is not None and _plain(operation, _parsed(body)):
                 return receive
         await self.wait()
         return receive
@@ -262,8 +262,9 @@ def _declared_length(scope) -> int | None:
     return None
 
 
-async def _read_body(receive) -> tuple[list[dict], bytes]:
-    """The request's messages up to its last body part (or a disconnect), at most ~PEEK_BYTES."""
+async def _read_body(receive) -> tuple[list[dict], bytes | None]:
+    """The request's messages up to its last body part or a disconnect (then the body is empty),
+    and the body; None past PEEK_BYTES, where reading stops."""
     messages, size = [], 0
     while True:
         message = await receive()
@@ -271,8 +272,10 @@ async def _read_body(receive) -> tuple[list[dict], bytes]:
         if message["type"] != "http.request":
             return messages, b""
         size += len(message.get("body", b""))
-        if not message.get("more_body", False) or size > PEEK_BYTES:
-            return messages, b"".join(m.get("body", b"") for m in messages) if size <= PEEK_BYTES else b""
+        if size > PEEK_BYTES:
+            return messages, None
+        if not message.get("more_body", False):
+            return messages, b"".join(m.get("body", b"") for m in messages)
 
 
 def _replay(messages: list[dict], receive):

@@ -149,7 +149,7 @@ class ModelRegistry:
         """Compile every remaining entry point of every model now (once; later calls return at once)."""
         warming = self.warming
         with _WARM_UP_LOCK:
-            if warming.started:
+            if warming.started or warming.done:
                 return
             warming.started = True
         started = time.perf_counter()
