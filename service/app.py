@@ -22,6 +22,7 @@ from starlette.requests import Request
 
 from . import __version__, codec, connections, metrics, openapi, process, work
 from .errors import ApiError, field_path
+from .lane import with_lane
 from .registry import ModelRegistry, Warming
 from .routes import docs, health, models, solve, stream, viewer
 from .settings import Settings
@@ -92,15 +93,16 @@ def _share_the_interpreter() -> None:
     sys.setswitchinterval(0.001)
 
 
-def app_from_env() -> FastAPI:
-    """Factory for ``uvicorn --factory`` and ``iik serve --workers N``: settings from ``IIK_*``.
+def app_from_env():
+    """Factory for ``uvicorn --factory`` and ``iik serve --workers N``: settings from ``IIK_*``;
+    the application behind the plain-solve lane (see service/lane.py).
 
     Each worker loads, logs and warms up the models itself: the parent of ``iik serve
     --workers N`` loads none (see service/cli.py).
     """
     process.die_with_parent()
     settings = Settings.from_env()
-    return create_app(settings, ModelRegistry.load(settings.models_dir, settings.max_model_bytes))
+    return with_lane(create_app(settings, ModelRegistry.load(settings.models_dir, settings.max_model_bytes)))
 
 
 def _install_error_handlers(app: FastAPI) -> None:

@@ -64,11 +64,12 @@ def serve(args: argparse.Namespace) -> int:
     settings = settings.model_copy(update={"port": sock.getsockname()[1]})
     if settings.workers == 1:
         from .app import create_app  # imported late: `iik --help` need not load the web stack
+        from .lane import with_lane
         from .registry import ModelRegistry
 
         registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
         _log_listening(settings)
-        return _run_single(settings, create_app(settings, registry), sock)
+        return _run_single(settings, with_lane(create_app(settings, registry)), sock)
     _log_listening(settings)
     _check_model_files(settings.models_dir)
     # The workers are new interpreters: they rebuild these settings from the environment.
