@@ -213,18 +213,20 @@ def main(argv: list[str] | None = None) -> int:
             stop(process)
 
     if not records:
-        raise SystemExit("the page drew no answer while dragging")
+        raise SystemExit("the page had no answer while dragging")
     rtt = [r["rtt"] for r in records.values()]
-    redraw = [r["redraw"] for r in records.values()]
+    drawn = [r for r in records.values() if not r["superseded"]]  # the others: replaced before a frame drew them
+    redraw = [r["redraw"] for r in drawn]
     print(f"viewer bench: {args.model}, {args.seconds:.0f} s of dragging; Chromium {version} headless "
           f"({renderer}); {os.cpu_count()} CPUs, load average {load:.2f} at start")
     if flags != CHROMIUM_ARGS:
         print(f"  Chromium flags: {' '.join(flags)}")
-    print(f"  mouse moves {moves}, solves answered and drawn {len(records)} ({len(records) / args.seconds:.0f}/s)")
+    print(f"  mouse moves {moves}, solves answered {len(records)} ({len(records) / args.seconds:.0f}/s), "
+          f"drawn {len(drawn)} (the others replaced by a newer answer before a frame drew them)")
     print(f"  page solve round trip:   p50 {percentile(rtt, .5):6.2f} ms   p90 {percentile(rtt, .9):6.2f} ms")
     print(f"  page input to redraw:    p50 {percentile(redraw, .5):6.2f} ms   p90 {percentile(redraw, .9):6.2f} ms")
-    waits = {"input to send": [r["sentAt"] - r["inputAt"] for r in records.values()],
-             "answer to drawn": [r["drawnAt"] - r["receivedAt"] for r in records.values()]}
+    waits = {"input to send": [r["sentAt"] - r["inputAt"] for r in drawn],
+             "answer to drawn": [r["drawnAt"] - r["receivedAt"] for r in drawn]}
     for name, values in waits.items():
         print(f"    of which {name + ':':17s} p50 {percentile(values, .5):6.2f} ms   p90 {percentile(values, .9):6.2f} ms")
     print(f"  page frame (rAF to handed over), last {len(frames)}: p50 {percentile(frames, .5):6.2f} ms   "

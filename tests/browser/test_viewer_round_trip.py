@@ -81,15 +81,20 @@ def test_a_drag_keeps_one_solve_in_flight_and_shows_each_round_trip(browser_page
     assert all(dragged), f"answers without a record: {[m['id'] for m, r in zip(sent, dragged) if not r]}"
     for before, after in zip(dragged, dragged[1:]):
         assert after["sentAt"] >= before["receivedAt"], "the page sent before the previous answer came"
-        assert after["sentAt"] >= before["drawnAt"], "the page sent before the previous answer was drawn"
     for r in dragged:
         assert r["rtt"] > 0 and r["rtt"] == r["receivedAt"] - r["sentAt"]
-        assert r["inputAt"] <= r["sentAt"] < r["receivedAt"] <= r["drawnAt"]
-        assert r["redraw"] == r["drawnAt"] - r["inputAt"] >= r["rtt"]
+        assert r["inputAt"] <= r["sentAt"] < r["receivedAt"]
+    # Each frame draws the newest answer; one replaced before any frame drew it has no redraw.
+    drawn = [r for r in dragged if not r["superseded"]]
+    assert not dragged[-1]["superseded"], "the last answer was not drawn"
+    for r in drawn:
+        assert r["receivedAt"] <= r["drawnAt"] and r["redraw"] == r["drawnAt"] - r["inputAt"] >= r["rtt"]
+    assert all(r["drawnAt"] is None and r["redraw"] is None for r in dragged if r["superseded"])
 
     # The figures shown are the last answer's, beside the median of the kept ones.
     stats = page.evaluate("({rtt: window.iikViewer.stats.rtt, redraw: window.iikViewer.stats.redraw})")
     assert stats["rtt"][-len(dragged):] == [r["rtt"] for r in dragged]
+    assert stats["redraw"][-len(drawn):] == [r["redraw"] for r in drawn]
     rtt, rtt_median = shown_times(page.locator("#n-rtt").inner_text())
     redraw, redraw_median = shown_times(page.locator("#n-redraw").inner_text())
     assert shown_as(rtt, dragged[-1]["rtt"]) and shown_as(redraw, dragged[-1]["redraw"])
@@ -101,7 +106,7 @@ def test_a_drag_keeps_one_solve_in_flight_and_shows_each_round_trip(browser_page
     np.testing.assert_allclose(sent[-1]["target"], page.evaluate("window.iikViewer.view.targetPosition()"), rtol=1e-12)
     print(f"\ndrag: {moves} mouse moves, {len(sent)} solves; page round trip median "
           f"{statistics.median(r['rtt'] for r in dragged):.2f} ms, input to redraw median "
-          f"{statistics.median(r['redraw'] for r in dragged):.2f} ms")
+          f"{statistics.median(r['redraw'] for r in drawn):.2f} ms ({len(dragged) - len(drawn)} answers superseded)")
     browser_page.assert_clean()
 
 

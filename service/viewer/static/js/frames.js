@@ -16,3 +16,21 @@ export function afterFrame(job) {
   jobs.push(job);
   if (jobs.length === 1) channel.port2.postMessage(null);
 }
+
+// The display's frame clock, from the animation frames the page gets: when the last one began
+// and the interval between two (learnt from frames one interval apart; 60 Hz until then).
+const clock = { last: null, interval: 1000 / 60 };
+
+export function noteFrame(time) {
+  if (clock.last !== null) {
+    const gap = time - clock.last;
+    if (gap > 0 && gap < 1.5 * clock.interval) clock.interval += 0.2 * (gap - clock.interval);
+  }
+  clock.last = time;
+}
+
+// Milliseconds until the next frame is due (an estimate: frames begin on the display's clock).
+export function msToNextFrame(now) {
+  if (clock.last === null) return clock.interval;
+  return clock.interval - ((now - clock.last) % clock.interval);
+}

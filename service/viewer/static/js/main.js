@@ -2,7 +2,7 @@
 // play a clip. Every posture comes from the service's public API; `window.iikViewer` exposes
 // what is drawn and the measured times, for the browser tests and for the curious.
 import { getJson, postJson, resultOf, Stream } from "./api.js";
-import { afterFrame } from "./frames.js";
+import { afterFrame, msToNextFrame } from "./frames.js";
 import { formatNumber, LimbScene, THREE } from "./scene.js";
 import { ChangePlot, largestRotationChange } from "./plot.js";
 
@@ -11,6 +11,7 @@ const REACH_STEPS = 15;      // reach grid: 15 points a side over the limb's bou
 const MAX_FRAMES_PER_MESSAGE = 32;
 const KEPT_TIMES = 200;
 const TARGET_ALONE_MS = 50;  // an answer later than this: the target is drawn without it first
+const FRAME_GUARD_MS = 4;    // a solve sent before a frame leaves at least this long for its answer
 
 const state = {
   model: null,         // the model's detail
@@ -142,10 +143,11 @@ async function loadReach(id, L) {
 }
 
 // --- the target and the solve loop -------------------------------------------------------------
-// As in an engine's frame loop: at most one solve is in flight; moves made while it is out
-// only replace the newest target, and that target goes out once the answer before it has been
-// drawn, right after the frame that drew it (see frames.js). So a fast drag never queues stale
-// targets, and the page's drawing never stands between a request and its answer.
+// As in an engine's frame loop: at most one solve is in flight, and moves made while it is out
+// only replace the newest target, which goes out when the answer is in (sendNext). So a fast
+// drag never queues stale targets. A request never leaves inside a frame (see frames.js) nor
+// just before a frame the page asked for: the page's drawing does not stand between a request
+// and its answer.
 function setTarget(target, at) {
   view.setTarget(target, false);
   showTargetInputs(target);
@@ -160,16 +162,23 @@ function setTarget(target, at) {
 }
 let targetTimer = null;
 
-// Nothing in flight and nothing waiting to be drawn: send after the current task (or frame).
-// Otherwise the frame that draws the outstanding answer sends next (onRender).
+// After the current task (or frame), if nothing is in flight.
 function sendWhenFree() {
-  if (!state.inFlight && state.redrawFrom === null && !view.renderPending) afterFrame(sendNext);
+  if (!state.inFlight) afterFrame(sendNext);
 }
 
+// The newest target goes out as soon as the answer before it is in, so that its answer can be
+// drawn by the same frame, unless that frame begins too soon: its answer would then wait for the
+// frame's drawing, and it goes out right after that frame instead (onRender). A clip's next
+// frames go out once the answer before them has been drawn.
 function sendNext() {
-  if (state.inFlight || state.redrawFrom !== null || view.renderPending) return;
-  if (state.pending) pump();
-  else if (state.clip) sendDueClipFrames();
+  if (state.inFlight) return;
+  const drawing = state.redrawFrom !== null || view.renderPending;
+  if (state.pending) {
+    if (!drawing || msToNextFrame(performance.now()) >= FRAME_GUARD_MS) pump();
+  } else if (state.clip && !drawing) {
+    sendDueClipFrames();
+  }
 }
 
 function showTargetInputs(target) {
@@ -230,8 +239,10 @@ function draw(result, { rtt = null, id = null, sentAt = null, receivedAt = null,
 }
 
 // Input to redraw: from the input event that asked for the answer to the end of the frame that
-// drew it (handed to the compositor: its drawing, style, layout, paint and commit done). The
-// next request goes out from there.
+// drew it (handed to the compositor: its drawing, style, layout, paint and commit done). Of the
+// answers that came since the frame before, the frame draws the newest; the others were
+// replaced before any frame drew them (superseded: no redraw time). A request held back by
+// the frame goes out from there.
 function onRender(started, finished) {
   keep(stats.render, finished - started);
   if (plotChanged) { plot.draw(); plotChanged = false; }
@@ -241,9 +252,11 @@ function onRender(started, finished) {
     const now = performance.now();
     if (drawn.length) {
       keep(stats.frame, now - started);
-      stats.lastRedraw = now - Math.min(...drawn.map((r) => r.inputAt));
+      const shown = drawn[drawn.length - 1];
+      stats.lastRedraw = now - shown.inputAt;
       keep(stats.redraw, stats.lastRedraw);
-      for (const r of drawn) keep(stats.answers, { ...r, drawnAt: now, redraw: now - r.inputAt });
+      for (const r of drawn.slice(0, -1)) keep(stats.answers, { ...r, drawnAt: null, redraw: null, superseded: true });
+      keep(stats.answers, { ...shown, drawnAt: now, redraw: stats.lastRedraw, superseded: false });
     }
     state.redrawFrom = state.undrawn.length ? Math.min(...state.undrawn.map((r) => r.inputAt)) : null;
     sendNext();

@@ -4,6 +4,7 @@
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 import { CSS2DObject, CSS2DRenderer } from "three/addons/renderers/CSS2DRenderer.js";
+import { noteFrame } from "./frames.js";
 
 const COLORS = {
   limb: 0x2f6fdf, joint: 0x1d3f7a, effector: 0xf2a900, target: 0xe0343a, hint: 0x8a3fd1,
@@ -282,7 +283,7 @@ export class LimbScene {
   requestRender() {
     if (this.renderPending) return;
     this.renderPending = true;
-    requestAnimationFrame(() => { if (this.renderPending) this.render(); });
+    requestAnimationFrame((time) => { noteFrame(time); if (this.renderPending) this.render(); });
   }
 
   // Draw now; everything else asks for a frame with requestRender.
