@@ -21,6 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
 
 from . import __version__, codec, connections, metrics, openapi, process, work
+from .bodies import declared_length
 from .errors import ApiError, field_path
 from .lane import with_lane
 from .registry import ModelRegistry, Warming
@@ -225,7 +226,7 @@ class WarmUpGate:
 
     async def _held_request(self, operation: str, scope, receive):
         """The ``receive`` the route gets, after waiting when the request needs the warm-up."""
-        length = _declared_length(scope)
+        length = declared_length(scope)
         if operation in ("solve", "solve/batch") and length is not None and length <= PEEK_BYTES:
             messages, body = await _read_body(receive)
             receive = _replay(messages, receive)
@@ -252,16 +253,6 @@ def _setter(loop: asyncio.AbstractEventLoop, event: asyncio.Event):
             pass
 
     return open_gate
-
-
-def _declared_length(scope) -> int | None:
-    for name, value in scope["headers"]:
-        if name == b"content-length":
-            try:
-                return int(value)
-            except ValueError:
-                return None
-    return None
 
 
 async def _read_body(receive) -> tuple[list[dict], bytes | None]:

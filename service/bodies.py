@@ -27,7 +27,7 @@ _SELF_DESCRIBING = ("must be a unit quaternion", "must hold exactly 4 numbers")
 
 
 async def read_body(request: Request, limit: int) -> bytes:
-    declared = _declared_length(request.scope)
+    declared = declared_length(request.scope)
     if declared is not None and declared > limit:
         raise _too_large(f"the body declares {declared} bytes", limit)
     # Straight from the ASGI receive channel: most bodies arrive in one message, and this
@@ -217,7 +217,8 @@ def check_batch_size(data, limit: int, field: str = "targets") -> None:
         raise ApiError(413, "batch_too_large", f"{field}: {len(items)} items exceed the batch limit of {limit}")
 
 
-def _declared_length(scope) -> int | None:
+def declared_length(scope) -> int | None:
+    """The request's Content-Length, or None (absent, chunked or not a number)."""
     # Read straight from the ASGI headers: cheaper than building a Headers object per request.
     for name, value in scope["headers"]:
         if name == b"content-length":

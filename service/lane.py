@@ -18,7 +18,7 @@ from __future__ import annotations
 import re
 
 from . import codec, compute, metrics
-from .bodies import _plain_solve
+from .bodies import _plain_solve, declared_length
 
 # A plain solve's body is about 40 bytes; anything much larger is not one.
 MAX_BODY = 512
@@ -50,7 +50,8 @@ class PlainSolveLane:
             found = _SOLVE_PATH.fullmatch(scope["path"])
             if found is not None:
                 entry = self.registry.get(found[1])
-                if entry is not None and _small(scope):
+                length = declared_length(scope)  # a chunked body (no length) is left to the route
+                if entry is not None and length is not None and length <= MAX_BODY:
                     message = await receive()
                     if await self._answered(entry, message, send):
                         return
@@ -79,14 +80,6 @@ class PlainSolveLane:
         ]})
         await send({"type": "http.response.body", "body": body})
         return True
-
-
-def _small(scope) -> bool:
-    """A declared body length of at most MAX_BODY (a chunked body is left to the route)."""
-    for name, value in scope["headers"]:
-        if name == b"content-length":
-            return value.isdigit() and int(value) <= MAX_BODY
-    return False
 
 
 def _replay(message: dict, receive):

@@ -245,16 +245,17 @@ def test_bad_setting_stops_the_container_with_one_line(start, env, words):
 
 def test_several_workers_in_one_container(start):
     running = start(command=("--workers", "2"))
-    # /healthz answers once the first worker is up; wait (bounded) for the parent and both workers.
+    # /healthz answers once the first worker is up; wait (bounded) for both workers (the parent
+    # loads no models).
     deadline = time.monotonic() + 180
-    while running.log().count("model(s) ready from") < 3 and time.monotonic() < deadline:
+    while running.log().count("model(s) ready from") < 2 and time.monotonic() < deadline:
         time.sleep(0.3)
     with httpx.Client(base_url=running.url) as client:
         for _ in range(10):
             answer = client.post("/v1/models/cmu/left_arm/solve", json={"target": [0.0, -7.0, 0.5]},
                                  headers={"connection": "close"})
             assert answer.status_code == 200
-    assert running.log().count("model(s) ready from") >= 3  # the parent and each worker
+    assert running.log().count("model(s) ready from") == 2  # each worker; the parent loads none
     seconds = pod.stop(running.name, timeout=STOP_TIMEOUT)
     assert seconds < STOP_TIMEOUT / 2 and running.state()["ExitCode"] in (0, 143), running.log()
 
