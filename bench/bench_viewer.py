@@ -10,14 +10,19 @@ mouse events for ``--seconds``. Printed:
   p90, as the page records them per answer (``window.iikViewer.stats.answers``), and the two
   waits around the round trip (input to send; answer to the end of the frame that drew it);
 * the page's frame: rAF start to the frame handed to the compositor, and the display's frame
-  interval;
+  interval; the resolution the frames were drawn at (adaptive resolution: a lower pixel ratio
+  while dragging when the page's full-resolution frame is over its budget), with the page's
+  full-resolution frame cost and budget;
 * for reference, a bare WebSocket in the same page: the same solve request sent 400 times in a
   row, with nothing drawn (half before the drag, half after);
 * verdicts against the measure: a solve round trip of at most 2 ms, and input to redraw within
   one frame interval plus the round trip.
 
 Usage (from the project root): ``python bench/bench_viewer.py [--seconds 10] [--model cmu/right_leg]``;
-``--drop-arg FLAG`` and ``--chromium-arg FLAG`` change the browser's flags (to compare renderers).
+``--drop-arg FLAG`` and ``--chromium-arg FLAG`` change the browser's flags (to compare renderers);
+``--motion-scale F`` draws the dragged frames at F of the full pixel ratio instead of the page's
+own factor, and ``--frame-budget MS`` sets the page's budget (``inf``: always full resolution,
+the page before adaptive resolution; ``0``: always lowered while dragging).
 Loopback only; every loop is bounded and the script stops its server and browser by itself.
 """
 from __future__ import annotations
@@ -71,6 +76,14 @@ FRAME_INTERVAL = """async () => {
   const gaps = stamps.slice(1).map((t, i) => t - stamps[i]).sort((a, b) => a - b);
   return gaps[Math.floor(gaps.length / 2)];
 }"""
+
+SETTINGS = """([scale, budget]) => { const v = window.iikViewer.view;
+  if (scale !== null) v.motionScale = scale;
+  if (budget !== null) v.frameBudget = Number(budget); }"""
+
+ADAPTIVE = """(() => { const v = window.iikViewer.view, c = v.renderer.domElement;
+  return { cost: v.fullFrameCost(), budget: v.budget(), motionScale: v.motionScale,
+           css: `${c.clientWidth} x ${c.clientHeight}` }; })()"""
 
 RENDERER = """(() => { const gl = window.iikViewer.view.renderer.getContext();
   const info = gl.getExtension("WEBGL_debug_renderer_info");
@@ -170,6 +183,13 @@ def drag(page, seconds: float) -> tuple[int, dict[str, dict]]:
     return moves, {k: r for k, r in records.items() if k not in before}
 
 
+def budget_text(budget: float | None) -> str | None:
+    """The budget as the page's Number() reads it (``inf`` is ``Infinity`` there)."""
+    if budget is None:
+        return None
+    return "Infinity" if math.isinf(budget) else repr(budget)
+
+
 def verdict(ok: bool) -> str:
     return "met" if ok else "NOT met"
 
@@ -181,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bare", type=int, default=400, help="bare WebSocket round trips (half before, half after)")
     parser.add_argument("--chromium-arg", action="append", default=[], help="one more Chromium flag (repeatable)")
     parser.add_argument("--drop-arg", action="append", default=[], help="leave out one of the default flags (repeatable)")
+    parser.add_argument("--motion-scale", type=float, help="pixel ratio factor while dragging (default: the page's)")
+    parser.add_argument("--frame-budget", type=float, help="the page's frame budget in ms (inf: never lowered)")
     args = parser.parse_args(argv)
     from playwright.sync_api import sync_playwright
 
@@ -199,12 +221,14 @@ def main(argv: list[str] | None = None) -> int:
                 try:
                     page = browser.new_page(viewport=VIEWPORT)
                     open_viewer(page, url, args.model)
+                    page.evaluate(SETTINGS, [args.motion_scale, budget_text(args.frame_budget)])
                     target = page.evaluate("window.iikViewer.state.answer.end_effector")
                     bare = page.evaluate(BARE_LOOP, [args.model, target, args.bare // 2])
                     interval = page.evaluate(FRAME_INTERVAL)
                     renderer = page.evaluate(RENDERER)
                     moves, records = drag(page, args.seconds)
                     frames = page.evaluate("window.iikViewer.stats.frame")
+                    adaptive = page.evaluate(ADAPTIVE)
                     bare += page.evaluate(BARE_LOOP, [args.model, target, args.bare - args.bare // 2])
                     version = browser.version
                 finally:
@@ -231,6 +255,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"    of which {name + ':':17s} p50 {percentile(values, .5):6.2f} ms   p90 {percentile(values, .9):6.2f} ms")
     print(f"  page frame (rAF to handed over), last {len(frames)}: p50 {percentile(frames, .5):6.2f} ms   "
           f"p90 {percentile(frames, .9):6.2f} ms; display frame interval {interval:.2f} ms")
+    scales = sorted({r["scale"] for r in drawn})
+    share = sum(r["scale"] < 1 for r in drawn) / len(drawn)
+    cost = adaptive["cost"]
+    print(f"  resolution: {100 * share:.0f} % of the drawn answers at a lower pixel ratio (scales {', '.join(f'{x:g}' for x in scales)}, "
+          f"motion scale {adaptive['motionScale']:g}); full-resolution frame "
+          f"{'unknown' if cost is None else f'{cost:.2f} ms'} against a budget of {adaptive['budget']:.2f} ms; "
+          f"canvas {adaptive['css']} CSS px")
     print(f"  bare WebSocket, same page, nothing drawn ({len(bare)}): p50 {percentile(bare, .5):6.2f} ms   "
           f"p90 {percentile(bare, .9):6.2f} ms")
     p50_rtt, p50_redraw = percentile(rtt, .5), percentile(redraw, .5)

@@ -185,6 +185,9 @@ def test_candidates_pick_and_refine_from_here(browser_page, http, screenshot, sp
 
 def test_a_clip_plays(browser_page, http, screenshot, spread):
     page = open_viewer(browser_page, "cmu/right_leg")
+    # Its picture is taken while the clip plays: at full resolution, not the lowered one a slow
+    # renderer draws a clip at (tests/browser/test_viewer_resolution.py tests that).
+    page.evaluate("window.iikViewer.view.frameBudget = Infinity")
     names = page.locator("#clip option").all_inner_texts()
     assert names == [c["name"] for c in http.get("/viewer/clips").json()["clips"]]
     page.select_option("#clip", "131_03")

@@ -29,6 +29,9 @@ export function noteFrame(time) {
   clock.last = time;
 }
 
+// The display's frame interval in ms (learnt from the page's animation frames).
+export function frameInterval() { return clock.interval; }
+
 // Milliseconds until the next frame is due (an estimate: frames begin on the display's clock).
 export function msToNextFrame(now) {
   if (clock.last === null) return clock.interval;

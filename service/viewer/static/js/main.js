@@ -243,7 +243,7 @@ function draw(result, { rtt = null, id = null, sentAt = null, receivedAt = null,
 // answers that came since the frame before, the frame draws the newest; the others were
 // replaced before any frame drew them (superseded: no redraw time). A request held back by
 // the frame goes out from there.
-function onRender(started, finished) {
+function onRender(started, finished, scale) {
   keep(stats.render, finished - started);
   if (plotChanged) { plot.draw(); plotChanged = false; }
   const drawn = state.undrawn;
@@ -256,7 +256,7 @@ function onRender(started, finished) {
       stats.lastRedraw = now - shown.inputAt;
       keep(stats.redraw, stats.lastRedraw);
       for (const r of drawn.slice(0, -1)) keep(stats.answers, { ...r, drawnAt: null, redraw: null, superseded: true });
-      keep(stats.answers, { ...shown, drawnAt: now, redraw: stats.lastRedraw, superseded: false });
+      keep(stats.answers, { ...shown, drawnAt: now, redraw: stats.lastRedraw, superseded: false, scale });
     }
     state.redrawFrom = state.undrawn.length ? Math.min(...state.undrawn.map((r) => r.inputAt)) : null;
     sendNext();
@@ -297,6 +297,7 @@ function installDrag() {
     event.stopImmediatePropagation();
     view.controls.enabled = false;
     state.dragging = true;
+    view.setInteracting("drag", true);
     plane = new THREE.Plane().setFromNormalAndCoplanarPoint(view.cameraDirection(), view.target.position);
     canvas.setPointerCapture(event.pointerId);
     canvas.classList.add("dragging");
@@ -317,6 +318,7 @@ function installDrag() {
     if (!plane) return;
     plane = null;
     state.dragging = false;
+    view.setInteracting("drag", false);
     view.controls.enabled = true;
     canvas.classList.remove("dragging");
     if (canvas.hasPointerCapture(event.pointerId)) canvas.releasePointerCapture(event.pointerId);
@@ -399,6 +401,7 @@ async function playClip() {
   view.clearGhosts();
   view.setPath(clip.targets);
   plot.start(tracked ? "tracked" : "stateless");
+  view.setInteracting("clip", true);
   $("stop").disabled = false;
   setStatus(`playing ${name}: ${clip.frames} frames at ${(1 / clip.frame_time).toFixed(0)} fps, ${tracked ? "tracked" : "stateless"}`);
   sendWhenFree();
@@ -409,6 +412,7 @@ function stopClip() {
   clearTimeout(state.clip.timer);
   state.clip = null;
   state.resetTrack = true;  // dragging again starts from wherever the clip left the limb
+  view.setInteracting("clip", false);
   $("stop").disabled = true;
   view.setCaptured(null);
   view.setPath(null);
@@ -444,6 +448,7 @@ function clipEnded(clip) {
   }
   $("clip-info").textContent = `${clip.clip}: done, ${clip.frames} frames`;
   state.clip = null;
+  view.setInteracting("clip", false);
   $("stop").disabled = true;
 }
 

@@ -4,7 +4,7 @@
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 import { CSS2DObject, CSS2DRenderer } from "three/addons/renderers/CSS2DRenderer.js";
-import { noteFrame } from "./frames.js";
+import { afterFrame, frameInterval, noteFrame } from "./frames.js";
 
 const COLORS = {
   limb: 0x2f6fdf, joint: 0x1d3f7a, effector: 0xf2a900, target: 0xe0343a, hint: 0x8a3fd1,
@@ -78,6 +78,15 @@ class LimbFigure {
   }
 }
 
+// Adaptive resolution. While the user drags, orbits or a clip plays, a frame that holds the
+// page's thread longer than this share of the display's frame interval (measured at full
+// resolution) is drawn at MOTION_SCALE of the full pixel ratio, a quarter of the pixels; at rest
+// it is drawn at full resolution again. On a software rasteriser the frame's cost falls with the
+// pixel count (docs/viewer.md); with a GPU the frames stay under budget and at full resolution.
+const FRAME_BUDGET_SHARE = 0.4;
+const MOTION_SCALE = 0.5;
+const KEPT_COSTS = 15;  // the full-resolution frames whose median decides
+
 // True when WebGL runs on a CPU rasteriser (SwiftShader, llvmpipe): no GPU to spare.
 function softwareRenderer() {
   const gl = document.createElement("canvas").getContext("webgl2");
@@ -107,7 +116,12 @@ export class LimbScene {
     this.software = softwareRenderer();
     this.renderer = new THREE.WebGLRenderer({ antialias: !this.software });
     // Likewise a high-density screen's extra pixels: one drawing-buffer pixel per CSS pixel there.
-    this.renderer.setPixelRatio(this.software ? 1 : window.devicePixelRatio || 1);
+    this.fullRatio = this.software ? 1 : window.devicePixelRatio || 1;
+    this.renderer.setPixelRatio(this.fullRatio);
+    this.motionScale = MOTION_SCALE;
+    this.frameBudget = null;    // ms; null: FRAME_BUDGET_SHARE of the display's frame interval
+    this.fullCosts = [];        // frame costs (ms) at full resolution, the newest last
+    this.interactions = new Set();  // what is moving now: "drag", "orbit", "clip"
     container.appendChild(this.renderer.domElement);
     this.labels = new CSS2DRenderer();
     this.labels.domElement.className = "labels";
@@ -115,6 +129,8 @@ export class LimbScene {
     this.controls = new OrbitControls(this.camera, this.renderer.domElement);
     this.controls.enableDamping = false;
     this.controls.addEventListener("change", () => { this.labelsMoved = true; this.requestRender(); });
+    this.controls.addEventListener("start", () => this.setInteracting("orbit", true));
+    this.controls.addEventListener("end", () => this.setInteracting("orbit", false));
     this.scene.add(new THREE.HemisphereLight(0xffffff, 0x8894a0, 2.2));
     const sun = new THREE.DirectionalLight(0xffffff, 1.6);
     sun.position.set(3, 5, 4);
@@ -286,18 +302,60 @@ export class LimbScene {
     requestAnimationFrame((time) => { noteFrame(time); if (this.renderPending) this.render(); });
   }
 
+  // `what` ("drag", "orbit", "clip") starts or stops moving. When the last one stops, the scene
+  // is drawn again at full resolution.
+  setInteracting(what, on) {
+    const was = this.interactions.size > 0;
+    if (on) this.interactions.add(what); else this.interactions.delete(what);
+    if (was && !this.interactions.size && this.renderer.getPixelRatio() !== this.fullRatio) this.requestRender();
+  }
+
+  // The median cost of the last full-resolution frames, null before any.
+  fullFrameCost() {
+    if (!this.fullCosts.length) return null;
+    const s = [...this.fullCosts].sort((a, b) => a - b);
+    return s[Math.floor(s.length / 2)];
+  }
+
+  budget() { return this.frameBudget ?? FRAME_BUDGET_SHARE * frameInterval(); }
+
+  // The pixel ratio the next frame is drawn at, and why (kept in `decided`).
+  wantedRatio() {
+    const cost = this.fullFrameCost();
+    const budget = this.budget();
+    const slow = cost !== null && cost > budget;
+    const ratio = this.interactions.size && slow ? this.fullRatio * this.motionScale : this.fullRatio;
+    this.decided = { cost, budget, moving: this.interactions.size > 0, ratio };
+    return ratio;
+  }
+
   // Draw now; everything else asks for a frame with requestRender.
   render() {
     const started = performance.now();
     this.renderPending = false;
+    const ratio = this.wantedRatio();
+    // setPixelRatio resizes the drawing buffer (the CSS size stays): only when it changes.
+    if (ratio !== this.renderer.getPixelRatio()) this.renderer.setPixelRatio(ratio);
+    const programs = this.renderer.info.programs.length;
+    const labelled = this.labelsMoved;
     this.renderer.render(this.scene, this.camera);
+    // The frame's cost: from here to the frame handed over (its commit included), as a drag's
+    // or a clip's frames cost. Only full-resolution frames count, else a lowered resolution
+    // would argue for its own end; not those that compiled a shader or placed the labels
+    // (one-offs of loading a model or moving the camera, which cost several frames at load).
+    if (ratio === this.fullRatio && !labelled && this.renderer.info.programs.length === programs) {
+      afterFrame(() => {
+        this.fullCosts.push(performance.now() - started);
+        if (this.fullCosts.length > KEPT_COSTS) this.fullCosts.shift();
+      });
+    }
     if (this.labelsMoved) {
       this.labelsMoved = false;
       this.labels.render(this.scene, this.camera);
       if (this.ghosts.length > 1) this._separateLabels();
     }
     this.lastRender = performance.now();
-    if (this.onRender) this.onRender(started, this.lastRender);
+    if (this.onRender) this.onRender(started, this.lastRender, ratio / this.fullRatio);
   }
 
   // Candidates' inner joints are often close on screen: push overlapping labels down, in order
