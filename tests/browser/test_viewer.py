@@ -15,6 +15,9 @@ import pytest
 
 READY = "window.iikViewer && window.iikViewer.ready"
 IDLE = "(() => { const s = window.iikViewer.state; return !s.inFlight && !s.pending && s.redrawFrom === null; })()"
+# The frame at rest after a drag is drawn: at full resolution (adaptive resolution lowers it while moving).
+AT_REST = ("(() => { const v = window.iikViewer.view; return v.interactions.size === 0 && !v.renderPending "
+           "&& v.renderer.getPixelRatio() === v.fullRatio; })()")
 MIN_SPREAD = 8.0  # grey-level standard deviation of a canvas with the limb, grid and labels
 
 
@@ -96,6 +99,7 @@ def test_choose_model_and_drag_the_target(browser_page, http, screenshot, spread
     assert "ms" in shown_number(page, "n-rtt") and "ms" in shown_number(page, "n-redraw")
     print_times(page, "drag")
 
+    page.wait_for_function(AT_REST)
     png = screenshot(page.locator("#view"), "viewer-solve-view.png", docs=False)
     assert spread(png) > MIN_SPREAD, "the 3-D view looks blank"
     screenshot(page, "viewer-solve.png")

@@ -15,7 +15,7 @@ import math
 import numpy as np
 from PIL import Image
 
-from test_viewer import IDLE, open_viewer, same_positions, wait_answer
+from test_viewer import AT_REST, IDLE, open_viewer, same_positions, wait_answer
 
 MODEL = "cmu/right_leg"
 
@@ -39,8 +39,7 @@ def full_size(canvas: dict, scale: float = 1.0) -> tuple[int, int]:
 
 def at_rest(page) -> dict:
     """Once the page is idle and has drawn its frame at rest (at full resolution: it must come)."""
-    page.wait_for_function(f"""{IDLE} && (() => {{ const v = window.iikViewer.view;
-        return v.interactions.size === 0 && !v.renderPending && v.renderer.getPixelRatio() === v.fullRatio; }})()""")
+    page.wait_for_function(f"{IDLE} && {AT_REST}")
     return page.evaluate(CANVAS)
 
 
