@@ -50,9 +50,12 @@ def sharpness(png: bytes) -> float:
 
 
 def wait_cost_known(page) -> None:
-    """The page has measured at least one full-resolution frame (it decides nothing before)."""
-    page.evaluate("window.iikViewer.view.requestRender()")  # one more plain frame, in case
-    page.wait_for_function("window.iikViewer.view.fullFrameCost() !== null", timeout=30_000)
+    """The page has measured enough full-resolution frames to decide (it decides nothing before):
+    plain frames are asked for until it has."""
+    page.evaluate("""async () => { const v = window.iikViewer.view;
+        for (let i = 0; i < 100 && v.fullFrameCost() === null; i++) {
+          v.requestRender(); await new Promise((done) => setTimeout(done, 50)); } }""")
+    assert page.evaluate("window.iikViewer.view.fullFrameCost()") is not None, "no frame cost measured in 100 frames"
 
 
 def start_drag(page) -> tuple[dict, float]:

@@ -86,6 +86,7 @@ class LimbFigure {
 const FRAME_BUDGET_SHARE = 0.4;
 const MOTION_SCALE = 0.5;
 const KEPT_COSTS = 15;  // the full-resolution frames whose median decides
+const MIN_COSTS = 3;    // fewer: full resolution, and the frames drawn are measured
 
 // True when WebGL runs on a CPU rasteriser (SwiftShader, llvmpipe): no GPU to spare.
 function softwareRenderer() {
@@ -310,9 +311,11 @@ export class LimbScene {
     if (was && !this.interactions.size && this.renderer.getPixelRatio() !== this.fullRatio) this.requestRender();
   }
 
-  // The median cost of the last full-resolution frames, null before any.
+  // The median cost of the last full-resolution frames, null before MIN_COSTS of them. A page
+  // draws only a few frames while it loads (and those are heavier than a drag's), so the first
+  // drag's first frames are drawn at full resolution and measured before anything is decided.
   fullFrameCost() {
-    if (!this.fullCosts.length) return null;
+    if (this.fullCosts.length < MIN_COSTS) return null;
     const s = [...this.fullCosts].sort((a, b) => a - b);
     return s[Math.floor(s.length / 2)];
   }
@@ -336,14 +339,14 @@ export class LimbScene {
     const ratio = this.wantedRatio();
     // setPixelRatio resizes the drawing buffer (the CSS size stays): only when it changes.
     if (ratio !== this.renderer.getPixelRatio()) this.renderer.setPixelRatio(ratio);
-    const programs = this.renderer.info.programs.length;
+    const before = this._uploads();
     const labelled = this.labelsMoved;
     this.renderer.render(this.scene, this.camera);
     // The frame's cost: from here to the frame handed over (its commit included), as a drag's
     // or a clip's frames cost. Only full-resolution frames count, else a lowered resolution
-    // would argue for its own end; not those that compiled a shader or placed the labels
-    // (one-offs of loading a model or moving the camera, which cost several frames at load).
-    if (ratio === this.fullRatio && !labelled && this.renderer.info.programs.length === programs) {
+    // would argue for its own end; not those that compiled a shader, sent a new geometry to
+    // the GPU or placed the labels (one-offs of loading a model or moving the camera).
+    if (ratio === this.fullRatio && !labelled && this._uploads() === before) {
       afterFrame(() => {
         this.fullCosts.push(performance.now() - started);
         if (this.fullCosts.length > KEPT_COSTS) this.fullCosts.shift();
@@ -356,6 +359,12 @@ export class LimbScene {
     }
     this.lastRender = performance.now();
     if (this.onRender) this.onRender(started, this.lastRender, ratio / this.fullRatio);
+  }
+
+  // Shaders compiled and geometries sent to the GPU so far: a frame that adds some is a one-off.
+  _uploads() {
+    const { programs, memory } = this.renderer.info;
+    return `${programs.length} ${memory.geometries} ${memory.textures}`;
   }
 
   // Candidates' inner joints are often close on screen: push overlapping labels down, in order
