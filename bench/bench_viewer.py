@@ -256,9 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  page frame (rAF to handed over), last {len(frames)}: p50 {percentile(frames, .5):6.2f} ms   "
           f"p90 {percentile(frames, .9):6.2f} ms; display frame interval {interval:.2f} ms")
     scales = sorted({r["scale"] for r in drawn})
-    share = sum(r["scale"] < 1 for r in drawn) / len(drawn)
+    lowered = sum(r["scale"] < 1 for r in drawn)
     cost = adaptive["cost"]
-    print(f"  resolution: {100 * share:.0f} % of the drawn answers at a lower pixel ratio (scales {', '.join(f'{x:g}' for x in scales)}, "
+    print(f"  resolution: {lowered} of the {len(drawn)} drawn answers at a lower pixel ratio (scales {', '.join(f'{x:g}' for x in scales)}, "
           f"motion scale {adaptive['motionScale']:g}); full-resolution frame "
           f"{'unknown' if cost is None else f'{cost:.2f} ms'} against a budget of {adaptive['budget']:.2f} ms; "
           f"canvas {adaptive['css']} CSS px")
