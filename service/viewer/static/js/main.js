@@ -41,7 +41,6 @@ window.iikViewer = {
   get requestsSent() { return stream.sent; },
   get mostInFlight() { return stream.mostInFlight; },
   drawnLimb: () => view.limb && view.limb.drawn(),
-  drawnLimbInstances: () => view.limb && view.limb.drawnInstances(),
   drawnGhosts: () => view.drawnGhosts(),
   drawnCaptured: () => view.captured && view.captured.drawn(),
   targetScreen: () => view.toScreen(view.targetPosition()),

@@ -11,98 +11,70 @@ const COLORS = {
   ghost: 0x6c7a89, picked: 0x1a9e5a, captured: 0x6f7f8f, reach: 0x4a90c2, path: 0xb0b0b0,
 };
 
-// A figure of a limb: a sphere per joint and a cylinder per bone, drawn as two instanced
-// meshes (two draw calls, not one per joint and bone: on a software renderer each draw call
-// costs a share of the frame). Each joint keeps a float64 Object3D whose matrix is copied to
-// the GPU's float32 instance; the positions the page reports are read back from those objects.
+// A figure of a limb: a sphere per joint and a cylinder per bone, rebuilt in place per answer.
 class LimbFigure {
   constructor(scene, { color, opacity = 1, radius }) {
     this.group = new THREE.Group();
     this.radius = radius;
     const transparent = opacity < 1;
     this.boneMaterial = new THREE.MeshStandardMaterial({ color, transparent, opacity, roughness: 0.6 });
-    // The spheres' colours are per instance (joints, end effector): the material's stays white.
-    this.jointMaterial = new THREE.MeshStandardMaterial({ color: 0xffffff, transparent, opacity, roughness: 0.5 });
-    this.jointColor = new THREE.Color(transparent ? color : COLORS.joint);
-    this.effectorColor = new THREE.Color(transparent ? color : COLORS.effector);
-    this.joints = [];  // one Object3D per joint, the end effector last: not drawn themselves
+    this.jointMaterial = new THREE.MeshStandardMaterial({
+      color: transparent ? color : COLORS.joint, transparent, opacity, roughness: 0.5 });
+    this.effectorMaterial = new THREE.MeshStandardMaterial({
+      color: transparent ? color : COLORS.effector, transparent, opacity, roughness: 0.4 });
+    this.joints = [];
     this.bones = [];
-    this.sphereMesh = null;
-    this.boneMesh = null;
     this.positions = null;
     scene.add(this.group);
   }
 
   set(positions) {
     this._ensure(positions.length);
-    const n = positions.length;
-    for (let i = 0; i < n; i++) {
-      const joint = this.joints[i];
-      joint.position.fromArray(positions[i]);
-      joint.scale.setScalar(i === n - 1 ? 1.2 : 1.0);
-      joint.updateMatrix();
-      this.sphereMesh.setMatrixAt(i, joint.matrix);
-      this.sphereMesh.setColorAt(i, i === n - 1 ? this.effectorColor : this.jointColor);
-    }
-    for (let i = 0; i < n - 1; i++) {
-      this._placeBone(this.bones[i], positions[i], positions[i + 1]);
-      this.boneMesh.setMatrixAt(i, this.bones[i].matrix);
-    }
-    this.sphereMesh.count = n;
-    this.boneMesh.count = n - 1;
-    this.sphereMesh.instanceMatrix.needsUpdate = true;
-    this.sphereMesh.instanceColor.needsUpdate = true;
-    this.boneMesh.instanceMatrix.needsUpdate = true;
+    for (let i = 0; i < positions.length; i++) this.joints[i].position.fromArray(positions[i]);
+    for (let i = 0; i < positions.length - 1; i++) this._placeBone(this.bones[i], positions[i], positions[i + 1]);
     this.positions = positions;
     this.group.visible = true;
   }
 
-  // The positions as drawn: read back from the objects the instances' matrices are made from.
+  // The positions as drawn: read back from the scene's meshes, not from the answer.
   drawn() {
     if (!this.group.visible || !this.positions) return null;
-    return this.joints.slice(0, this.positions.length).map((j) => j.position.toArray());
-  }
-
-  // The same from the GPU's float32 instance matrices (their translations).
-  drawnInstances() {
-    if (!this.group.visible || !this.positions) return null;
-    const m = new THREE.Matrix4();
-    return this.positions.map((_, i) => {
-      this.sphereMesh.getMatrixAt(i, m);
-      return new THREE.Vector3().setFromMatrixPosition(m).toArray();
-    });
+    return this.joints.slice(0, this.positions.length).map((m) => m.position.toArray());
   }
 
   hide() { this.group.visible = false; }  // CSS2D labels in the group hide with it
 
   dispose(scene) {
     scene.remove(this.group);
-    for (const mesh of [this.sphereMesh, this.boneMesh]) if (mesh) { mesh.geometry.dispose(); mesh.dispose(); }
-    for (const mat of [this.boneMaterial, this.jointMaterial]) mat.dispose();
+    for (const m of [...this.joints, ...this.bones]) m.geometry.dispose();
+    for (const mat of [this.boneMaterial, this.jointMaterial, this.effectorMaterial]) mat.dispose();
   }
 
-  // Room for `n` joints: the instanced meshes are made again, larger, when a limb has more.
   _ensure(n) {
-    while (this.joints.length < n) this.joints.push(new THREE.Object3D());
-    while (this.bones.length < n - 1) this.bones.push(new THREE.Object3D());
-    if (this.sphereMesh && this.sphereMesh.instanceMatrix.count >= n) return;
-    for (const mesh of [this.sphereMesh, this.boneMesh]) if (mesh) { this.group.remove(mesh); mesh.geometry.dispose(); mesh.dispose(); }
-    this.sphereMesh = new THREE.InstancedMesh(new THREE.SphereGeometry(this.radius, 20, 14), this.jointMaterial, n);
-    this.boneMesh = new THREE.InstancedMesh(
-      new THREE.CylinderGeometry(this.radius * 0.55, this.radius * 0.55, 1, 14), this.boneMaterial, Math.max(n - 1, 1));
-    this.sphereMesh.setColorAt(0, this.jointColor);  // makes the per-instance colour buffer
-    // The instances move every answer: their bounds are not kept up to date, so never culled.
-    for (const mesh of [this.sphereMesh, this.boneMesh]) { mesh.frustumCulled = false; this.group.add(mesh); }
+    while (this.joints.length < n) {
+      const last = this.joints.length === n - 1;
+      const r = this.radius * (last ? 1.2 : 1.0);
+      const sphere = new THREE.Mesh(new THREE.SphereGeometry(r, 20, 14), this.jointMaterial);
+      this.joints.push(sphere);
+      this.group.add(sphere);
+    }
+    // The end effector is always the last sphere: recolour whichever is last now.
+    this.joints.forEach((m, i) => { m.material = i === n - 1 ? this.effectorMaterial : this.jointMaterial; m.visible = i < n; });
+    while (this.bones.length < n - 1) {
+      const bone = new THREE.Mesh(new THREE.CylinderGeometry(this.radius * 0.55, this.radius * 0.55, 1, 14), this.boneMaterial);
+      this.bones.push(bone);
+      this.group.add(bone);
+    }
+    this.bones.forEach((m, i) => { m.visible = i < n - 1; });
   }
 
-  _placeBone(bone, a, b) {
+  _placeBone(mesh, a, b) {
     const start = new THREE.Vector3().fromArray(a);
     const dir = new THREE.Vector3().fromArray(b).sub(start);
     const length = dir.length();
-    bone.scale.set(1, Math.max(length, 1e-9), 1);
-    bone.position.copy(start).addScaledVector(dir, 0.5);
-    if (length > 0) bone.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), dir.divideScalar(length));
-    bone.updateMatrix();
+    mesh.scale.set(1, Math.max(length, 1e-9), 1);
+    mesh.position.copy(start).addScaledVector(dir, 0.5);
+    if (length > 0) mesh.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), dir.divideScalar(length));
   }
 }
 
