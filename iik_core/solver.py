@@ -300,8 +300,9 @@ class Solver:
 
     def _track(self, target: np.ndarray, previous, goal: Goal, tolerance, max_iterations) -> Solution:
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
-        if type(previous) is not np.ndarray or previous.dtype != np.float64 or previous.shape != (self.limb.dof,):
-            previous = self.check_dofs(previous, "previous")
+        if type(previous) is not np.ndarray or previous.dtype != np.float64 or previous.shape != (self.limb.dof,) \
+                or not previous.flags.c_contiguous:  # a strided view would compile another kernel
+            previous = np.ascontiguousarray(self.check_dofs(previous, "previous"))
         step = track_step(self, target, previous, goal, tolerance, max_iterations)
         if step is None:  # first frame after a jump: the stateless answer, tracked from here on
             answer = self._solve(target, goal, True, tolerance, max_iterations)
