@@ -222,14 +222,10 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
             tried, more = _onto(goals, start, lo, hi, trial, trial_positions, trial_frame)
             used += more
             if tried <= tolerance:
-                out_dofs[:] = trial
-                out_positions[:] = trial_positions
-                out_frame[:] = trial_frame
+                _copy_answer(trial, trial_positions, trial_frame, out_dofs, out_positions, out_frame)
                 return neuron, used, 0
         if natural_error <= tolerance:
-            out_dofs[:] = natural
-            out_positions[:] = natural_positions
-            out_frame[:] = natural_frame
+            _copy_answer(natural, natural_positions, natural_frame, out_dofs, out_positions, out_frame)
             return neuron, used, 0
         fresh_neuron = least_cost(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, 0.0,
                                   position_scale, orientation_scale, hint_scale, radius)
@@ -237,9 +233,7 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
                            trial_frame)
         used += more
         if tried <= tolerance:
-            out_dofs[:] = trial
-            out_positions[:] = trial_positions
-            out_frame[:] = trial_frame
+            _copy_answer(trial, trial_positions, trial_frame, out_dofs, out_positions, out_frame)
             return fresh_neuron, used, 0
     # step 6: a re-route against a bound spread over frames
     if n >= 2 and _at_bound(out_dofs, lo, hi):
@@ -266,6 +260,14 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
             error, more = _onto(goals, kept, frozen_lo, frozen_hi, out_dofs, out_positions, out_frame)
             used += more
     return neuron, used, 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _copy_answer(dofs, positions, frame, out_dofs, out_positions, out_frame):
+    """A refinement's posture, positions and end frame as the frame's answer."""
+    out_dofs[:] = dofs
+    out_positions[:] = positions
+    out_frame[:] = frame
 
 
 @numba.njit(cache=True, nogil=True)

@@ -227,13 +227,7 @@ def server(tmp_path_factory, request) -> Server:
     if image:
         yield from container_server(image, make_models_dir(root), request)
         return
-    started = start_server(make_models_dir(root), root / "server.log")
-    try:
-        yield started
-    finally:
-        stop_server(started)
-    if request.session.testsfailed:
-        sys.stderr.write(f"\n----- iik serve log ({started.log_path}) -----\n{started.log()}\n")
+    yield from serve_for_tests(root, request)
 
 
 @pytest.fixture(scope="session")
