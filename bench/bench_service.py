@@ -34,7 +34,9 @@ Measured:
   (VmRSS) of the single process and, with ``--workers 2``, of the parent and of each worker,
   once every process has finished its warm-up.
 
-Usage (from the project root): ``python bench/bench_service.py [--quick] [--start-only]``.
+Usage (from the project root): ``python bench/bench_service.py [--quick] [--start-only | --ws-only]``;
+``--ws-only`` runs only the WebSocket round trips (the service, once its background warm-up is
+over, and the two echo floors), without the start-up, HTTP and batch sections.
 Loopback only; every loop is bounded and the script stops its servers by itself.
 """
 
@@ -551,16 +553,7 @@ def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[s
         for name, label in labels.items():
             load = loads[name]
             lines.append(f"| {label} | {connections} | {load.rps:,.0f} | {load.p50_ms:.3f} | {load.p99_ms:.3f} |")
-    lines += ["", "| WebSocket round trip | p50 ms | p99 ms |", "| --- | ---: | ---: |"]
-    rows = (("echo default", "echo floor, default install (h11, asyncio)"),
-            ("echo fast", "echo floor, httptools + uvloop"),
-            ("core", "reference: bare endpoint calling the core (parse, Solver.solve, solution_to_dict, encode)"),
-            ("core tracked", "reference: the same for a tracked frame (Solver.solve with the last answer's dofs)"),
-            ("solve", "solve (one request)"), ("frame", "four limbs in one array message"),
-            ("tracked", "tracked solve (a track following a moving target)"),
-            ("6dof", "6-DOF solve (position and orientation, refined)"))
-    for name, label in rows:
-        lines.append(f"| {label} | {ws[name][0]:.3f} | {ws[name][1]:.3f} |")
+    lines += ["", *ws_table(ws)]
     lines += ["", "| batch answer | bytes | Server-Timing p50 ms | p90 ms | whole answer p50 ms | p90 ms |",
               "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for label, found in batch.items():
@@ -572,6 +565,31 @@ def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[s
             ratio = loads["solve"].rps / loads[floor].rps
             lines.append(f"- HTTP solve requests/s / {labels[floor]} at {connections} connection(s): {ratio:.2f} "
                          f"(target >= {least}): {verdict(ratio >= least)}")
+    lines += ws_figures(ws)
+    full, clip = batch[BATCH_FORMS[0][0]]["whole"][0], min(batch[form[0]]["whole"][0] for form in BATCH_FORMS[3:])
+    lines.append(f"- batch of 1,000 full Solutions, whole answer p50: {full:.2f} ms "
+                 f"(target <= {BATCH_WHOLE_MS_MAX:.0f}): {verdict(full <= BATCH_WHOLE_MS_MAX)}")
+    lines.append(f"- a 100,000-target clip, dofs only, whole answer p50 (the faster form): {clip:.0f} ms "
+                 f"(target <= {CLIP_WHOLE_MS_MAX:.0f}): {verdict(clip <= CLIP_WHOLE_MS_MAX)}")
+    return lines
+
+
+def ws_table(ws: dict) -> list[str]:
+    lines = ["| WebSocket round trip | p50 ms | p99 ms |", "| --- | ---: | ---: |"]
+    rows = (("echo default", "echo floor, default install (h11, asyncio)"),
+            ("echo fast", "echo floor, httptools + uvloop"),
+            ("core", "reference: bare endpoint calling the core (parse, Solver.solve, solution_to_dict, encode)"),
+            ("core tracked", "reference: the same for a tracked frame (Solver.solve with the last answer's dofs)"),
+            ("solve", "solve (one request)"), ("frame", "four limbs in one array message"),
+            ("tracked", "tracked solve (a track following a moving target)"),
+            ("6dof", "6-DOF solve (position and orientation, refined)"))
+    for name, label in rows:
+        lines.append(f"| {label} | {ws[name][0]:.3f} | {ws[name][1]:.3f} |")
+    return lines
+
+
+def ws_figures(ws: dict) -> list[str]:
+    lines = []
     default_echo, fast_echo = ws["echo default"][0], ws["echo fast"][0]
     for name, label, most in (("solve", "solve", WS_VS_DEFAULT_ECHO_MAX),
                               ("frame", "four limbs in one message", FRAME_VS_DEFAULT_ECHO_MAX)):
@@ -586,17 +604,32 @@ def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[s
                      f"{ws[name][0] / fast_echo:.2f} httptools + uvloop (target <= {TRACKED_VS_ECHO_MAX}: "
                      f"{verdict(ws[name][0] / fast_echo <= TRACKED_VS_ECHO_MAX)} against the faster); "
                      f"p99 / fast echo p99 {ws[name][1] / ws['echo fast'][1]:.2f}")
-    full, clip = batch[BATCH_FORMS[0][0]]["whole"][0], min(batch[form[0]]["whole"][0] for form in BATCH_FORMS[3:])
-    lines.append(f"- batch of 1,000 full Solutions, whole answer p50: {full:.2f} ms "
-                 f"(target <= {BATCH_WHOLE_MS_MAX:.0f}): {verdict(full <= BATCH_WHOLE_MS_MAX)}")
-    lines.append(f"- a 100,000-target clip, dofs only, whole answer p50 (the faster form): {clip:.0f} ms "
-                 f"(target <= {CLIP_WHOLE_MS_MAX:.0f}): {verdict(clip <= CLIP_WHOLE_MS_MAX)}")
     return lines
 
 
 def machine_text() -> str:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return f"{os.cpu_count()} CPUs, load average {load:.2f} at start, Python {sys.version.split()[0]}"
+
+
+def ws_only(count: int, rounds: int, machine: str) -> list[str]:
+    """The WebSocket section alone: the service (once warmed up) and the two echo floors."""
+    with tempfile.TemporaryDirectory(prefix="iik-bench-") as work_dir:
+        work = Path(work_dir)
+        service = start_service(work)
+        echoes = {stack: start_floor(f"ws-floor-{stack}", "floor_ws_app", stack, work) for stack in FLOOR_STACKS}
+        processes = [service, *echoes.values()]
+        try:
+            for process in processes:
+                wait_listening(process)
+            # Without the HTTP section first, the background warm-up may still be running.
+            _wait_log(service, "warm-up done", 1)
+            ws = ws_rounds(echoes, service, count, rounds)
+        finally:
+            for process in processes:
+                process.stop()
+    return [f"# iik pose service benchmark, WebSocket only ({machine})", "", *ws_table(ws), "", "Figures:",
+            *ws_figures(ws)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -607,10 +640,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batches", type=int, default=50, help="batch requests timed")
     parser.add_argument("--quick", action="store_true", help="1 round, 2 s runs (a smoke test)")
     parser.add_argument("--start-only", action="store_true", help="only the start-up and memory figures")
+    parser.add_argument("--ws-only", action="store_true",
+                        help="only the WebSocket round trips (no start-up, HTTP or batch sections)")
     args = parser.parse_args(argv)
+    if args.start_only and args.ws_only:
+        parser.error("--start-only and --ws-only exclude each other; give one")
     if args.quick:
         args.seconds, args.rounds, args.round_trips, args.batches = 2.0, 1, 1000, 15
     machine = machine_text()
+    if args.ws_only:
+        print("\n".join(ws_only(args.round_trips, args.rounds, machine)))
+        return 0
     with tempfile.TemporaryDirectory(prefix="iik-bench-") as work_dir:
         work = Path(work_dir)
         # First, alone: the start-up times are what a user waits, not what a busy machine adds.

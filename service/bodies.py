@@ -149,13 +149,22 @@ def _plain_solve(data) -> PlainSolve | None:
     """
     if type(data) is not dict or len(data) != 1:
         return None
-    target = data.get("target")
-    if type(target) is not list or len(target) != 3:
-        return None
-    for v in target:
-        if type(v) is not float and type(v) is not int or abs(v) > MAX_MAGNITUDE or not math.isfinite(v):
-            return None
-    return PlainSolve([float(v) for v in target])
+    return plain_solve(data.get("target"))
+
+
+def plain_solve(target) -> PlainSolve | None:
+    """``{"target": target}`` checked by hand: the PlainSolve, or ``None`` when ``target`` is
+    not a list of 3 finite JSON numbers within MAX_MAGNITUDE (pydantic then words the error).
+    Also what a WebSocket track's plain frame is checked with (see ``routes/stream.py``)."""
+    if type(target) is list and len(target) == 3:
+        x, y, z = target
+        # Three floats, the parser's usual output: the bounds compare also refuses NaN and
+        # infinities, and the parsed list is the target (no other code holds it).
+        if (type(x) is float and type(y) is float and type(z) is float and -MAX_MAGNITUDE <= x <= MAX_MAGNITUDE
+                and -MAX_MAGNITUDE <= y <= MAX_MAGNITUDE and -MAX_MAGNITUDE <= z <= MAX_MAGNITUDE):
+            return PlainSolve(target)
+    values = _numbers(target, 3)
+    return None if values is None else PlainSolve(values)
 
 
 class CheckedSolve(PlainSolve):

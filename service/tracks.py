@@ -32,11 +32,15 @@ def parse_track(fields: dict) -> tuple[str, bool] | None:
         if reset is not None:
             raise _invalid("reset", "only applies to a request naming a track")
         return None
-    if type(name) is not str or not TRACK_NAME.fullmatch(name):
+    if type(name) is not str or not valid_track_name(name):
         raise _invalid("track", f"must be a name of 1 to 64 letters, digits or _ . : -, got {describe(name)}")
     if reset is not None and type(reset) is not bool:
         raise _invalid("reset", f"must be true or false, got {describe(reset)}")
     return name, bool(reset)
+
+
+def valid_track_name(name: str) -> bool:
+    return TRACK_NAME.fullmatch(name) is not None
 
 
 class TrackTable:

@@ -26,18 +26,20 @@ from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect
 
 from .. import codec, compute, metrics
-from ..bodies import check_batch_size, decode, validate
+from ..bodies import check_batch_size, decode, plain_solve, validate
 from ..deps import OFFLOAD_BYTES, RegistryDep, SettingsDep
 from ..errors import ApiError, describe, unknown_model
 from ..registry import ModelRegistry
 from ..settings import Settings
-from ..tracks import TrackTable, parse_track
+from ..tracks import TrackTable, parse_track, valid_track_name
 from ..work import ClientGone, Ticket, submit, too_much_work
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("iik.service")
 
 _ENVELOPE = ("id", "op", "model")
+# A track's frame is always refined: its work is that of a refinement, whatever its request says.
+TRACKED_WORK = compute.DEFAULT_MAX_ITERATIONS
 # An id is echoed in its answer: one that could not be (nested past the encoder's depth), or
 # that would make every answer huge, is refused (the answer's id is then null).
 MAX_ID_CHARACTERS = 256
@@ -138,6 +140,9 @@ class Session:
 
     def prepare(self, item) -> Job:
         """Validate one request object; problems become an error job with whatever id it has."""
+        job = self._plain_frame(item)
+        if job is not None:
+            return job
         if not isinstance(item, dict):
             return Job(None, error=ApiError(
                 422, "invalid_request", "a request must be a JSON object with id, op and model"))
@@ -166,9 +171,33 @@ class Session:
         work = compute.work_of(req)
         if track is not None:
             operation = self.tracks.frame(*track)
-            work = max(work, compute.DEFAULT_MAX_ITERATIONS)  # a track's frame is always refined
+            work = max(work, TRACKED_WORK)
         metrics.ws_request(op, model_id)
         return Job(request_id, operation, entry, req, work)
+
+    def _plain_frame(self, item) -> Job | None:
+        """A rig's every frame, exactly ``{"id", "op": "solve", "model", "target": [x, y, z],
+        "track"}`` (any order) with an int or short string id, a served model, a valid track name
+        and a plain target, checked by hand: the job :meth:`prepare` would build for it.
+
+        ``None`` for anything else (another key, ``reset``, a bad or missing value): the
+        general path then answers it, its errors worded as ever. Skipping the generic checks
+        and the copy of the request's fields is a measurable share of a tracked round trip.
+        """
+        if type(item) is not dict or len(item) != 5:
+            return None
+        request_id, model_id, name = item.get("id"), item.get("model"), item.get("track")
+        if (item.get("op") != "solve" or type(model_id) is not str or type(name) is not str
+                or type(request_id) is not int and (type(request_id) is not str or len(request_id) > MAX_ID_CHARACTERS)):
+            return None
+        entry = self.registry.get(model_id)
+        if entry is None or not valid_track_name(name):
+            return None
+        req = plain_solve(item.get("target"))  # with the other four keys present, the fifth is this one or none
+        if req is None:
+            return None
+        metrics.ws_request("solve", model_id)
+        return Job(request_id, self.tracks.frame(name, False), entry, req, max(compute.work_of(req), TRACKED_WORK))
 
     async def _answer_all(self, jobs: list[Job]) -> bytes:
         """The array's answers, encoded (on the heavy-work threads, with the computing, when heavy)."""
@@ -226,8 +255,18 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
                 return
             started = time.perf_counter()
             text = _text_of(message)
-            reply = await _reply(session, text) if text is not None else _error(
-                None, ApiError(422, "invalid_message", "binary frames must hold UTF-8 JSON text"))
+            if text is None:
+                reply = _error(None, ApiError(422, "invalid_message", "binary frames must hold UTF-8 JSON text"))
+            else:
+                # Inline rather than in a helper coroutine: one frame less on every message.
+                try:
+                    reply = await session.reply(text)
+                except (ClientGone, asyncio.CancelledError):
+                    raise
+                except Exception:  # a bug answers an internal error and keeps the connection
+                    log.exception("internal error answering a stream message")
+                    reply = _error(None, ApiError(
+                        500, "internal_error", "the service failed to answer; the error has been logged"))
             metrics.WS_MESSAGES.inc()
             metrics.WS_SECONDS.observe(time.perf_counter() - started)
             if len(session.tracks) != tracks:
@@ -241,17 +280,6 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
         metrics.TRACKS.dec(tracks)
         if session.incoming is not None:
             session.incoming.cancel()
-
-
-async def _reply(session: Session, text: str) -> bytes:
-    """The session's reply; a bug answers an internal error and keeps the connection."""
-    try:
-        return await session.reply(text)
-    except (ClientGone, asyncio.CancelledError):
-        raise
-    except Exception:
-        log.exception("internal error answering a stream message")
-        return _error(None, ApiError(500, "internal_error", "the service failed to answer; the error has been logged"))
 
 
 def _text_of(message: dict) -> str | None:
