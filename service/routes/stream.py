@@ -267,8 +267,7 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
                     log.exception("internal error answering a stream message")
                     reply = _error(None, ApiError(
                         500, "internal_error", "the service failed to answer; the error has been logged"))
-            metrics.WS_MESSAGES.inc()
-            metrics.WS_SECONDS.observe(time.perf_counter() - started)
+            metrics.ws_message(time.perf_counter() - started)
             if len(session.tracks) != tracks:
                 metrics.TRACKS.inc(len(session.tracks) - tracks)
                 tracks = len(session.tracks)
