@@ -24,7 +24,14 @@ import threading
 import time
 from bisect import bisect_left
 
-from prometheus_client import CONTENT_TYPE_LATEST, REGISTRY, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    REGISTRY,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
 from prometheus_client import metrics as _client_metrics
 from prometheus_client.metrics_core import Metric
 from prometheus_client.utils import INF, floatToGoString
