@@ -718,7 +718,7 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
     dof = q.shape[0]
     n = offsets.shape[0]
     rows = 10 if hint_weight > 0.0 else (6 if weight > 0.0 else 3)
-    jac, gram, system, e, e_new, tangent, tangent_new, trial, gradient, step, y = work
+    jac, gram, system, e, e_new, tangent, tangent_new, trial, gradient, step, y, jw, metric = work
     root_weight = np.sqrt(weight)
     hint_root_weight = np.sqrt(hint_weight)
     tangent[:] = 0.0
@@ -774,12 +774,20 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
             if (q[c] <= lo[c] + 1e-9 and g < 0) or (q[c] >= hi[c] - 1e-9 and g > 0):
                 for r in range(rows):  # a DOF pressed against its bound does not move
                     jac[r, c] = 0.0
-        # J Jᵀ over the free DOFs, by hand: for these sizes a BLAS call costs more than the sums.
+        if metric[0] > 0.0:  # steps of least joint rotation: J W Jᵀ, and the step W Jᵀ y
+            _metric_columns(jac, jw, u, starts, q, lo, hi, gradient, rows, metric[0])
+            trace = 0.0
+            for c in range(dof):
+                for r in range(rows):
+                    trace += jw[r, c] * jac[r, c]
+        else:
+            jw[:rows] = jac[:rows]
+        # J W Jᵀ over the free DOFs, by hand: for these sizes a BLAS call costs more than the sums.
         for a in range(rows):
             for b in range(a, rows):
                 v = 0.0
                 for c in range(dof):
-                    v += jac[a, c] * jac[b, c]
+                    v += jw[a, c] * jac[b, c]
                 gram[a, b] = v
                 gram[b, a] = v
         damping = max(trace / dof, 1e-300)
@@ -795,7 +803,7 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
             for c in range(dof):
                 v = 0.0
                 for r in range(rows):
-                    v += jac[r, c] * y[r]
+                    v += jw[r, c] * y[r]
                 step[c] = v
                 biggest = max(biggest, abs(v))
             shrink = MAX_STEP_DEG / biggest if biggest > MAX_STEP_DEG else 1.0
@@ -821,10 +829,67 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
 
 
 @numba.njit(cache=True, nogil=True)
-def _dls_work(dof):
-    """Scratch arrays of :func:`_dls_phase` for a limb of ``dof`` DOFs."""
+def _dls_work(dof, metric):
+    """Scratch arrays of :func:`_dls_phase` for a limb of ``dof`` DOFs (``metric``: see
+    :func:`_metric_columns`; 0 for steps of least squared channel change)."""
     return (np.zeros((10, dof)), np.zeros((10, 10)), np.zeros((10, 10)), np.zeros(10), np.zeros(10), np.zeros(3),
-            np.zeros(3), np.zeros(dof), np.zeros(dof), np.zeros(dof), np.zeros(10))
+            np.zeros(3), np.zeros(dof), np.zeros(dof), np.zeros(dof), np.zeros(10), np.zeros((10, dof)),
+            np.full(1, metric))
+
+
+@numba.njit(cache=True, nogil=True)
+def _metric_columns(jac, jw, u, starts, q, lo, hi, gradient, rows, eps):
+    """``jw ← J W``, W block-diagonal: per joint the inverse of ``EᵀE + eps·I``, E the
+    limb-space axes of its free channels (``u``). The damped step ``W Jᵀ (J W Jᵀ + μI)⁻¹ e``
+    then changes each joint by the least actual rotation (``‖E Δq‖``, what the eye sees)
+    rather than the least sum of squared Euler channels: two channels whose axes nearly align
+    would otherwise each be paid for, and a turn of two channels that cancel be counted large.
+    ``eps`` keeps W bounded where the axes align exactly (gimbal lock). A channel held on its
+    bound is left out of its joint's block. A block (a BVH joint's one to three rotations) is
+    inverted in closed form, in scalars: this runs every iteration."""
+    for j in range(starts.shape[0] - 1):
+        a0, k = starts[j], starts[j + 1] - starts[j]
+        if k == 0:
+            continue
+        if k > 3:  # not a BVH joint's rotations: the Euclidean metric
+            for c in range(a0, a0 + k):
+                for r in range(rows):
+                    jw[r, c] = jac[r, c]
+            continue
+        # The block padded to 3×3 with identity (absent or held channels), as scalars.
+        f0 = not _pressed(q, lo, hi, gradient, a0)
+        f1 = k > 1 and not _pressed(q, lo, hi, gradient, a0 + 1)
+        f2 = k > 2 and not _pressed(q, lo, hi, gradient, a0 + 2)
+        c1, c2 = min(a0 + 1, a0 + k - 1), min(a0 + 2, a0 + k - 1)
+        m00 = 1.0 + eps if f0 else 1.0
+        m11 = 1.0 + eps if f1 else 1.0
+        m22 = 1.0 + eps if f2 else 1.0
+        m01 = _axis_dot(u, a0, c1) if f0 and f1 else 0.0
+        m02 = _axis_dot(u, a0, c2) if f0 and f2 else 0.0
+        m12 = _axis_dot(u, c1, c2) if f1 and f2 else 0.0
+        i00, i01, i02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
+        i11, i12, i22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
+        det = m00 * i00 + m01 * i01 + m02 * i02
+        for r in range(rows):
+            j0 = jac[r, a0]
+            j1 = jac[r, c1] if k > 1 else 0.0
+            j2 = jac[r, c2] if k > 2 else 0.0
+            jw[r, a0] = (j0 * i00 + j1 * i01 + j2 * i02) / det
+            if k > 1:
+                jw[r, c1] = (j0 * i01 + j1 * i11 + j2 * i12) / det
+            if k > 2:
+                jw[r, c2] = (j0 * i02 + j1 * i12 + j2 * i22) / det
+
+
+@numba.njit(cache=True, nogil=True)
+def _axis_dot(u, a, b):
+    return u[a, 0] * u[b, 0] + u[a, 1] * u[b, 1] + u[a, 2] * u[b, 2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _pressed(q, lo, hi, gradient, c):
+    """Whether DOF ``c`` sits on a bound and the step would push it further out."""
+    return (q[c] <= lo[c] + 1e-9 and gradient[c] < 0) or (q[c] >= hi[c] - 1e-9 and gradient[c] > 0)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -863,14 +928,14 @@ def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, h
 
 
 @numba.njit(cache=True, nogil=True)
-def _dls_scratch(starts, dof):
+def _dls_scratch(starts, dof, metric=0.0):
     """What :func:`_refine_dls_in` works in: each DOF's joint, the channel axes and the
     :func:`_dls_work` arrays (a caller refining several times per call allocates them once)."""
     joint_of = np.empty(dof, dtype=np.int64)
     for j in range(starts.shape[0] - 1):
         for c in range(starts[j], starts[j + 1]):
             joint_of[c] = j
-    return joint_of, np.empty((dof, 3)), _dls_work(dof)
+    return joint_of, np.empty((dof, 3)), _dls_work(dof, metric)
 
 
 @numba.njit(cache=True, nogil=True)

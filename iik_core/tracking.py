@@ -8,11 +8,17 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
 1. **Re-seed on a jump.** When the target lies farther than ``TELEPORT`` limb lengths from the
    previous answer's end effector (a teleport, a tracker coming back), the frame gets the
    stateless answer: crawling toward it from a posture that no longer applies would be worse.
-2. **The natural goal.** The neuron with the least combined cost (end-effector distance, the
-   orientation and hint when given, and ``CONTINUITY`` × the squared posture distance to the
-   previous answer in units of the map radius), refined exactly onto the target (and
-   orientation) by damped least squares. Continuity makes the goal itself stay on one family of
-   postures while that family still serves.
+2. **The natural goal.** The ``BLEND`` neurons of least cost for the target (end-effector
+   distance, plus the orientation and hint when given), each weighted by ``(1 - cost / cost of
+   the next one)²`` and averaged DOF by DOF, then refined exactly onto the target (and
+   orientation) by damped least squares. A blend of the nearest neurons estimates the posture a
+   target comes from better than any one of them does (k-nearest-neighbour regression: on the
+   CMU leg's held-out clip, each frame alone, the blend of the 16 nearest refined puts the
+   inner joints 5.0 % of the limb from the capture's, the nearest neuron refined 6.1 %). Since a
+   neuron enters and leaves the blend with a weight of zero, the goal moves continuously with
+   the target instead of jumping between neurons. The previous answer plays no part in the
+   goal: a goal held near it would hold on to a family of postures after the family stops
+   fitting the motion; continuity is step 3's job.
 3. **A rate-limited step toward it.** From the previous answer, every DOF moves a share
    ``PULL`` of the way to the goal, but by no more than its rate cap: the training motion's
    99th-percentile change per frame (:class:`~iik_core.model.MotionRates`), scaled by how far
@@ -23,7 +29,9 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    DOF table. It moves every DOF at once by the smallest step that reaches the target, so a
    correction is spread over the chain rather than taken at the last joint, and near a straight
    knee (a singular posture) the damping keeps a small move of the target a small move of the
-   limb.
+   limb. "Smallest" is measured as each joint's actual rotation (``ROTATION_METRIC``, see
+   :func:`~iik_core.refine._metric_columns`), not as the sum of its squared Euler channels,
+   which would count one turn twice where two channels' axes nearly align.
 
 5. **Walled off.** When the table keeps the stepped posture from the target (a straight knee
    stuck on its bound that must fold, say), the frame is solved from starts ever farther along
@@ -55,7 +63,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numba
 import numpy as np
 
-from .costs import least_cost
+from .costs import goal_costs
 from .refine import (
     HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _distance, _forward, _frame_quaternion, _prepare,
     _quaternions, _dls_scratch, _refine_dls_in,
@@ -65,12 +73,13 @@ if TYPE_CHECKING:  # the solver imports this module
     from .solver import Goal, Solver
 
 TELEPORT = 0.4  # limb lengths between the previous end effector and the target
-CONTINUITY = 3.0  # weight of the posture distance to the previous answer in the goal's cost
 PULL = 0.25  # share of the way to the natural goal taken per frame, before the rate cap
 INNER_TRAVEL = 1.2  # an inner joint may travel this many times the target's travel in one frame
 REROUTE = 1.25  # ... and a frame counts as a re-route only when it asks for this many times more
 UNPIN = 0.2  # share of its range a DOF stuck on a bound is moved inward when the table walls a frame off
 RATE_FLOOR = 1.0  # the rate caps never fall below this many training frames' worth
+ROTATION_METRIC = 0.1  # > 0: steps of least joint rotation (the metric's regularisation); 0: of least channel change
+BLEND = 32  # neurons of least cost blended into the natural goal
 WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when the table walls a frame off
 
 
@@ -133,7 +142,8 @@ def _static(solver: "Solver") -> tuple:
     """The arrays and constants every frame of this solver's tracks passes (kept on the solver)."""
     kin, rates = solver.kinematics, solver.model.motion_rates
     fixed = np.array([*solver._cost_scales, rates.end_effector_step, rates.inner_step, solver.limb.limb_length,
-                      TELEPORT, CONTINUITY, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE, RATE_FLOOR])
+                      TELEPORT, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE, RATE_FLOOR, BLEND,
+                      ROTATION_METRIC])
     static = (kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi, *solver._scan_args,
               np.ascontiguousarray(rates.dof_step, dtype=np.float64), fixed, _WAY_OUT)
     solver.__dict__["_track_static"] = static
@@ -168,8 +178,8 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
     a jump (re-seed), else 0, the answer in the ``out_`` arrays."""
     position_scale, orientation_scale, hint_scale, radius = fixed[0], fixed[1], fixed[2], fixed[3]
     ee_step, inner_step, length = fixed[4], fixed[5], fixed[6]
-    teleport, continuity, pull, inner_travel, reroute, unpin = fixed[7], fixed[8], fixed[9], fixed[10], fixed[11], fixed[12]
-    orient_tolerance, rate_floor = fixed[13], fixed[14]
+    teleport, pull, inner_travel, reroute, unpin = fixed[7], fixed[8], fixed[9], fixed[10], fixed[11]
+    orient_tolerance, rate_floor, blend, metric = fixed[12], fixed[13], int(fixed[14]), fixed[15]
     w_o, dls_weight, w_h, hint_pull, tolerance = asked[0], asked[1], asked[2], asked[3], asked[4]
     max_iterations = int(asked[5])
     goal_q = asked[6:10].copy()
@@ -183,17 +193,18 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
     _forward(last, offsets, end_offset, axes, starts, before, parents)
     travel = np.sqrt(np.sum((target - before[n]) ** 2))
     goals = (offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance,
-             orient_tolerance, max_iterations, length, _dls_scratch(starts, last.shape[0]))  # every refinement's aim
+             orient_tolerance, max_iterations, length, _dls_scratch(starts, last.shape[0], metric))  # every refinement
     if travel > teleport * length:  # step 1
         return -1, 0, 1
 
     # step 2: the natural goal
-    neuron = least_cost(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, continuity,
-                        position_scale, orientation_scale, hint_scale, radius)
+    costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, 0.0, position_scale,
+                       orientation_scale, hint_scale, radius)
     natural = np.empty_like(last)
+    neuron = _blend(costs, weights, blend, natural)
     natural_positions = np.empty((n + 1, 3))
     natural_frame = np.empty((3, 3))
-    natural_error, used = _onto(goals, np.minimum(hi, np.maximum(lo, weights[neuron])), lo, hi, natural,
+    natural_error, used = _onto(goals, np.minimum(hi, np.maximum(lo, natural)), lo, hi, natural,
                                natural_positions, natural_frame)
     # step 3: a rate-limited step toward it
     scale = max(rate_floor, travel / ee_step)
@@ -227,14 +238,13 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
         if natural_error <= tolerance:
             _copy_answer(natural, natural_positions, natural_frame, out_dofs, out_positions, out_frame)
             return neuron, used, 0
-        fresh_neuron = least_cost(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, 0.0,
-                                  position_scale, orientation_scale, hint_scale, radius)
-        tried, more = _onto(goals, np.minimum(hi, np.maximum(lo, weights[fresh_neuron])), lo, hi, trial, trial_positions,
+        # the least-cost neuron alone (the blend's first), as a stateless answer starts
+        tried, more = _onto(goals, np.minimum(hi, np.maximum(lo, weights[neuron])), lo, hi, trial, trial_positions,
                            trial_frame)
         used += more
         if tried <= tolerance:
             _copy_answer(trial, trial_positions, trial_frame, out_dofs, out_positions, out_frame)
-            return fresh_neuron, used, 0
+            return neuron, used, 0
     # step 6: a re-route against a bound spread over frames
     if n >= 2 and _at_bound(out_dofs, lo, hi):
         limit = max(inner_step, inner_travel * travel)
@@ -260,6 +270,41 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
             error, more = _onto(goals, kept, frozen_lo, frozen_hi, out_dofs, out_positions, out_frame)
             used += more
     return neuron, used, 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _blend(costs, weights, k, out):
+    """The blend of the ``k`` neurons of least cost into ``out``, each weighted by
+    ``(1 - cost / cost of the (k+1)-th)²``: a neuron enters and leaves the blend with a weight
+    of zero, so the blend moves continuously with the target. Returns the least-cost neuron."""
+    n = costs.shape[0]
+    k = min(k, n - 1)
+    best = np.empty(k + 1, dtype=np.int64)
+    count = 0
+    for i in range(n):  # the k+1 least, kept sorted by insertion
+        c = costs[i]
+        if count == k + 1 and c >= costs[best[k]]:
+            continue
+        j = min(count, k)
+        while j > 0 and costs[best[j - 1]] > c:
+            if j <= k:
+                best[j] = best[j - 1]
+            j -= 1
+        best[j] = i
+        count = min(count + 1, k + 1)
+    edge = max(costs[best[k]], 1e-300)
+    out[:] = 0.0
+    total = 0.0
+    for a in range(k):
+        w = (1.0 - costs[best[a]] / edge) ** 2
+        total += w
+        for c in range(out.shape[0]):
+            out[c] += w * weights[best[a], c]
+    if total <= 0.0:
+        out[:] = weights[best[0]]
+    else:
+        out /= total
+    return best[0]
 
 
 @numba.njit(cache=True, nogil=True)

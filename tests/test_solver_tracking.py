@@ -159,9 +159,13 @@ def test_near_a_straight_knee_a_small_move_is_a_small_change(cmu_solver, cmu_mod
 
 def test_a_correction_is_spread_over_the_chain(cmu_solver, cmu_model, clip):
     """Moving the target by 1 % of the limb: the tracked answer turns its most-turned joint less
-    than the ankle alone would have to turn to make the same correction."""
+    than the ankle alone would have to turn to make the same correction. The track has followed
+    the clip for a while first, so that its answer is settled near the natural goal and the
+    frame's change is the correction rather than a step toward that goal."""
     kin, length = cmu_solver.kinematics, cmu_model.limb.limb_length
-    posture = cmu_solver.solve(clip.targets[500], refine=True).dofs
+    posture = cmu_solver.solve(clip.targets[480], refine=True).dofs
+    for target in clip.targets[481:501]:
+        posture = cmu_solver.solve(target, previous=posture).dofs
     points = forward_positions(kin, posture)
     foot = points[-1] - points[-2]
     sideways = np.cross(foot, [0.0, 1.0, 0.0])  # a move the ankle alone can make: across the foot
