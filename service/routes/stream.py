@@ -40,6 +40,7 @@ log = logging.getLogger("iik.service")
 _ENVELOPE = ("id", "op", "model")
 # A track's frame is always refined: its work is that of a refinement, whatever its request says.
 TRACKED_WORK = compute.DEFAULT_MAX_ITERATIONS
+_, SOLVE = compute.OPERATIONS["solve"]  # what the general path answers an untracked solve with
 # An id is echoed in its answer: one that could not be (nested past the encoder's depth), or
 # that would make every answer huge, is refused (the answer's id is then null).
 MAX_ID_CHARACTERS = 256
@@ -176,27 +177,33 @@ class Session:
         return Job(request_id, operation, entry, req, work)
 
     def _plain_frame(self, item) -> Job | None:
-        """A rig's every frame, exactly ``{"id", "op": "solve", "model", "target": [x, y, z],
-        "track"}`` (any order) with an int or short string id, a served model, a valid track name
-        and a plain target, checked by hand: the job :meth:`prepare` would build for it.
+        """A rig's every frame, exactly ``{"id", "op": "solve", "model", "target": [x, y, z]}``
+        plus, for a tracked one, ``"track"`` (keys in any order), with an int or short string id,
+        a served model, a valid track name and a plain target, checked by hand: the job
+        :meth:`prepare` would build for it.
 
         ``None`` for anything else (another key, ``reset``, a bad or missing value): the
         general path then answers it, its errors worded as ever. Skipping the generic checks
         and the copy of the request's fields is a measurable share of a tracked round trip.
         """
-        if type(item) is not dict or len(item) != 5:
+        if type(item) is not dict or not 4 <= len(item) <= 5:
             return None
         request_id, model_id, name = item.get("id"), item.get("model"), item.get("track")
-        if (item.get("op") != "solve" or type(model_id) is not str or type(name) is not str
+        if (item.get("op") != "solve" or type(model_id) is not str
                 or type(request_id) is not int and (type(request_id) is not str or len(request_id) > MAX_ID_CHARACTERS)):
             return None
-        entry = self.registry.get(model_id)
-        if entry is None or not valid_track_name(name):
+        tracked = len(item) == 5  # the fifth key must then be the track
+        if not tracked and name is not None or tracked and (type(name) is not str or not valid_track_name(name)):
             return None
-        req = plain_solve(item.get("target"))  # with the other four keys present, the fifth is this one or none
+        entry = self.registry.get(model_id)
+        if entry is None:
+            return None
+        req = plain_solve(item.get("target"))  # with the other keys present, the last is this one or none
         if req is None:
             return None
         metrics.ws_request("solve", model_id)
+        if not tracked:
+            return Job(request_id, SOLVE, entry, req, compute.work_of(req))
         return Job(request_id, self.tracks.frame(name, False), entry, req, max(compute.work_of(req), TRACKED_WORK))
 
     async def _answer_all(self, jobs: list[Job]) -> bytes:

@@ -1,14 +1,15 @@
-"""The stream's plain tracked frame, ``{"id", "op": "solve", "model", "target": [x, y, z],
-"track"}`` and nothing else, is checked by hand (``Session._plain_frame``): it must answer
-exactly what the general path answers, and every other message must still take the general
-path and get the answer it always got.
+"""The stream's plain frame, ``{"id", "op": "solve", "model", "target": [x, y, z]}`` plus,
+when tracked, ``"track"``, and nothing else, is checked by hand (``Session._plain_frame``): it
+must answer exactly what the general path answers, and every other message must still take the
+general path and get the answer it always got.
 
 Over the running server, each frame of a real motion (the end effector of 131_03's frames,
 through ``iik_core``'s forward kinematics) is sent on one connection in the plain form and on
 others in forms that answer the same but take the general path (``"refine": true``,
-``"reset": false``, ``"hint_weight": 1.0``, the last answer's dofs as ``previous``); the
-answers must be equal, float for float. The unusual variants' answers are written out below as
-the server gave them before the hand-checked path existed.
+``"reset": false``, ``"hint_weight": 1.0``, the last answer's dofs as ``previous``; untracked,
+``"refine": false``, ``"hint_weight": 1.0``, a null track); the answers must be equal, float
+for float. The unusual variants' answers are written out below as the server gave them before
+the hand-checked path existed.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import pytest
 from websockets.sync.client import connect
 
 from iik_core.bvh import read_bvh
+from service import compute
 from service.registry import ModelRegistry
 from service.routes.stream import Session
 from service.settings import Settings
@@ -35,6 +37,11 @@ GENERAL_FORMS = {
     "refine false": {"refine": False},
     "reset false": {"reset": False},
     "hint_weight at its default": {"hint_weight": 1.0},
+}
+UNTRACKED_FORMS = {
+    "refine false": {"refine": False},
+    "hint_weight at its default": {"hint_weight": 1.0},
+    "a null track": {"track": None},
 }
 TARGET = [1.6, -14.1, 2.1]
 
@@ -108,6 +115,21 @@ def test_plain_frames_answer_as_the_general_path_frame_by_frame(server, paths, m
             with_previous = frame if last is None else {**frame, "previous": last}
             assert exchange(given, with_previous) == expected, f"frame {i}, previous given"
             last = expected["result"]["dofs"]
+
+
+@pytest.mark.parametrize("model_id", [LEG, ARM])
+def test_untracked_plain_frames_answer_as_the_general_path(server, paths, model_id):
+    targets = [*paths[model_id][::5], [400.0, 0.0, 0.0]]  # the last far out of reach: a warning
+    with ExitStack() as sockets:
+        fast = sockets.enter_context(open_ws(server))
+        others = {name: sockets.enter_context(open_ws(server)) for name in UNTRACKED_FORMS}
+        for i, target in enumerate(targets):
+            frame = {"id": i, "op": "solve", "model": model_id, "target": [float(v) for v in target]}
+            expected = exchange(fast, frame)
+            assert "result" in expected and expected["result"]["tracked"] is False, expected
+            assert ("warnings" in expected["result"]) is (i == len(targets) - 1)
+            for name, extra in UNTRACKED_FORMS.items():
+                assert exchange(others[name], {**frame, **extra}) == expected, f"target {i}, {name}"
 
 
 def test_integer_targets_and_any_key_order_answer_as_floats(server, paths):
@@ -235,6 +257,13 @@ VARIANTS = [
 ]
 
 
+# The same variants without the track: the same answers, but for the two about tracks.
+UNTRACKED_VARIANTS = [
+    (f"untracked, {label}", text.replace(', "track": "foot"', ""), expected) for label, text, expected in VARIANTS
+    if ', "track": "foot"' in text and label not in ("reset not a boolean", "op refine with a track")
+]
+
+
 @pytest.fixture(scope="module")
 def tracked_socket(server):
     """A connection whose track "foot" has moved on a few frames."""
@@ -244,7 +273,8 @@ def tracked_socket(server):
         yield socket
 
 
-@pytest.mark.parametrize("text, expected", [v[1:] for v in VARIANTS], ids=[v[0] for v in VARIANTS])
+@pytest.mark.parametrize("text, expected", [v[1:] for v in VARIANTS + UNTRACKED_VARIANTS],
+                         ids=[v[0] for v in VARIANTS + UNTRACKED_VARIANTS])
 def test_unusual_variants_get_their_error_answers(tracked_socket, text, expected):
     assert exchange(tracked_socket, text) == expected
 
@@ -273,15 +303,20 @@ def session() -> Session:
     return Session(ModelRegistry.load(SHIPPED, announce=False), Settings(models_dir=SHIPPED))
 
 
-def test_only_the_plain_tracked_frame_takes_the_hand_checked_path(session):
+def test_only_the_plain_frames_take_the_hand_checked_path(session):
     frame = json.loads(message())
-    assert session._plain_frame(frame) is not None
-    assert session._plain_frame({**frame, "id": "a-name"}) is not None
-    assert session._plain_frame({**frame, "target": [1, -14, 2]}) is not None
+    untracked = {k: v for k, v in frame.items() if k != "track"}
+    for plain_frame in (frame, untracked):
+        assert session._plain_frame(plain_frame) is not None
+        assert session._plain_frame({**plain_frame, "id": "a-name"}) is not None
+        assert session._plain_frame({**plain_frame, "target": [1, -14, 2]}) is not None
+        assert session._plain_frame({**plain_frame, "previous": [0.0] * 9}) is None
+    assert session._plain_frame(untracked).operation is compute.solve
     for extra in GENERAL_FORMS.values():
         assert session._plain_frame({**frame, **extra}) is None
-    assert session._plain_frame({**frame, "previous": [0.0] * 9}) is None
-    for _, text, _ in VARIANTS:  # Python's parser reads NaN, Infinity and 1e400 (as inf): refused too
+    for extra in UNTRACKED_FORMS.values():
+        assert session._plain_frame({**untracked, **extra}) is None
+    for _, text, _ in VARIANTS + UNTRACKED_VARIANTS:  # Python's parser reads NaN, Infinity and 1e400: refused too
         assert session._plain_frame(json.loads(text)) is None, text[:80]
     assert session._plain_frame({**frame, "model": "cmu/nope"}) is None
     assert session._plain_frame({**frame, "id": 7.0}) is None
