@@ -75,7 +75,7 @@ if TYPE_CHECKING:  # the solver imports this module
 TELEPORT = 0.4  # limb lengths between the previous end effector and the target
 PULL = 0.25  # share of the way to the natural goal taken per frame, before the rate cap
 INNER_TRAVEL = 1.2  # an inner joint may travel this many times the target's travel in one frame
-REROUTE = 1.25  # ... and a frame counts as a re-route only when it asks for this many times more
+REROUTE = 2.0  # ... and a frame counts as a re-route only when it asks for this many times more
 UNPIN = 0.2  # share of its range a DOF stuck on a bound is moved inward when the table walls a frame off
 RATE_FLOOR = 1.0  # the rate caps never fall below this many training frames' worth
 ROTATION_METRIC = 0.1  # > 0: steps of least joint rotation (the metric's regularisation); 0: of least channel change
