@@ -61,16 +61,12 @@ class StreamCounter:
     def inc(self, labels: tuple = ()) -> None:
         _LOCK.acquire()  # not ``with``: on this path its protocol costs more than the count
         try:
-            self.add(labels)
+            found = self.values.get(labels)
+            if found is None:
+                found = self.values[labels] = [0.0, time.time()]
+            found[0] += 1.0
         finally:
             _LOCK.release()
-
-    def add(self, labels: tuple) -> None:
-        """:meth:`inc` with the lock held."""
-        found = self.values.get(labels)
-        if found is None:
-            found = self.values[labels] = [0.0, time.time()]
-        found[0] += 1.0
 
     def collect(self):
         family = Metric(self.name, self.documentation, "counter")
@@ -99,14 +95,10 @@ class StreamHistogram:
     def observe(self, amount: float) -> None:
         _LOCK.acquire()
         try:
-            self.add(amount)
+            self.counts[bisect_left(self.bounds, amount)] += 1  # the first bound >= amount, as the client's
+            self.sum += amount
         finally:
             _LOCK.release()
-
-    def add(self, amount: float) -> None:
-        """:meth:`observe` with the lock held."""
-        self.counts[bisect_left(self.bounds, amount)] += 1  # the first bound >= amount, as the client's
-        self.sum += amount
 
     def collect(self):
         family = Metric(self.name, self.documentation, "histogram")
@@ -157,12 +149,8 @@ def ws_request(op: str, model: str) -> None:
 
 def ws_message(seconds: float) -> None:
     """One WebSocket message answered in ``seconds``."""
-    _LOCK.acquire()
-    try:
-        WS_MESSAGES.add(())
-        WS_SECONDS.add(seconds)
-    finally:
-        _LOCK.release()
+    WS_MESSAGES.inc()
+    WS_SECONDS.observe(seconds)
 
 
 def ws_error(code: str) -> None:

@@ -50,6 +50,9 @@ class TrackTable:
     def __init__(self, limit: int = MAX_TRACKS) -> None:
         self.limit = limit
         self._last: dict[tuple[str, str], np.ndarray] = {}
+        # Per track held, the operation answering its next frame (no reset): one per track, so
+        # a rig's every frame needs neither a new object nor its name checked again.
+        self._next: dict[tuple[str, str], TrackedSolve] = {}
 
     def __len__(self) -> int:
         return len(self._last)
@@ -57,6 +60,11 @@ class TrackTable:
     def frame(self, name: str, reset: bool) -> "TrackedSolve":
         """The operation answering one frame of track ``name``."""
         return TrackedSolve(self, name, reset)
+
+    def next_frame(self, model_id: str, name: str) -> TrackedSolve | None:
+        """:meth:`frame` without reset for a track this table holds (its name was checked when
+        it started), else None."""
+        return self._next.get((model_id, name))
 
     def previous(self, key: tuple[str, str], reset: bool) -> np.ndarray | None:
         if key not in self._last and len(self._last) >= self.limit:
@@ -67,6 +75,8 @@ class TrackTable:
 
     def store(self, key: tuple[str, str], dofs: np.ndarray) -> None:
         self._last[key] = dofs
+        if key not in self._next:
+            self._next[key] = TrackedSolve(self, key[1], False)
 
 
 class TrackedSolve:

@@ -193,9 +193,18 @@ class Session:
         if (item.get("op") != "solve" or type(model_id) is not str
                 or type(request_id) is not int and (type(request_id) is not str or len(request_id) > MAX_ID_CHARACTERS)):
             return None
-        tracked = len(item) == 5  # the fifth key must then be the track
-        if not tracked and name is not None or tracked and (type(name) is not str or not valid_track_name(name)):
-            return None
+        if len(item) == 4:
+            if name is not None:
+                return None
+            operation, work = SOLVE, 1
+        else:  # the fifth key must be the track
+            if type(name) is not str:
+                return None
+            operation, work = self.tracks.next_frame(model_id, name), TRACKED_WORK
+            if operation is None:
+                if not valid_track_name(name):
+                    return None
+                operation = self.tracks.frame(name, False)
         entry = self.registry.get(model_id)
         if entry is None:
             return None
@@ -203,9 +212,7 @@ class Session:
         if req is None:
             return None
         metrics.ws_request("solve", model_id)
-        if not tracked:
-            return Job(request_id, SOLVE, entry, req, compute.work_of(req))
-        return Job(request_id, self.tracks.frame(name, False), entry, req, max(compute.work_of(req), TRACKED_WORK))
+        return Job(request_id, operation, entry, req, max(compute.work_of(req), work))
 
     async def _answer_all(self, jobs: list[Job]) -> bytes:
         """The array's answers, encoded (on the heavy-work threads, with the computing, when heavy)."""
@@ -276,9 +283,10 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
                     reply = _error(None, ApiError(
                         500, "internal_error", "the service failed to answer; the error has been logged"))
             metrics.ws_message(time.perf_counter() - started)
-            if len(session.tracks) != tracks:
-                metrics.TRACKS.inc(len(session.tracks) - tracks)
-                tracks = len(session.tracks)
+            held = len(session.tracks)
+            if held != tracks:
+                metrics.TRACKS.inc(held - tracks)
+                tracks = held
             await websocket.send({"type": "websocket.send", "text": reply.decode()})
     except (ClientGone, WebSocketDisconnect, OSError):
         return  # the client left while we were answering
