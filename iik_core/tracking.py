@@ -32,11 +32,11 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    limb. "Smallest" is measured as each joint's actual rotation (``ROTATION_METRIC``, see
    :func:`~iik_core.refine._metric_columns`), not as the sum of its squared Euler channels,
    which would count one turn twice where two channels' axes nearly align.
-
 5. **Walled off.** When the table keeps the stepped posture from the target (a straight knee
    stuck on its bound that must fold, say), the frame is solved from starts ever farther along
    the way to the natural goal (``WAY_OUT``) and takes the first that reaches, else the goal
-   itself, else the stateless answer: the smallest change that reaches.
+   itself, else the least-cost neuron refined (where a stateless answer starts): the smallest
+   change that reaches.
 6. **Re-routes spread over frames.** When a DOF sits on a bound of the table, reaching the next
    target can ask the other joints to re-route at once, and the knee or elbow then swings by
    several times the target's own travel. A frame whose inner joints would travel more than
