@@ -286,6 +286,26 @@ def assert_same():
 
 
 
+def _child_pids(pid: int) -> list[int]:
+    """The live (not zombie) processes whose parent is ``pid``, read from /proc."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue  # gone meanwhile
+            if int(fields[1]) == pid and fields[0] != "Z":
+                found.append(int(entry.name))
+    return found
+
+
+@pytest.fixture(scope="session")
+def child_pids():
+    """``child_pids(pid)``: the live child processes of ``pid`` (a server's workers)."""
+    return _child_pids
+
+
 @pytest.fixture
 def test_models_dir(tmp_path) -> Path:
     """A fresh copy of the test models directory (with the files that must be skipped)."""

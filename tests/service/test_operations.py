@@ -106,19 +106,6 @@ def test_sigterm_exits_0(test_models_dir, launch):
     assert "Finished server process" in started.log()
 
 
-def _children(pid: int) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                found.append(int(entry.name))
-    return found
-
-
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -127,13 +114,13 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def test_workers_exit_when_their_master_is_killed(test_models_dir, launch):
+def test_workers_exit_when_their_master_is_killed(test_models_dir, launch, child_pids):
     started = launch(test_models_dir, "--workers", "2")
     master = started.process.pid
     deadline = time.monotonic() + 120
     workers = []
     while time.monotonic() < deadline and len(workers) < 2:
-        workers = [pid for pid in _children(master) if _alive(pid)]
+        workers = child_pids(master)
         time.sleep(0.2)
     assert len(workers) >= 2, "the master did not start its two workers"
     started.process.kill()

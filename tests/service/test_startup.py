@@ -86,19 +86,6 @@ def rss_kib(pid: int) -> int:
     raise AssertionError(f"no VmRSS for {pid}")
 
 
-def children(pid: int) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid and fields[0] != "Z":
-                found.append(int(entry.name))
-    return found
-
-
 def cmdline(pid: int) -> str:
     return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
 
@@ -194,16 +181,16 @@ def test_a_server_with_a_warm_cache_is_ready_with_nothing_warming(test_models_di
 
 # --- lean workers ----------------------------------------------------------------------------
 
-def test_two_workers_answer_and_the_parent_loads_nothing(test_models_dir, launch):
+def test_two_workers_answer_and_the_parent_loads_nothing(test_models_dir, launch, child_pids):
     server = launch(test_models_dir, "--workers", "2")
     parent = server.process.pid
     port = int(server.url.rsplit(":", 1)[1])
     deadline = time.monotonic() + BOUND
     workers: list[int] = []
     while time.monotonic() < deadline and (len(workers) < 2 or server.log().count("model(s) ready from") < 2):
-        workers = [pid for pid in children(parent) if "spawn_main" in cmdline(pid)]
+        workers = [pid for pid in child_pids(parent) if "spawn_main" in cmdline(pid)]
         time.sleep(0.2)
-    assert len(workers) == 2, [cmdline(pid) for pid in children(parent)]
+    assert len(workers) == 2, [cmdline(pid) for pid in child_pids(parent)]
 
     # Both answer: each connection's accepted socket belongs to the worker that answered it.
     answered_by, held = set(), []
