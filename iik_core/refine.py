@@ -774,20 +774,20 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
             if (q[c] <= lo[c] + 1e-9 and g < 0) or (q[c] >= hi[c] - 1e-9 and g > 0):
                 for r in range(rows):  # a DOF pressed against its bound does not move
                     jac[r, c] = 0.0
+        weighted = jac  # W = I: steps of least squared channel change
         if metric[0] > 0.0:  # steps of least joint rotation: J W Jᵀ, and the step W Jᵀ y
             _metric_columns(jac, jw, u, starts, q, lo, hi, gradient, rows, metric[0])
+            weighted = jw
             trace = 0.0
             for c in range(dof):
                 for r in range(rows):
                     trace += jw[r, c] * jac[r, c]
-        else:
-            jw[:rows] = jac[:rows]
         # J W Jᵀ over the free DOFs, by hand: for these sizes a BLAS call costs more than the sums.
         for a in range(rows):
             for b in range(a, rows):
                 v = 0.0
                 for c in range(dof):
-                    v += jw[a, c] * jac[b, c]
+                    v += weighted[a, c] * jac[b, c]
                 gram[a, b] = v
                 gram[b, a] = v
         damping = max(trace / dof, 1e-300)
@@ -803,7 +803,7 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
             for c in range(dof):
                 v = 0.0
                 for r in range(rows):
-                    v += jw[r, c] * y[r]
+                    v += weighted[r, c] * y[r]
                 step[c] = v
                 biggest = max(biggest, abs(v))
             shrink = MAX_STEP_DEG / biggest if biggest > MAX_STEP_DEG else 1.0
