@@ -20,7 +20,8 @@ Measured:
 * WebSocket round trip (sequential, one message in flight): one solve vs the echo of the
   same message, plus the four limbs of one VR frame in one array message; a tracked solve (a
   ``track`` following a smoothly moving target, frame after frame) and a 6-DOF solve
-  (position and orientation, refined), each against the echo floor of the same run; for
+  (position and orientation, refined), each against the echo floor of the same run (and
+  against the fast echo measured just before and after it in its own round); for
   reference, a bare endpoint in the echo's process that parses, calls the core and encodes
   (what the answer costs without any of the service's code);
 * batches: 1,000 targets as full JSON Solutions, as ``dofs`` only and as ``.npy``; a clip of
@@ -373,6 +374,7 @@ def ws_rounds(echoes: dict[str, Process], service: Process, count: int, rounds: 
     tracked, six_dof = tracked_messages(), six_dof_message()
     runs: dict[str, list] = {"echo default": [], "echo fast": [], "core": [], "core tracked": [], "solve": [],
                              "frame": [], "tracked": [], "6dof": []}
+    paired: dict[str, list[float]] = {"tracked": [], "6dof": []}
     for _ in range(rounds):
         for name, echo in echoes.items():
             runs[f"echo {name}"].append(ws_round_trips(ws(echo, "/echo"), single, count))
@@ -382,7 +384,15 @@ def ws_rounds(echoes: dict[str, Process], service: Process, count: int, rounds: 
         runs["frame"].append(ws_round_trips(stream_url, frame, count // 2))
         runs["tracked"].append(ws_round_trips(stream_url, tracked, count))
         runs["6dof"].append(ws_round_trips(stream_url, six_dof, count // 2))
-    return {name: sorted(found)[len(found) // 2] for name, found in runs.items()}  # the median run by p50
+        # This shared machine's speed drifts within seconds: each round's ratio is taken against
+        # the fast echo measured just before and just after that round's service runs.
+        after = ws_round_trips(ws(echoes["fast"], "/echo"), single, count)
+        floor = 0.5 * (runs["echo fast"][-1][0] + after[0])
+        for name in paired:
+            paired[name].append(runs[name][-1][0] / floor)
+    out = {name: sorted(found)[len(found) // 2] for name, found in runs.items()}  # the median run by p50
+    out["paired"] = {name: sorted(ratios) for name, ratios in paired.items()}
+    return out
 
 
 # --- batch of 1,000 ----------------------------------------------------------------------------
@@ -600,9 +610,12 @@ def ws_figures(ws: dict) -> list[str]:
                  f"{1000 * (ws['solve'][0] - ws['core'][0]):.0f} µs at p50 for a solve, "
                  f"{1000 * (ws['tracked'][0] - ws['core tracked'][0]):.0f} µs for a tracked frame")
     for name, label in (("tracked", "tracked solve"), ("6dof", "6-DOF solve")):
+        paired = ws["paired"][name]
+        median = paired[len(paired) // 2]
         lines.append(f"- WebSocket {label} p50 / echo p50: {ws[name][0] / default_echo:.2f} default install, "
-                     f"{ws[name][0] / fast_echo:.2f} httptools + uvloop (target <= {TRACKED_VS_ECHO_MAX}: "
-                     f"{verdict(ws[name][0] / fast_echo <= TRACKED_VS_ECHO_MAX)} against the faster); "
+                     f"{ws[name][0] / fast_echo:.2f} httptools + uvloop (median runs); against the fast echo "
+                     f"of its own round, median of {len(paired)} rounds {median:.2f} (from {paired[0]:.2f} to "
+                     f"{paired[-1]:.2f}; target <= {TRACKED_VS_ECHO_MAX}: {verdict(median <= TRACKED_VS_ECHO_MAX)}); "
                      f"p99 / fast echo p99 {ws[name][1] / ws['echo fast'][1]:.2f}")
     return lines
 

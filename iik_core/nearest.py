@@ -53,6 +53,15 @@ class NearestIndex:
         d2, i = _nearest_batch(*self._arrays, targets)
         return np.sqrt(d2), self._order[i]
 
+    def query_k(self, target: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Distances and indices of the ``min(k, n)`` points nearest ``target``, nearest first."""
+        if k < 1:
+            raise ValueError("k must be at least 1")
+        k = min(int(k), self.n)
+        d2, found = np.empty(k), np.empty(k, dtype=np.int64)
+        k_nearest_in(*self._arrays, np.asarray(target, dtype=np.float64), d2, found)
+        return np.sqrt(d2), self._order[found]
+
     def query_radius(self, target: np.ndarray, radius: float) -> np.ndarray:
         """Indices of every point within ``radius`` of ``target`` (unordered)."""
         radius = float(radius)
@@ -118,6 +127,44 @@ def nearest_in(points, dim, split, left, right, start, end, t):
         nodes[top + 1], bounds[top + 1] = near, bound
         top += 2
     return best, best_i
+
+
+@numba.njit(cache=True, nogil=True)
+def k_nearest_in(points, dim, split, left, right, start, end, t, out_d2, out_index):
+    """The ``k = out_d2.shape[0]`` points nearest ``t`` (k at most the tree's size): their
+    squared distances and tree-order indices, nearest first, into ``out_d2``/``out_index``.
+    The points found so far are kept sorted by insertion; a node is pruned once its bound
+    reaches the k-th distance found. Ties keep the earlier point in tree order."""
+    k = out_d2.shape[0]
+    count = 0
+    nodes = np.empty(_STACK, dtype=np.int64)
+    bounds = np.empty(_STACK)
+    nodes[0], bounds[0], top = 0, 0.0, 1
+    while top > 0:
+        top -= 1
+        node, bound = nodes[top], bounds[top]
+        if count == k and bound >= out_d2[k - 1]:
+            continue
+        axis = dim[node]
+        if axis < 0:
+            for i in range(start[node], end[node]):
+                d = (points[i, 0] - t[0]) ** 2 + (points[i, 1] - t[1]) ** 2 + (points[i, 2] - t[2]) ** 2
+                if count == k and d >= out_d2[k - 1]:
+                    continue
+                j = count if count < k else k - 1
+                while j > 0 and out_d2[j - 1] > d:
+                    out_d2[j], out_index[j] = out_d2[j - 1], out_index[j - 1]
+                    j -= 1
+                out_d2[j], out_index[j] = d, i
+                if count < k:
+                    count += 1
+            continue
+        gap = t[axis] - split[node]
+        near, far = (left[node], right[node]) if gap < 0 else (right[node], left[node])
+        nodes[top], bounds[top] = far, max(bound, gap * gap)
+        nodes[top + 1], bounds[top + 1] = near, bound
+        top += 2
+    return count
 
 
 @numba.njit(cache=True, nogil=True)

@@ -729,6 +729,7 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
     lam = 1e-3
     per_degree = np.pi / 180.0
     iterations = 0
+    stall, slow = metric[1], 0
     while iterations < max_iterations:
         position_error = np.sqrt(_dot(e[:3], e[:3])) * scale
         met = position_error <= tolerance
@@ -820,6 +821,12 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
                 cost = new_cost
                 lam = max(lam / 3.0, 1e-9)
                 improved = gain > 1e-14 * max(cost, 1e-300) or gain > 1e-24
+                # The stall rule (when asked): steps that each gain less than a share ``stall``
+                # of the cost, three in a row, end the search: the target is out of reach and
+                # the steps only slide the limb along the postures nearest it.
+                slow = slow + 1 if stall > 0.0 and gain < stall * (cost + gain) else 0
+                if slow >= 3:
+                    improved = False
                 break
             lam *= 10.0
         if not improved:
@@ -829,12 +836,13 @@ def _dls_phase(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, hi
 
 
 @numba.njit(cache=True, nogil=True)
-def _dls_work(dof, metric):
+def _dls_work(dof, metric, stall):
     """Scratch arrays of :func:`_dls_phase` for a limb of ``dof`` DOFs (``metric``: see
-    :func:`_metric_columns`; 0 for steps of least squared channel change)."""
+    :func:`_metric_columns`, 0 for steps of least squared channel change; ``stall``: the stall
+    rule's share, 0 for none), the two settings last."""
     return (np.zeros((10, dof)), np.zeros((10, 10)), np.zeros((10, 10)), np.zeros(10), np.zeros(10), np.zeros(3),
             np.zeros(3), np.zeros(dof), np.zeros(dof), np.zeros(dof), np.zeros(10), np.zeros((10, dof)),
-            np.full(1, metric))
+            np.array([metric, stall]))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -928,14 +936,14 @@ def _refine_dls(offsets, end_offset, axes, starts, lo, hi, q, t, goal, weight, h
 
 
 @numba.njit(cache=True, nogil=True)
-def _dls_scratch(starts, dof, metric=0.0):
+def _dls_scratch(starts, dof, metric=0.0, stall=0.0):
     """What :func:`_refine_dls_in` works in: each DOF's joint, the channel axes and the
     :func:`_dls_work` arrays (a caller refining several times per call allocates them once)."""
     joint_of = np.empty(dof, dtype=np.int64)
     for j in range(starts.shape[0] - 1):
         for c in range(starts[j], starts[j + 1]):
             joint_of[c] = j
-    return joint_of, np.empty((dof, 3)), _dls_work(dof, metric)
+    return joint_of, np.empty((dof, 3)), _dls_work(dof, metric, stall)
 
 
 @numba.njit(cache=True, nogil=True)

@@ -58,7 +58,9 @@ _ZERO3 = np.zeros(3)
 _ZERO4 = np.zeros(4)
 
 
-@dataclass(frozen=True)
+# Not frozen: a frozen dataclass's __init__ sets each field through object.__setattr__, about
+# 2 µs for these eleven against 0.4 µs with slots, and an answer is built for every frame.
+@dataclass(slots=True)
 class Solution:
     dofs: np.ndarray  # (dof,)
     positions: np.ndarray  # (n_joints + 1, 3)

@@ -18,7 +18,9 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    neuron enters and leaves the blend with a weight of zero, the goal moves continuously with
    the target instead of jumping between neurons. The previous answer plays no part in the
    goal: a goal held near it would hold on to a family of postures after the family stops
-   fitting the motion; continuity is step 3's job.
+   fitting the motion; continuity is step 3's job. For a plain target the cost is the
+   end-effector distance alone, so the neurons come from the solver's KD-tree (a few leaves)
+   rather than from a scan of the whole map's costs (about 3 µs less a frame on a map of 1,043).
 3. **A rate-limited step toward it.** From the previous answer, every DOF moves a share
    ``PULL`` of the way to the goal, but by no more than its rate cap: the training motion's
    99th-percentile change per frame (:class:`~iik_core.model.MotionRates`), scaled by how far
@@ -36,7 +38,11 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    stuck on its bound that must fold, say), the frame is solved from starts ever farther along
    the way to the natural goal (``WAY_OUT``) and takes the first that reaches, else the goal
    itself, else the least-cost neuron refined (where a stateless answer starts): the smallest
-   change that reaches.
+   change that reaches. Where none reaches, the target lies beyond what the table lets the limb
+   reach, and each refinement's last steps only slide the limb along the postures nearest it:
+   every refinement of a tracked frame ends after three steps in a row that each gain less
+   than ``STALL`` of its cost. That halves the cost of such frames (CMU arm, 131_03's 43
+   frames out of reach: 166 → 68 µs median) and leaves their error as it was.
 6. **Re-routes spread over frames.** When a DOF sits on a bound of the table, reaching the next
    target can ask the other joints to re-route at once, and the knee or elbow then swings by
    several times the target's own travel. A frame whose inner joints would travel more than
@@ -64,6 +70,7 @@ import numba
 import numpy as np
 
 from .costs import goal_costs
+from .nearest import k_nearest_in
 from .refine import (
     HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _distance, _forward, _frame_quaternion, _prepare,
     _quaternions, _dls_scratch, _refine_dls_in,
@@ -80,6 +87,7 @@ UNPIN = 0.2  # share of its range a DOF stuck on a bound is moved inward when th
 RATE_FLOOR = 1.0  # the rate caps never fall below this many training frames' worth
 ROTATION_METRIC = 0.1  # > 0: steps of least joint rotation (the metric's regularisation); 0: of least channel change
 BLEND = 32  # neurons of least cost blended into the natural goal
+STALL = 1e-6  # a refinement ends after three steps in a row that each gain less than this share of its cost
 WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when the table walls a frame off
 
 
@@ -143,16 +151,17 @@ def _static(solver: "Solver") -> tuple:
     kin, rates = solver.kinematics, solver.model.motion_rates
     fixed = np.array([*solver._cost_scales, rates.end_effector_step, rates.inner_step, solver.limb.limb_length,
                       TELEPORT, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE, RATE_FLOOR, BLEND,
-                      ROTATION_METRIC])
+                      ROTATION_METRIC, STALL])
     static = (kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi, *solver._scan_args,
-              np.ascontiguousarray(rates.dof_step, dtype=np.float64), fixed, _WAY_OUT)
+              (*solver._index.arrays, solver._index.order), np.ascontiguousarray(rates.dof_step, dtype=np.float64),
+              fixed, _WAY_OUT)
     solver.__dict__["_track_static"] = static
     return static
 
 
 @numba.njit(cache=True, nogil=True)
-def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, weights, dof_step, fixed, way_out,
-           asked, target, previous, out_dofs, out_positions, out_quaternions, out_orientation):
+def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, weights, tree, dof_step, fixed,
+           way_out, asked, target, previous, out_dofs, out_positions, out_quaternions, out_orientation):
     """One tracked frame, assembled: ``(neuron, iterations, status, error)``, status 0 with the
     answer in the ``out_`` arrays, 1 for a jump (re-seed), 2 for a non-finite ``previous``.
     The joint quaternions and the end-effector orientation are computed here too: one
@@ -162,7 +171,7 @@ def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, w
             return -1, 0, 2, np.nan
     frame = np.empty((3, 3))
     neuron, iterations, status = _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner,
-                                              weights, dof_step, fixed, way_out, asked, target, previous, out_dofs,
+                                              weights, tree, dof_step, fixed, way_out, asked, target, previous, out_dofs,
                                               out_positions, frame)
     if status != 0:
         return neuron, iterations, status, np.nan
@@ -172,14 +181,14 @@ def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, w
 
 
 @numba.njit(cache=True, nogil=True)
-def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, weights, dof_step, fixed,
-                 way_out, asked, target, previous, out_dofs, out_positions, out_frame):
+def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, weights, tree, dof_step,
+                 fixed, way_out, asked, target, previous, out_dofs, out_positions, out_frame):
     """Steps 1 to 6 of the module notes; returns ``(neuron, iterations, status)``, status 1 for
     a jump (re-seed), else 0, the answer in the ``out_`` arrays."""
     position_scale, orientation_scale, hint_scale, radius = fixed[0], fixed[1], fixed[2], fixed[3]
     ee_step, inner_step, length = fixed[4], fixed[5], fixed[6]
     teleport, pull, inner_travel, reroute, unpin = fixed[7], fixed[8], fixed[9], fixed[10], fixed[11]
-    orient_tolerance, rate_floor, blend, metric = fixed[12], fixed[13], int(fixed[14]), fixed[15]
+    orient_tolerance, rate_floor, blend, metric, stall = fixed[12], fixed[13], int(fixed[14]), fixed[15], fixed[16]
     w_o, dls_weight, w_h, hint_pull, tolerance = asked[0], asked[1], asked[2], asked[3], asked[4]
     max_iterations = int(asked[5])
     goal_q = asked[6:10].copy()
@@ -193,15 +202,18 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
     _forward(last, offsets, end_offset, axes, starts, before, parents)
     travel = np.sqrt(np.sum((target - before[n]) ** 2))
     goals = (offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance,
-             orient_tolerance, max_iterations, length, _dls_scratch(starts, last.shape[0], metric))  # every refinement
+             orient_tolerance, max_iterations, length, _dls_scratch(starts, last.shape[0], metric, stall))  # every refinement
     if travel > teleport * length:  # step 1
         return -1, 0, 1
 
     # step 2: the natural goal
-    costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, 0.0, position_scale,
-                       orientation_scale, hint_scale, radius)
     natural = np.empty_like(last)
-    neuron = _blend(costs, weights, blend, natural)
+    if w_o > 0.0 or w_h > 0.0:
+        costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, 0.0,
+                           position_scale, orientation_scale, hint_scale, radius)
+        neuron = _blend(costs, weights, blend, natural)
+    else:  # the cost is the end-effector distance alone: the tree finds the least without a scan
+        neuron = _blend_nearest(tree, target, weights, blend, natural)
     natural_positions = np.empty((n + 1, 3))
     natural_frame = np.empty((3, 3))
     natural_error, used = _onto(goals, np.minimum(hi, np.maximum(lo, natural)), lo, hi, natural,
@@ -305,6 +317,32 @@ def _blend(costs, weights, k, out):
     else:
         out /= total
     return best[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _blend_nearest(tree, target, weights, k, out):
+    """:func:`_blend` where the cost is the squared end-effector distance alone (its scale
+    cancels in the weights): the ``k + 1`` nearest come from the KD-tree, a few leaves rather
+    than the whole map."""
+    points, dim, split, left, right, start, end, order = tree
+    k = min(k, points.shape[0] - 1)
+    d2 = np.empty(k + 1)
+    found = np.empty(k + 1, dtype=np.int64)
+    k_nearest_in(points, dim, split, left, right, start, end, target, d2, found)
+    edge = max(d2[k], 1e-300)
+    out[:] = 0.0
+    total = 0.0
+    for a in range(k):
+        w = (1.0 - d2[a] / edge) ** 2
+        total += w
+        row = order[found[a]]
+        for c in range(out.shape[0]):
+            out[c] += w * weights[row, c]
+    if total <= 0.0:
+        out[:] = weights[order[found[0]]]
+    else:
+        out /= total
+    return order[found[0]]
 
 
 @numba.njit(cache=True, nogil=True)

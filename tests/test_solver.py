@@ -67,6 +67,21 @@ def test_reachable_flag_of_lookups(cmu_model, cmu_solver, heldout):
         assert cmu_solver.solve(far).reachable is False
 
 
+def test_k_nearest_neurons_are_the_brute_force_k_nearest(cmu_solver, targets, fk_ends):
+    index = cmu_solver._index
+    for t in targets[::7]:
+        distances = np.linalg.norm(fk_ends[:, -1] - t, axis=1)
+        for k in (1, 2, 33, 200):
+            got_d, got = index.query_k(t, k)
+            expected = np.sort(distances)[:k]
+            np.testing.assert_allclose(got_d, expected, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(distances[got], got_d, rtol=1e-9, atol=1e-9)
+            assert len(set(got.tolist())) == k
+    assert index.query_k(targets[0], 10 ** 6)[1].shape == (index.n,)  # k beyond the map: all of it
+    with pytest.raises(ValueError, match="k must be at least 1"):
+        index.query_k(targets[0], 0)
+
+
 def test_solve_batch_equals_per_target_solve(cmu_solver, targets):
     batch = cmu_solver.solve_batch(targets)
     assert len(batch) == len(targets)

@@ -192,3 +192,42 @@ def test_tracking_composes_with_orientation(cmu_solver, cmu_model, clip):
     met = np.mean([a.orientation_error_deg <= 1.0 for a in answers])
     assert met >= 0.95
     assert cmu_model.ranges.contains(np.array([a.dofs for a in answers])).all()
+
+
+def test_the_plain_natural_goal_from_the_tree_equals_the_blend_over_the_whole_map(cmu_solver, clip):
+    # A plain target's blend takes its neurons from the KD-tree; with an orientation or a hint it
+    # scans every neuron's cost. For a plain target both must give the same goal.
+    from iik_core.costs import goal_costs
+    from iik_core.tracking import BLEND, _blend, _blend_nearest, _static
+
+    static = _static(cmu_solver)
+    ee, orientations, inner, weights, tree = static[6:11]
+    scale, orientation_scale, hint_scale, radius = cmu_solver._cost_scales
+    for t in clip.targets[::25]:
+        costs = goal_costs(ee, orientations, inner, weights, t, np.zeros(4), 0.0, np.zeros(3), 0.0,
+                           weights[0], 0.0, scale, orientation_scale, hint_scale, radius)
+        scanned, from_tree = np.empty(weights.shape[1]), np.empty(weights.shape[1])
+        assert _blend(costs, weights, BLEND, scanned) == _blend_nearest(tree, t, weights, BLEND, from_tree)
+        np.testing.assert_allclose(from_tree, scanned, rtol=1e-9, atol=1e-9)
+
+
+def test_an_out_of_reach_target_ends_the_search_once_steps_stop_gaining(cmu_solver, cmu_model):
+    # Beyond the farthest end effector of the map (straight out from the hip): no posture in
+    # the table reaches it. The frame tries several starts (module notes, step 5); each search
+    # must end once its steps stop gaining rather than slide along the postures nearest the
+    # target until the iteration budget is spent (which took 276 to 551 iterations in all
+    # here), and the frame must still end as near the target as a stateless answer.
+    from iik_core.solver import DEFAULT_MAX_ITERATIONS
+
+    length = cmu_model.limb.limb_length
+    ends = cmu_solver._table.end_effectors
+    far = int(np.argmax(np.linalg.norm(ends, axis=1)))
+    previous = cmu_model.posture_map.weights[far]
+    for beyond in (0.1, 0.2, 0.3):  # limb lengths past that end effector, under the teleport distance
+        target = ends[far] * (1.0 + beyond * length / np.linalg.norm(ends[far]))
+        answer = cmu_solver.solve(target, previous=previous)
+        stateless = cmu_solver.solve(target, refine=True)
+        assert answer.tracked and not answer.reachable
+        assert answer.iterations < 2 * DEFAULT_MAX_ITERATIONS, (beyond, answer.iterations)
+        assert cmu_model.ranges.contains(answer.dofs[None]).all()
+        assert answer.error <= stateless.error + 1e-5 * length, (beyond, answer.error, stateless.error)
