@@ -97,8 +97,10 @@ def refine_ccd_posed(kin: Kinematics, start: np.ndarray, target: np.ndarray, tol
 
 
 def prepare_start(kin: Kinematics, limb: Limb, dofs: np.ndarray) -> np.ndarray:
-    """A user's start posture in the branch nearest the table's middle, clipped into the table
-    (as :func:`~iik_core.rotations.nearest_euler` per joint, compiled: it runs every tracked frame)."""
+    """A user's start posture inside the table: each joint whose channels already lie in their
+    ranges as it is, any other in the Euler branch that needs the least clipping (nearest the
+    table's middle among equals), then clipped (as :func:`~iik_core.rotations.nearest_euler`
+    per joint, compiled: it runs every tracked frame)."""
     q = np.array(dofs, dtype=np.float64)
     _prepare(q, kin.joint_start, kin.lo, kin.hi)
     return q
@@ -106,8 +108,17 @@ def prepare_start(kin: Kinematics, limb: Limb, dofs: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True)
 def _prepare(q, starts, lo, hi):
+    # A joint inside its ranges is left alone: another branch of the same rotation would be an
+    # equally valid table posture, but a track's next frame, blended from neurons in the
+    # capture's own branch, must not find its previous answer moved to the other one (and a
+    # branch chosen by its middle alone could be clipped into a different rotation).
     for j in range(starts.shape[0] - 1):
         first, last = starts[j], starts[j + 1]
+        inside = True
+        for c in range(first, last):
+            inside = inside and lo[c] <= q[c] <= hi[c]
+        if inside:
+            continue
         one = np.empty(last - first)
         for c in range(first, last):
             middle = 0.5 * (lo[c] + hi[c])
@@ -117,16 +128,25 @@ def _prepare(q, starts, lo, hi):
             other[0] = q[first] + 180.0
             other[1] = 180.0 - q[first + 1]
             other[2] = q[first + 2] + 180.0
-            d_one, d_other = 0.0, 0.0
             for n in range(3):
                 middle = 0.5 * (lo[first + n] + hi[first + n])
                 other[n] += 360.0 * np.round((middle - other[n]) / 360.0)
-                d_one += (one[n] - middle) ** 2
-                d_other += (other[n] - middle) ** 2
-            if d_other < d_one:
+            if _branch_cost(other, lo, hi, first) < _branch_cost(one, lo, hi, first):
                 one = other
         for c in range(first, last):
             q[c] = min(hi[c], max(lo[c], one[c - first]))
+
+
+@numba.njit(cache=True, nogil=True)
+def _branch_cost(values, lo, hi, first):
+    """How far a joint's channel values lie outside their ranges (clipping would change the
+    rotation by about that much), then, a thousandth as much, how far from the middles."""
+    outside, off_middle = 0.0, 0.0
+    for n in range(values.shape[0]):
+        c = first + n
+        outside += max(0.0, lo[c] - values[n], values[n] - hi[c]) ** 2
+        off_middle += (values[n] - 0.5 * (lo[c] + hi[c])) ** 2
+    return outside + 1e-3 * off_middle
 
 
 def forward_positions(kin: Kinematics, dofs: np.ndarray) -> np.ndarray:

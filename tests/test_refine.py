@@ -315,3 +315,25 @@ def test_ccd_compares_rotations_with_the_table_in_the_branch_nearest_the_posture
     assert 150.0 <= result.dofs[0] <= 210.0
     np.testing.assert_allclose(result.positions, ref_fk(limb.offsets, limb.end_offset, limb.axes, result.dofs)[0],
                                atol=1e-12)
+
+
+def test_a_start_inside_the_table_keeps_its_branch(cmu_model, cmu_solver):
+    # With ranges wider than a half turn (a shoulder's, say) both Euler branches of a rotation
+    # can be table postures. A start already inside is kept as it is: moved to the branch
+    # nearest the middle it could need clipping (a different rotation), and a track's next
+    # frame, blended from neurons in the capture's branch, would find its last answer turned.
+    limb = cmu_model.limb
+    kin = cmu_solver.kinematics
+    wide = dataclasses.replace(kin, lo=np.full(limb.dof, -250.0), hi=np.full(limb.dof, 160.0))
+    q = np.zeros(limb.dof)
+    for s in limb.dof_slices:
+        q[s] = [150.0, 51.0, 17.0][: s.stop - s.start]  # the other branch, (-30, 129, -163), is nearer the middle
+    np.testing.assert_array_equal(prepare_start(wide, limb, q), q)
+    # Outside the ranges, the branch that needs no clipping is taken: the same rotation.
+    narrow = dataclasses.replace(kin, lo=np.full(limb.dof, -200.0), hi=np.full(limb.dof, 140.0))
+    prepared = prepare_start(narrow, limb, q)
+    assert inside(narrow.lo, narrow.hi, prepared).all()
+    for s, axes in zip(limb.dof_slices, limb.axes):
+        if s.stop - s.start == 3:
+            np.testing.assert_allclose(prepared[s], [-30.0, 129.0, -163.0], atol=1e-9)
+            np.testing.assert_allclose(euler_to_matrix(prepared[s], axes), euler_to_matrix(q[s], axes), atol=1e-12)
