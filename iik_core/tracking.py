@@ -286,9 +286,8 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
 
 @numba.njit(cache=True, nogil=True)
 def _blend(costs, weights, k, out):
-    """The blend of the ``k`` neurons of least cost into ``out``, each weighted by
-    ``(1 - cost / cost of the (k+1)-th)²``: a neuron enters and leaves the blend with a weight
-    of zero, so the blend moves continuously with the target. Returns the least-cost neuron."""
+    """The blend of the ``k`` neurons of least cost into ``out`` (see :func:`_weighted_blend`);
+    returns the least-cost neuron."""
     n = costs.shape[0]
     k = min(k, n - 1)
     best = np.empty(k + 1, dtype=np.int64)
@@ -304,18 +303,7 @@ def _blend(costs, weights, k, out):
             j -= 1
         best[j] = i
         count = min(count + 1, k + 1)
-    edge = max(costs[best[k]], 1e-300)
-    out[:] = 0.0
-    total = 0.0
-    for a in range(k):
-        w = (1.0 - costs[best[a]] / edge) ** 2
-        total += w
-        for c in range(out.shape[0]):
-            out[c] += w * weights[best[a], c]
-    if total <= 0.0:
-        out[:] = weights[best[0]]
-    else:
-        out /= total
+    _weighted_blend(best, costs[best], weights, out)
     return best[0]
 
 
@@ -329,20 +317,29 @@ def _blend_nearest(tree, target, weights, k, out):
     d2 = np.empty(k + 1)
     found = np.empty(k + 1, dtype=np.int64)
     k_nearest_in(points, dim, split, left, right, start, end, target, d2, found)
-    edge = max(d2[k], 1e-300)
+    neurons = order[found]
+    _weighted_blend(neurons, d2, weights, out)
+    return neurons[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _weighted_blend(neurons, costs, weights, out):
+    """``out`` ← the average of the first ``k`` of ``neurons`` (``k + 1`` of them, by increasing
+    ``costs``), each weighted by ``(1 - cost / cost of the (k+1)-th)²``: a neuron enters and
+    leaves the blend with a weight of zero, so the blend moves continuously with the target."""
+    k = neurons.shape[0] - 1
+    edge = max(costs[k], 1e-300)
     out[:] = 0.0
     total = 0.0
     for a in range(k):
-        w = (1.0 - d2[a] / edge) ** 2
+        w = (1.0 - costs[a] / edge) ** 2
         total += w
-        row = order[found[a]]
         for c in range(out.shape[0]):
-            out[c] += w * weights[row, c]
+            out[c] += w * weights[neurons[a], c]
     if total <= 0.0:
-        out[:] = weights[order[found[0]]]
+        out[:] = weights[neurons[0]]
     else:
         out /= total
-    return order[found[0]]
 
 
 @numba.njit(cache=True, nogil=True)
