@@ -39,10 +39,14 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    the way to the natural goal (``WAY_OUT``) and takes the first that reaches, else the goal
    itself, else the least-cost neuron refined (where a stateless answer starts): the smallest
    change that reaches. Where none reaches, the target lies beyond what the table lets the limb
-   reach, and each refinement's last steps only slide the limb along the postures nearest it:
+   reach. Then the search from the previous answer itself, without the step toward the goal,
+   is kept when it ends within ``UNREACHED_SLACK`` limb lengths as near the target: out of
+   reach, that step only drags the limb into another family of the postures nearest the
+   target (the CMU hand stretched past its reach on 131_03: its largest change, noisy, 118° →
+   65°). And since each refinement's last steps then only slide the limb along those postures,
    every refinement of a tracked frame ends after three steps in a row that each gain less
-   than ``STALL`` of its cost. That halves the cost of such frames (CMU arm, 131_03's 43
-   frames out of reach: 166 → 68 µs median) and leaves their error as it was.
+   than ``STALL`` of its cost: that halves the cost of such frames (CMU arm, 131_03's 43 frames
+   out of reach: 166 → 68 µs median) and leaves their error as it was.
 6. **Re-routes spread over frames.** When a DOF sits on a bound of the table, reaching the next
    target can ask the other joints to re-route at once, and the knee or elbow then swings by
    several times the target's own travel. A frame whose inner joints would travel more than
@@ -87,6 +91,7 @@ UNPIN = 0.2  # share of its range a DOF stuck on a bound is moved inward when th
 RATE_FLOOR = 1.0  # the rate caps never fall below this many training frames' worth
 ROTATION_METRIC = 0.1  # > 0: steps of least joint rotation (the metric's regularisation); 0: of least channel change
 BLEND = 32  # neurons of least cost blended into the natural goal
+UNREACHED_SLACK = 0.001  # limb lengths: out of reach, the search from the previous answer wins within this
 STALL = 1e-6  # a refinement ends after three steps in a row that each gain less than this share of its cost
 WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when the table walls a frame off
 
@@ -151,7 +156,7 @@ def _static(solver: "Solver") -> tuple:
     kin, rates = solver.kinematics, solver.model.motion_rates
     fixed = np.array([*solver._cost_scales, rates.end_effector_step, rates.inner_step, solver.limb.limb_length,
                       TELEPORT, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE, RATE_FLOOR, BLEND,
-                      ROTATION_METRIC, STALL])
+                      ROTATION_METRIC, STALL, UNREACHED_SLACK])
     static = (kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi, *solver._scan_args,
               (*solver._index.arrays, solver._index.order), np.ascontiguousarray(rates.dof_step, dtype=np.float64),
               fixed, _WAY_OUT)
@@ -171,8 +176,8 @@ def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, w
             return -1, 0, 2, np.nan
     frame = np.empty((3, 3))
     neuron, iterations, status = _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner,
-                                              weights, tree, dof_step, fixed, way_out, asked, target, previous, out_dofs,
-                                              out_positions, frame)
+                                              weights, tree, dof_step, fixed, way_out, asked, target, previous,
+                                              out_dofs, out_positions, frame)
     if status != 0:
         return neuron, iterations, status, np.nan
     out_quaternions[:, :] = _quaternions(out_dofs, axes, starts)
@@ -189,6 +194,7 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
     ee_step, inner_step, length = fixed[4], fixed[5], fixed[6]
     teleport, pull, inner_travel, reroute, unpin = fixed[7], fixed[8], fixed[9], fixed[10], fixed[11]
     orient_tolerance, rate_floor, blend, metric, stall = fixed[12], fixed[13], int(fixed[14]), fixed[15], fixed[16]
+    unreached_slack = fixed[17]
     w_o, dls_weight, w_h, hint_pull, tolerance = asked[0], asked[1], asked[2], asked[3], asked[4]
     max_iterations = int(asked[5])
     goal_q = asked[6:10].copy()
@@ -201,8 +207,9 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
     parents = np.empty((n, 3, 3))
     _forward(last, offsets, end_offset, axes, starts, before, parents)
     travel = np.sqrt(np.sum((target - before[n]) ** 2))
+    # what every refinement of the frame passes
     goals = (offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance,
-             orient_tolerance, max_iterations, length, _dls_scratch(starts, last.shape[0], metric, stall))  # every refinement
+             orient_tolerance, max_iterations, length, _dls_scratch(starts, last.shape[0], metric, stall))
     if travel > teleport * length:  # step 1
         return -1, 0, 1
 
@@ -255,6 +262,14 @@ def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, in
                            trial_frame)
         used += more
         if tried <= tolerance:
+            _copy_answer(trial, trial_positions, trial_frame, out_dofs, out_positions, out_frame)
+            return neuron, used, 0
+        # Out of reach: the search from the previous answer itself, kept when it ends as near
+        # the target as the pulled one (the pull toward the goal only drags the limb into
+        # another family of the postures nearest the target).
+        tried, more = _onto(goals, last, lo, hi, trial, trial_positions, trial_frame)
+        used += more
+        if tried <= error + unreached_slack * length:
             _copy_answer(trial, trial_positions, trial_frame, out_dofs, out_positions, out_frame)
             return neuron, used, 0
     # step 6: a re-route against a bound spread over frames

@@ -231,3 +231,39 @@ def test_an_out_of_reach_target_ends_the_search_once_steps_stop_gaining(cmu_solv
         assert answer.iterations < 2 * DEFAULT_MAX_ITERATIONS, (beyond, answer.iterations)
         assert cmu_model.ranges.contains(answer.dofs[None]).all()
         assert answer.error <= stateless.error + 1e-5 * length, (beyond, answer.error, stateless.error)
+
+
+@pytest.fixture(scope="module")
+def arm_solver(cmu_paths):
+    from iik_core.model import load_training_data, train_model
+    from iik_core.solver import Solver
+
+    data = load_training_data([cmu_paths["131_01"], cmu_paths["131_02"]], ["RightShoulder", "RightElbow"],
+                              "RightWrist")
+    return Solver(train_model("cmu", "right_arm", data, progress=False))
+
+
+def test_a_target_moving_out_of_reach_keeps_the_limb_still_and_as_near_as_stateless(arm_solver):
+    # A VR hand held past the arm's reach, moving round a small circle: every frame is as near
+    # the target as each frame alone gets, and the arm stays in the family of postures it is
+    # in rather than being dragged toward each frame's natural goal (which halves its motion
+    # here: mean largest change 1.66 deg a frame when it was dragged, 0.77 when not).
+    model, length = arm_solver.model, arm_solver.limb.limb_length
+    ends = arm_solver._table.end_effectors
+    far = int(np.argmax(np.linalg.norm(ends, axis=1)))
+    axis = ends[far] / np.linalg.norm(ends[far])
+    u = np.cross(axis, [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    radius = np.linalg.norm(ends[far]) + 0.1 * length
+    previous, answers = model.posture_map.weights[far], []
+    for angle in np.linspace(0.0, 2.0 * np.pi, 200):
+        target = radius * (axis * np.cos(0.3) + np.sin(0.3) * (u * np.cos(angle) + v * np.sin(angle)))
+        answer = arm_solver.solve(target, previous=previous)
+        assert not answer.reachable
+        assert answer.error <= arm_solver.solve(target, refine=True).error + 1e-5 * length
+        previous = answer.dofs
+        answers.append(answer.dofs)
+    changes = rotation_changes(arm_solver.limb, np.array(answers)).max(axis=1)
+    assert changes.mean() < 1.2, changes.mean()
+    assert model.ranges.contains(np.array(answers)).all()
