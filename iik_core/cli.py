@@ -129,7 +129,11 @@ def _add_train(sub) -> None:
     p.add_argument("--limb", required=True)
     p.add_argument("--chain", required=True, help="comma-separated joint names, first to last")
     p.add_argument("--end-effector", required=True, help="the last chain joint's child joint, or end-site")
-    p.add_argument("--dof-ranges", type=Path, default=None, help="JSON file overriding the learned DOF ranges")
+    p.add_argument("--dof-ranges", type=Path, default=None,
+                   help="JSON file limiting the named joints by channel ranges instead of their learned regions")
+    p.add_argument("--skeleton-from", type=Path, default=None, metavar="FILE.bvh",
+                   help="take the model's bones from this file (default: the first training file); clips of "
+                        "other actors are replayed on them")
     add_models_dir(p)
     defaults = UPMParams()
     g = p.add_argument_group("UPM options (defaults: the paper's)")
@@ -166,7 +170,7 @@ def _train(args) -> int:
     end_effector = end_effector_of(args.end_effector, chain)
     start = time.perf_counter()
     try:
-        data = load_training_data(args.files, chain, end_effector)
+        data = load_training_data(args.files, chain, end_effector, skeleton_from=args.skeleton_from)
     except BVHError as err:
         if end_effector != END_SITE and "unknown joint" in str(err) and end_effector in str(err):
             last = chain[-1] if chain else "JOINT"
@@ -177,6 +181,8 @@ def _train(args) -> int:
         source.check()
     except ValueError as err:
         raise UsageError(str(err)) from None
+    for warning in data.warnings:
+        print(f"iik train: warning: {warning}", file=sys.stderr)
     model = train_model(skeleton, limb, data, params, range_override=args.dof_ranges, source=source)
     target = model_path(train_models_dir(args), skeleton, limb)
     if target.exists():
@@ -188,10 +194,13 @@ def _train(args) -> int:
     validity = "all within R of a training posture" if audit["valid"] else (
         f"{audit['neurons_beyond_radius']} farther than R from every training posture")
     print(
-        f"{model.model_id}: {data.postures.shape[0]} frames from {len(args.files)} file(s), "
+        f"{model.model_id}: {data.frames} frames from {len(args.files)} file(s), "
         f"{model.posture_map.n_neurons} neurons ({validity}), {model.limb.dof} DOF, "
         f"{seconds:.2f} s -> {path}"
     )
+    skeleton_file = args.skeleton_from or args.files[0]
+    print(f"  bones from {skeleton_file}; bone scale per clip (its limb length over the model's): "
+          + ", ".join(f"{c.name} {c.bone_scale:.3f}" for c in model.clips))
     return 0
 
 

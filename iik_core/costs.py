@@ -1,5 +1,5 @@
-"""The combined cost of a posture-map neuron for a target with an orientation, a hint and a
-previous posture (see :mod:`.solver`'s notes): one compiled scan over the whole map, used by
+"""The combined cost of a posture-map neuron for a target with an orientation and a hint (see
+:mod:`.solver`'s notes): one compiled scan over the whole map, used by
 the solver's lookups and by tracking.
 """
 from __future__ import annotations
@@ -11,29 +11,29 @@ HINT_DISTANCE_SCALE = 0.1  # share of the hint's distance from the first joint
 
 
 @numba.njit(cache=True, nogil=True)
-def goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
-               position_scale, orientation_scale, hint_scale, radius):
+def goal_costs(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale,
+               hint_scale):
     """Per neuron: squared, scaled, weighted end-effector distance + orientation angle + hint
-    angle (+ posture distance to ``previous``)."""
+    angle."""
     out = np.empty(ee.shape[0])
-    _scan(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c, position_scale,
-          orientation_scale, hint_scale, radius, out, False)
+    _scan(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale, hint_scale,
+          out, False)
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def least_cost(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
-               position_scale, orientation_scale, hint_scale, radius):
+def least_cost(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale,
+               hint_scale):
     """The neuron of least :func:`goal_costs` (the first of equals), without computing every
     cost whole: the terms are never negative, so a neuron is dropped as soon as its partial sum
     reaches the best so far. For most of the map the end-effector distance alone rules it out."""
-    return _scan(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c, position_scale,
-                 orientation_scale, hint_scale, radius, np.empty(0), True)
+    return _scan(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale,
+                 hint_scale, np.empty(0), True)
 
 
 @numba.njit(cache=True, nogil=True)
-def _scan(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c, position_scale,
-          orientation_scale, hint_scale, radius, out, prune):
+def _scan(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale, hint_scale,
+          out, prune):
     """Every neuron's cost into ``out``; or with ``prune``, only the least one's index (each
     neuron's sum is cut short once it reaches the best so far). One loop body for both, written
     inline: a compiled call per neuron would cost more than the neuron's arithmetic."""
@@ -72,11 +72,6 @@ def _scan(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, prev
             r2 = ((inner[i, 0] - hint[0]) ** 2 + (inner[i, 1] - hint[1]) ** 2
                   + (inner[i, 2] - hint[2]) ** 2) / hint_distance2
             cost += w_h * r2 / (HINT_DISTANCE_SCALE * HINT_DISTANCE_SCALE)
-        if w_c > 0.0 and not (prune and cost >= bound):
-            p2 = 0.0
-            for c in range(weights.shape[1]):
-                p2 += (weights[i, c] - previous[c]) ** 2
-            cost += w_c * p2 / (radius * radius)
         if prune:
             if cost < bound:
                 best, bound = i, cost

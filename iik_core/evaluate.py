@@ -1,19 +1,20 @@
 """``iik eval``: score a model on held-out motion against CCD, FABRIK and ikpy.
 
-For every scored frame of the held-out clips, the truth is the clip's own posture: the limb is
-rebuilt from the held-out file (its own OFFSETs, checked compatible with the model's limb), its
-continuous DOFs are run through forward kinematics, and the true end-effector position (limb
-space) becomes the target. Each method answers that target alone, with no knowledge of the
-frame before it. Per method:
+For every scored frame of the held-out clips, the truth is the clip's own rotations replayed on
+the model's bones: for a clip of the model's actor that is the captured posture itself; for
+another actor's clip (other bone lengths) it is the posture the model's limb takes with those
+rotations, and the output says so. The true end-effector position (limb space) becomes the
+target. Each method answers that target alone, with no knowledge of the frame before it. Per
+method:
 
 * ``end_effector``: distance from the answer's end effector to the target, % of limb length;
 * ``inner_joints``: distance of each inner joint (the chain joints after the first, before the
   end effector: knee and ankle for a leg) to the true one, % of limb length, pooled over joints
   and frames. This is the naturalness measure: a target can be reached by many postures, only
   the one the person used puts the knee where it was;
-* ``outside_table``: share of DOF values outside the model's DOF range table. Each joint's angles
-  are first put in the representative of the same rotation that lies best in the table (both
-  Euler branches, any multiple of 360°), so no method is charged for a mere change of notation;
+* ``outside_limits``: share of (frame, joint) pairs whose rotation lies outside the joint's
+  learned region (:mod:`.limits`); a rotation is judged as a rotation, so no method is charged
+  for a mere change of notation;
 * ``us_per_solve``: the median wall time of one call, microseconds, one target at a time.
 
 Methods: ``iik`` (map lookup), ``iik+refine`` (lookup then the model's limited CCD with
@@ -89,31 +90,38 @@ class HeldOutClip:
     name: str
     sha256: str
     frame_time: float
-    dofs: np.ndarray  # (n_frames, dof): continuous postures
-    positions: np.ndarray  # (n_frames, n_joints + 1, 3): limb-space truth, end effector last
+    coords: np.ndarray  # (n_frames, size): the clip's postures, posture coordinates
+    dofs: np.ndarray  # (n_frames, dof): the same as channel values in the model's order, frame to frame continuous
+    positions: np.ndarray  # (n_frames, n_joints + 1, 3): limb-space truth on the model's bones, end effector last
+    bone_scale: float = 1.0  # the clip's limb length over the model's
 
     @property
     def targets(self) -> np.ndarray:
         return self.positions[:, -1, :]
 
 
+BONE_SCALE_NOTE = 0.01  # a clip whose limb differs from the model's by more is another actor's
+
+
 def load_heldout(model, paths) -> tuple[list[HeldOutClip], list[str]]:
-    """Read the held-out clips; warnings for clips that were part of the model's training data."""
+    """Read the held-out clips; warnings for clips that were part of the model's training data
+    and notes for clips of another actor (replayed on the model's bones)."""
     from .bvh import BVHError, read_bvh
     from .skeleton import Limb
 
-    limb = model.limb
+    limb, space = model.limb, model.space
     trained = {c.sha256: c.name for c in model.clips}
     clips, warnings = [], []
     for path in paths:
         motion = read_bvh(path)
         own = Limb.from_motion(motion, list(limb.joint_names), limb.end_effector)
-        limb.check_compatible(own, str(path))
+        scale = own.transfer_to(limb, str(path))
         if motion.n_frames == 0:
             raise BVHError(f"{path}: the clip holds no frame")
-        dofs = own.continuous_dofs(motion)
+        coords = own.space.from_channels(own.raw_dofs(motion))
+        positions = limb.forward_local(space.local_rotations(coords))
         clips.append(HeldOutClip(Path(path), Path(path).name, motion.sha256, motion.frame_time,
-                                 dofs, own.forward(dofs)))
+                                 coords, space.continuous(coords), positions, float(scale)))
         if motion.sha256 in trained:
             warnings.append(
                 f"held-out clip {path} is the model's training clip {trained[motion.sha256]} "
@@ -121,6 +129,13 @@ def load_heldout(model, paths) -> tuple[list[HeldOutClip], list[str]]:
                 "not generalisation to new motion"
             )
     return clips, warnings
+
+
+def actor_notes(clips: list[HeldOutClip]) -> list[str]:
+    """What the output says of clips of another actor: their truth is replayed on the model's bones."""
+    return [f"{c.path} is another actor's clip (its limb is {c.bone_scale:.3g} times the model's): its rotations "
+            "are replayed on the model's bones, and that posture is the truth scored against"
+            for c in clips if abs(c.bone_scale - 1.0) > BONE_SCALE_NOTE]
 
 
 def evenly(count: int, limit: int | None) -> np.ndarray:
@@ -132,25 +147,11 @@ def evenly(count: int, limit: int | None) -> np.ndarray:
 
 # --- scoring ------------------------------------------------------------------------------------
 
-def table_representation(limb, ranges, dofs: np.ndarray) -> np.ndarray:
-    """Each joint's angles in the representative of its rotation that lies best in the table.
-
-    Candidates per joint: the angles as given and the representative nearest the table's middle
-    (:func:`~iik_core.rotations.nearest_euler`: both Euler branches, any multiple of 360°). The
-    second is taken only when it has fewer channels outside the table.
-    """
-    from .rotations import nearest_euler
-
-    dofs = np.array(dofs, dtype=float)
-    lo, hi = ranges.lo, ranges.hi
-    middle = 0.5 * (lo + hi)
-    for s in limb.dof_slices:
-        here = dofs[..., s]
-        other = nearest_euler(here, np.broadcast_to(middle[s], here.shape))
-        bad_here = np.sum((here < lo[s] - 1e-6) | (here > hi[s] + 1e-6), axis=-1)
-        bad_other = np.sum((other < lo[s] - 1e-6) | (other > hi[s] + 1e-6), axis=-1)
-        dofs[..., s] = np.where((bad_other < bad_here)[..., None], other, here)
-    return dofs
+def outside_limits_pct(model, dofs: np.ndarray) -> float:
+    """Share (%) of (posture, joint) pairs of channel values ``dofs`` (any encoding) outside the
+    model's joint regions."""
+    dofs = np.asarray(dofs, dtype=float).reshape(-1, model.limb.dof)
+    return model.limits.outside_share(model.space, model.space.from_channels(dofs)) * 100.0
 
 
 def _stats(values: np.ndarray) -> dict:
@@ -182,7 +183,7 @@ def score(model, run: MethodRun, truth: np.ndarray, true_orientations: np.ndarra
     ee = np.linalg.norm(run.positions[:, -1] - true[:, -1], axis=-1) / length * 100.0
     inner_names = list(limb.joint_names[1:])
     inner = np.linalg.norm(run.positions[:, 1:-1] - true[:, 1:-1], axis=-1) / length * 100.0
-    outside = model.ranges.outside_share(table_representation(limb, model.ranges, run.dofs)) * 100.0
+    outside = outside_limits_pct(model, run.dofs)
     tolerance = model.default_tolerance
     reached = np.linalg.norm(run.positions[:, -1] - true[:, -1], axis=-1) <= tolerance * (1 + 1e-9)
     out = {
@@ -192,7 +193,7 @@ def score(model, run: MethodRun, truth: np.ndarray, true_orientations: np.ndarra
             **_stats(inner),
             "joints": {name: _stats(inner[:, i]) for i, name in enumerate(inner_names)},
         },
-        "dofs_outside_table_pct": float(outside),
+        "outside_limits_pct": float(outside),
         "us_per_solve_median": float(np.median(run.micros)),
         "reached_within_tolerance_pct": float(reached.mean() * 100.0),
     }
@@ -221,7 +222,6 @@ def run_methods(model, targets: np.ndarray, max_iterations: int = DEFAULT_MAX_IT
                 ikpy_frames: int | None = DEFAULT_IKPY_FRAMES, log=None) -> dict[str, MethodRun]:
     """Every available method on every target (ikpy on an evenly spaced subset)."""
     from .peers import Fabrik, IkpyPeer, ccd, free_kinematics, ikpy_available
-    from .refine import Kinematics
     from .solver import Solver
 
     limb, tolerance = model.limb, model.default_tolerance
@@ -236,10 +236,10 @@ def run_methods(model, targets: np.ndarray, max_iterations: int = DEFAULT_MAX_IT
     runs["iik+refine"] = MethodRun("iik+refine", every, np.array([s.dofs for s in found]),
                                    np.array([s.positions for s in found]), micros,
                                    np.array([s.iterations for s in found]))
-    limited = Kinematics.of(limb, model.ranges)
+    limited = solver.kinematics
     for name, kin in (("ccd_free", free_kinematics(limited)), ("ccd_limited", limited)):
         found, micros = _timed(lambda t, kin=kin: ccd(kin, t, tolerance, max_iterations), targets)
-        runs[name] = MethodRun(name, every, np.array([r.dofs for r in found]),
+        runs[name] = MethodRun(name, every, model.space.to_channels(np.array([r.coords for r in found])),
                                np.array([r.positions for r in found]), micros,
                                np.array([r.iterations for r in found]))
     fabrik = Fabrik(limb)
@@ -311,7 +311,7 @@ def evaluate(model, clips: list[HeldOutClip], frames: int | None = None,
     true first inner joint as the hint are added, and every row reports its orientation error
     against the true one.
     """
-    from .refine import frame_quaternion
+    from .kinematics import frame_quaternion
 
     truth = np.concatenate([c.positions for c in clips])
     true_dofs = np.concatenate([c.dofs for c in clips])
@@ -333,13 +333,12 @@ def evaluate(model, clips: list[HeldOutClip], frames: int | None = None,
         "inner_joints": list(limb.joint_names[1:]),
         "tolerance": model.default_tolerance,
         "max_iterations": int(max_iterations),
-        "heldout": [{"path": str(c.path), "name": c.name, "sha256": c.sha256, "frames": int(len(c.dofs))}
-                    for c in clips],
         "frames_scored": int(len(scored)),
         "frames_total": int(len(truth)),
+        "heldout": [{"path": str(c.path), "name": c.name, "sha256": c.sha256, "frames": int(len(c.dofs)),
+                     "bone_scale": c.bone_scale} for c in clips],
         "heldout_truth": {
-            "dofs_outside_table_pct": model.ranges.outside_share(
-                table_representation(limb, model.ranges, true_dofs[scored])) * 100.0,
+            "outside_limits_pct": outside_limits_pct(model, true_dofs[scored]),
             "targets_in_reach_grid_pct": float(model.workspace.contains(truth[scored, -1]).mean() * 100.0),
         },
         "methods": order,
@@ -360,7 +359,7 @@ def markdown_table(results: dict) -> str:
     extra_head = " orientation error mean ° | ≤ 0.1 % and ≤ 1° % |" if oriented else ""
     lines = [
         f"| method | frames | end effector mean % | end effector p95 % | inner joints mean % "
-        f"| inner joints p95 % |{extra_head} DOFs outside table % | µs per solve (median) |",
+        f"| inner joints p95 % |{extra_head} outside limits % | µs per solve (median) |",
         "| --- | ---: | ---: | ---: | ---: | ---: |" + (" ---: | ---: |" if oriented else "") + " ---: | ---: |",
     ]
     for name in results["methods"]:
@@ -372,7 +371,7 @@ def markdown_table(results: dict) -> str:
             extra = f" {_f(m['orientation_error_deg']['mean'])} | {_f(m['position_and_orientation_met_pct'], 1)} |"
         lines.append(
             f"| `{name}` | {m['frames']} | {_f(ee['mean'], 3)} | {_f(ee['p95'], 3)} | {_f(ij['mean'])} "
-            f"| {_f(ij['p95'])} |{extra} {_f(m['dofs_outside_table_pct'], 1)} "
+            f"| {_f(ij['p95'])} |{extra} {_f(m['outside_limits_pct'], 1)} "
             f"| {m['us_per_solve_median']:.{time_digits}f} |"
         )
     truth = results["heldout_truth"]
@@ -381,7 +380,8 @@ def markdown_table(results: dict) -> str:
         "",
         f"{results['model']} on {names}: {results['frames_scored']} of {results['frames_total']} frames scored; "
         f"errors in % of the limb length ({results['limb_length']:.4g}); inner joints: {inner}. "
-        f"The held-out truth itself has {truth['dofs_outside_table_pct']:.1f} % of its DOFs outside the table.",
+        f"The held-out truth itself has {truth['outside_limits_pct']:.1f} % of its joints outside their limits "
+        "(counted per frame and joint).",
     ]
     for name in results["methods"]:
         for note in results[name].get("notes", []):
@@ -435,9 +435,11 @@ def run(args) -> int:
     clips, warnings = load_heldout(model, args.heldout)
     for warning in warnings:
         print(f"iik eval: WARNING: {warning}", file=sys.stderr, flush=True)
+    for note in actor_notes(clips):
+        log(note)
     started = time.perf_counter()
     if args.stream:
-        return _run_stream(args, model, clips, warnings, started)
+        return _run_stream(args, model, clips, warnings, notices, started)
     results, runs, scored = evaluate(model, clips, args.frames, args.ikpy_frames or 0, args.max_iterations, log,
                                      orientation=args.orientation, hint=args.hint)
     results["warnings"] = list(warnings)
@@ -449,27 +451,30 @@ def run(args) -> int:
         results["report"] = write_report(model, clips, results, runs, scored, args.report,
                                          train=args.train, log=log, max_iterations=args.max_iterations)
     tail = "" if args.report is None else "\n\n" + report_summary(results["report"])
-    return _print(args, results, warnings, markdown_table(results) + tail)
+    return _print(args, results, warnings, markdown_table(results) + tail, actor_notes(clips))
 
 
-def _print(args, results: dict, warnings: list[str], table: str) -> int:
-    """One JSON document with ``--json``, else the hold-out warnings and the table."""
+def _print(args, results: dict, warnings: list[str], table: str, notes: list[str]) -> int:
+    """One JSON document with ``--json``, else the hold-out warnings, the table and its notes."""
     if args.json:
         print(json.dumps(results, allow_nan=False))
         return 0
     for warning in warnings:
         print(f"**WARNING: not a hold-out test.** {warning}.\n")
     print(table)
+    for note in notes:
+        print(f"Note: {note}.")
     return 0
 
 
-def _run_stream(args, model, clips, warnings, started) -> int:
+def _run_stream(args, model, clips, warnings, notices, started) -> int:
     from .streaming import evaluate_stream, stream_table
 
     results = evaluate_stream(model, clips, tuple(args.steps), args.noise, args.seed, args.max_iterations)
     results["warnings"] = list(warnings)
+    results["notices"] = notices
     results["seconds"] = time.perf_counter() - started
-    return _print(args, results, warnings, stream_table(results))
+    return _print(args, results, warnings, stream_table(results), actor_notes(clips))
 
 
 def report_summary(report: dict) -> str:

@@ -11,6 +11,11 @@ Layout (all integers little-endian)::
 
 The header is written with sorted keys and holds no time stamp, so training the same data with
 the same options gives a byte-identical file.
+
+Version 2 stores postures as rotations (:mod:`.posture`) and the joint regions of
+:mod:`.limits`; version 1 stored Euler channel values and a channel box, which cannot be turned
+into a region without the training data: such a file is refused with the command that
+rebuilds it.
 """
 from __future__ import annotations
 
@@ -24,15 +29,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .limits import DofRanges
+from .limits import DofRanges, JointLimits
 from .model import ClipInfo, DataSource, FKTable, IKModel, MotionRates
+from .posture import BALL
 from .posture_map import PostureMap, UPMParams
-from .rotations import matrix_to_quaternion_wxyz
 from .skeleton import Limb
 from .workspace import Workspace
 
 MAGIC = b"\x89IIKM\r\n\x1a"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+REBUILD = ("rebuild it from its clips: bash models/build.sh for the shipped models, "
+           "or iik train again with the same files and options")
 EXTENSION = ".iikm"
 _PREFIX = struct.Struct("<8sIQ")
 
@@ -130,6 +137,9 @@ def _split(raw: bytes) -> tuple[dict, memoryview]:
     if len(raw) < _PREFIX.size + 32 or raw[:8] != MAGIC:
         raise ModelFileError("not an IIK model file (bad magic or too short)")
     magic, version, length = _PREFIX.unpack_from(raw)
+    if version == 1:
+        raise ModelFileError(f"format version 1 stores postures as Euler channels, which this version no longer "
+                             f"reads; {REBUILD}")
     if version != FORMAT_VERSION:
         raise ModelFileError(f"format version {version} is not supported (this build reads {FORMAT_VERSION})")
     body, checksum = raw[:-32], raw[-32:]
@@ -169,6 +179,7 @@ def _metadata_of(model: IKModel) -> dict:
         "end_effector": limb.end_effector,
         "limb_length": limb.limb_length,
         "dof_ranges_source": model.ranges.source,
+        "joint_limits_source": model.limits.source,
         "parameters": model.posture_map.params.to_dict(),
         "clips": [c.to_dict() for c in model.clips],
         "audit": model.audit,
@@ -184,13 +195,17 @@ def _arrays_of(model: IKModel) -> dict[str, np.ndarray]:
         "weights": model.posture_map.weights,
         "graph_indptr": model.posture_map.graph_indptr,
         "graph_indices": model.posture_map.graph_indices,
+        "reference_dofs": model.space.reference,
+        "limit_kinds": model.limits.kinds,
+        "limit_start": model.limits.start,
+        "limit_data": model.limits.data,
         "dof_lo": model.ranges.lo,
         "dof_hi": model.ranges.hi,
         "fk_positions": model.fk_table.positions,
         "fk_quaternions": model.fk_table.quaternions,
         "fk_orientations": model.fk_table.orientations,
         **({} if model.motion is None else {
-            "motion_dof_step": model.motion.dof_step,
+            "motion_joint_step": model.motion.joint_step,
             "motion_steps": np.array([model.motion.end_effector_step, model.motion.inner_step]),
         }),
         "workspace_origin": model.workspace.origin,
@@ -209,16 +224,23 @@ def _model_of(meta: dict, a: dict[str, np.ndarray]) -> IKModel:
     )
     shape = tuple(int(v) for v in a["workspace_shape"])
     occupied = np.unpackbits(a["workspace_bits"])[: int(np.prod(shape))].astype(bool).reshape(shape)
-    n, dof = a["weights"].shape
-    if dof != limb.dof or a["fk_positions"].shape != (n, limb.n_joints + 1, 3):
+    space = limb.space.with_reference(a["reference_dofs"]) if a["reference_dofs"].shape == (limb.dof,) else None
+    n, size = a["weights"].shape
+    if space is None or size != space.size or a["fk_positions"].shape != (n, limb.n_joints + 1, 3) \
+            or a["fk_orientations"].shape != (n, 4) or a["dof_lo"].shape != (limb.dof,):
         raise ModelFileError("array shapes do not match the limb")
+    _check_postures(space, a["weights"], a["reference_dofs"])
+    limits = JointLimits.from_arrays(space, a["limit_kinds"], a["limit_start"], a["limit_data"],
+                                     meta.get("joint_limits_source", "data"))
     return IKModel(
         skeleton=meta["skeleton"],
         limb_name=meta["limb"],
         limb=limb,
+        space=space,
         posture_map=PostureMap(a["weights"], a["graph_indptr"], a["graph_indices"], UPMParams(**meta["parameters"])),
+        limits=limits,
         ranges=DofRanges(a["dof_lo"], a["dof_hi"], meta["dof_ranges_source"]),
-        fk_table=FKTable(a["fk_positions"], a["fk_quaternions"], _orientations(limb, a)),
+        fk_table=FKTable(a["fk_positions"], a["fk_quaternions"], a["fk_orientations"]),
         workspace=Workspace(a["workspace_origin"], float(meta["workspace_cell"]), occupied),
         clips=tuple(ClipInfo(**c) for c in meta["clips"]),
         audit=meta["audit"],
@@ -227,19 +249,27 @@ def _model_of(meta: dict, a: dict[str, np.ndarray]) -> IKModel:
     )
 
 
-def _orientations(limb: Limb, a: dict[str, np.ndarray]) -> np.ndarray:
-    """The FK table's end-effector orientations; files written before they were stored get them
-    computed from the neurons' postures."""
-    if "fk_orientations" in a:
-        if a["fk_orientations"].shape != (a["weights"].shape[0], 4):
-            raise ModelFileError("array shapes do not match the limb")
-        return a["fk_orientations"]
-    return matrix_to_quaternion_wxyz(limb.end_frames(a["weights"]))
+def _check_postures(space, weights: np.ndarray, reference: np.ndarray) -> None:
+    """Refuse neurons that are no postures (a checksum proves a file whole, not sane): a ball's
+    quaternion of unit norm, a hinge's angles in [-180, 180], reference channels within a few
+    turns."""
+    for j in range(space.n_joints):
+        a, b = int(space.coord_start[j]), int(space.coord_start[j + 1])
+        block = weights[:, a:b]
+        if space.kinds[j] == BALL:
+            bad = np.abs(np.linalg.norm(block, axis=1) - 1.0) > 1e-6
+        else:
+            bad = np.any(np.abs(block) > 180.0 + 1e-9, axis=1)
+        if bad.any():
+            raise ModelFileError(f"neuron {int(np.argmax(bad))} holds no rotation for joint {j} (weights out of "
+                                 "range for a posture)")
+    if np.any(np.abs(reference) > 1440.0):
+        raise ModelFileError("the reference posture's channels lie out of range")
 
 
 def _motion(limb: Limb, a: dict[str, np.ndarray]) -> MotionRates | None:
-    if "motion_dof_step" not in a:
+    if "motion_joint_step" not in a:
         return None
-    if a["motion_dof_step"].shape != (limb.dof,) or a["motion_steps"].shape != (2,):
+    if a["motion_joint_step"].shape != (limb.n_joints,) or a["motion_steps"].shape != (2,):
         raise ModelFileError("array shapes do not match the limb")
-    return MotionRates(a["motion_dof_step"], float(a["motion_steps"][0]), float(a["motion_steps"][1]))
+    return MotionRates(a["motion_joint_step"], float(a["motion_steps"][0]), float(a["motion_steps"][1]))

@@ -4,10 +4,10 @@ Every peer starts from the rest posture (every channel zero) for every target, a
 engine calling it without any prior posture would; none of them uses the posture map.
 
 * **ccd_free**: the classic cyclic coordinate descent of :mod:`.refine` with no joint limits
-  (the DOF table's bounds replaced by ±∞) and no polishing step.
-* **ccd_limited**: the paper's limited CCD (the same kernel, limited by the model's DOF range
-  table, no polishing step). Limited CCD needs a start inside the table: the rest posture is
-  clipped into it first (a no-op whenever the table contains zero, as for the CMU legs).
+  and no polishing step.
+* **ccd_limited**: the paper's limited CCD (the same kernel, limited by the model's joint
+  regions, no polishing step). Limited CCD needs a start inside the regions: the rest posture
+  is projected into them first (a no-op where a region holds the rest posture).
 * **fabrik**: Forward And Backward Reaching IK (Aristidou & Lasenby 2011), implemented here on
   the joint positions: bone lengths are kept, joint angles do not exist during the solve, so it
   cannot honour the DOF table or a hinge's single axis. Its positions are turned back into the
@@ -33,7 +33,8 @@ import dataclasses
 import numba
 import numpy as np
 
-from .refine import Kinematics, refine_ccd
+from .kinematics import Kinematics
+from .refine import RefineResult, refine_ccd
 from .rotations import AXIS_INDEX
 from .skeleton import Limb
 
@@ -42,13 +43,12 @@ from .skeleton import Limb
 
 def free_kinematics(kin: Kinematics) -> Kinematics:
     """The same limb with no joint limits."""
-    dof = kin.lo.shape[0]
-    return dataclasses.replace(kin, lo=np.full(dof, -np.inf), hi=np.full(dof, np.inf))
+    return kin.unlimited()
 
 
-def ccd(kin: Kinematics, target, tolerance: float, max_iterations: int):
-    """Plain CCD (no polishing) from the rest posture, clipped into ``kin``'s bounds."""
-    start = np.clip(np.zeros(kin.lo.shape[0]), kin.lo, kin.hi)
+def ccd(kin: Kinematics, target, tolerance: float, max_iterations: int) -> RefineResult:
+    """Plain CCD (no polishing) from the rest posture (projected into ``kin``'s regions)."""
+    start = kin.space.from_channels(np.zeros(kin.space.dof))
     return refine_ccd(kin, start, target, tolerance, max_iterations, polish=False)
 
 

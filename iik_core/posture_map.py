@@ -2,15 +2,22 @@
 
 Training rule, after Lee & Chung (2002), read top to bottom:
 
+Postures are rotations (:mod:`.posture`): a neuron's weights are posture coordinates, the
+distance between two postures is the posture space's (each joint's rotation angle, degrees),
+and "moving ``W`` toward ``X`` by ``η``" turns each joint along its shortest rotation toward
+``X``'s (for a ball, the normalised quaternion ``W + η (X − W)`` with ``X`` in ``W``'s hemisphere;
+for a hinge, the wrapped angle difference). So the map is the same whatever the channels of
+its clips encode: another Tait-Bryan branch, whole turns, another Euler order.
+
 1. The first sample becomes the first neuron.
-2. For every sample ``X`` of a pass (postures in degrees, visited in a fixed pseudo-random
-   order): find the winner ``W``, the neuron with the least squared distance to ``X``.
+2. For every sample ``X`` of a pass (visited in a fixed pseudo-random order): find the winner
+   ``W``, the neuron nearest ``X``.
 
    * If every neuron is farther than the radius ``R``, a new neuron is born with weights ``X``
      (existing neurons untouched). Once ``max_neurons`` is reached the sample updates its winner
      instead.
-   * Otherwise the winner moves toward the sample, ``ΔW = η (X − W)``, and so do its neighbours
-     (below) up to ``k`` links away, by ``η · decay^d`` at ``d`` links.
+   * Otherwise the winner moves toward the sample by ``η``, and so do its neighbours (below) up
+     to ``k`` links away, by ``η · decay^d`` at ``d`` links.
 
 3. After each pass lower ``η`` by ``learning_rate_step`` and ``k`` by ``neighbourhood_step``;
    stop when ``η`` reaches zero. The paper's run: ``R = 10°``, ``η₀ = 0.7`` lowered by 0.1,
@@ -39,7 +46,8 @@ from dataclasses import asdict, dataclass
 
 import numba
 import numpy as np
-from scipy.spatial import cKDTree
+
+from .posture import BALL, PostureSpace, distance2, distance2_below, qnormalise, wrap180
 
 MAX_DEGREE = 64  # links kept per neuron; further links are dropped (the graph stays connected)
 
@@ -91,7 +99,7 @@ class UPMParams:
 class PostureMap:
     """A trained map: neuron postures and their neighbour graph (CSR)."""
 
-    weights: np.ndarray  # (n_neurons, dof) degrees
+    weights: np.ndarray  # (n_neurons, size) posture coordinates
     graph_indptr: np.ndarray  # (n_neurons + 1,) int64
     graph_indices: np.ndarray  # (n_links,) int64, each link stored both ways
     params: UPMParams
@@ -104,8 +112,10 @@ class PostureMap:
         return self.graph_indices[self.graph_indptr[neuron] : self.graph_indptr[neuron + 1]]
 
 
-def train_upm(samples: np.ndarray, params: UPMParams = UPMParams(), progress: bool | None = None) -> PostureMap:
-    """Train a UPM on ``samples`` ``(n_samples, dof)`` (degrees). See the module notes."""
+def train_upm(samples: np.ndarray, space: PostureSpace, params: UPMParams = UPMParams(),
+              progress: bool | None = None) -> PostureMap:
+    """Train a UPM on ``samples`` ``(n_samples, size)`` (coordinates of ``space``). See the
+    module notes."""
     samples = np.ascontiguousarray(samples, dtype=np.float64)
     if samples.ndim != 2 or samples.shape[0] == 0:
         raise ValueError("training needs at least one posture")
@@ -124,7 +134,7 @@ def train_upm(samples: np.ndarray, params: UPMParams = UPMParams(), progress: bo
         order = rng.permutation(samples.shape[0]).astype(np.int64)
         n = _train_pass(
             samples, order, weights, adjacency, degree, n, eta, reach,
-            params.radius, params.neighbour_decay, params.links_per_birth,
+            params.radius, params.neighbour_decay, params.links_per_birth, space.kinds, space.coord_start,
         )
         bar.step(n)
     bar.close()
@@ -133,42 +143,62 @@ def train_upm(samples: np.ndarray, params: UPMParams = UPMParams(), progress: bo
 
 
 @numba.njit(cache=True)
-def _train_pass(samples, order, weights, adjacency, degree, n, eta, reach, radius, decay, links):
+def _train_pass(samples, order, weights, adjacency, degree, n, eta, reach, radius, decay, links, kinds, cstart):
     cap = weights.shape[0]
-    dof = samples.shape[1]
     r2 = radius * radius
     d2 = np.empty(cap)
     depth = np.full(cap, -1, dtype=np.int64)
     queue = np.empty(cap, dtype=np.int64)
+    moved = np.empty(samples.shape[1])
     for s in range(order.shape[0]):
         x = samples[order[s]]
         winner = 0
         best = np.inf
         for i in range(n):
-            acc = 0.0
-            for k in range(dof):
-                diff = x[k] - weights[i, k]
-                acc += diff * diff
+            # a lower bound, or the exact distance where it could win: most neurons cost no arctangent
+            acc = distance2_below(x, weights[i], kinds, cstart, best)
             d2[i] = acc
             if acc < best:
                 best = acc
                 winner = i
         if best > r2 and n < cap:
-            _give_birth(x, weights, adjacency, degree, d2, n, winner, r2, links)
+            _give_birth(x, weights, adjacency, degree, d2, n, winner, r2, links, kinds, cstart)
             n += 1
             continue
-        for k in range(dof):
-            weights[winner, k] += eta * (x[k] - weights[winner, k])
+        _moved_toward(weights[winner], x, eta, kinds, cstart, moved)
+        weights[winner, :] = moved
         if reach > 0 and decay > 0:
-            _update_neighbours(x, weights, adjacency, degree, winner, eta, reach, decay, r2, depth, queue)
+            _update_neighbours(x, weights, adjacency, degree, winner, eta, reach, decay, r2, depth, queue, kinds,
+                               cstart, moved)
     return n
 
 
 @numba.njit(cache=True)
-def _give_birth(x, weights, adjacency, degree, d2, n, nearest, r2, links):
+def _moved_toward(w, x, eta, kinds, cstart, out):
+    """``out`` ← ``w`` moved a share ``eta`` toward ``x``, joint by joint (see the module notes)."""
+    for j in range(kinds.shape[0]):
+        a, b = cstart[j], cstart[j + 1]
+        if kinds[j] == BALL:
+            sign = 1.0
+            if w[a] * x[a] + w[a + 1] * x[a + 1] + w[a + 2] * x[a + 2] + w[a + 3] * x[a + 3] < 0.0:
+                sign = -1.0
+            out[a], out[a + 1], out[a + 2], out[a + 3] = qnormalise(
+                w[a] + eta * (sign * x[a] - w[a]), w[a + 1] + eta * (sign * x[a + 1] - w[a + 1]),
+                w[a + 2] + eta * (sign * x[a + 2] - w[a + 2]), w[a + 3] + eta * (sign * x[a + 3] - w[a + 3]))
+        else:
+            for c in range(a, b):
+                out[c] = wrap180(w[c] + eta * wrap180(x[c] - w[c]))
+
+
+@numba.njit(cache=True)
+def _give_birth(x, weights, adjacency, degree, d2, n, nearest, r2, links, kinds, cstart):
     weights[n, :] = x
     _link(adjacency, degree, n, nearest)
     touching = 4.0 * r2  # (2R)^2: the two neurons' radius-R balls overlap
+    # d2 holds lower bounds where the search could drop a neuron early: exact where it matters
+    for i in range(n):
+        if d2[i] <= touching:
+            d2[i] = distance2(x, weights[i], kinds, cstart)
     for _ in range(links - 1):
         pick, pick_d = -1, touching
         for i in range(n):
@@ -197,9 +227,9 @@ def _link(adjacency, degree, a, b):
 
 
 @numba.njit(cache=True)
-def _update_neighbours(x, weights, adjacency, degree, winner, eta, reach, decay, r2, depth, queue):
+def _update_neighbours(x, weights, adjacency, degree, winner, eta, reach, decay, r2, depth, queue, kinds, cstart,
+                       moved):
     """Breadth-first over the graph up to ``reach`` links, moving neighbours that stay valid."""
-    dof = x.shape[0]
     head, tail = 0, 1
     queue[0] = winner
     depth[winner] = 0
@@ -217,13 +247,9 @@ def _update_neighbours(x, weights, adjacency, degree, winner, eta, reach, decay,
             depth[other] = d + 1
             queue[tail] = other
             tail += 1
-            landed = 0.0
-            for k in range(dof):
-                moved = weights[other, k] + rate * (x[k] - weights[other, k])
-                landed += (x[k] - moved) ** 2
-            if landed <= r2:
-                for k in range(dof):
-                    weights[other, k] += rate * (x[k] - weights[other, k])
+            _moved_toward(weights[other], x, rate, kinds, cstart, moved)
+            if distance2(x, moved, kinds, cstart) <= r2:
+                weights[other, :] = moved
     for q in range(tail):
         depth[queue[q]] = -1
 
@@ -236,9 +262,9 @@ def _to_csr(adjacency: np.ndarray, degree: np.ndarray) -> tuple[np.ndarray, np.n
     return indptr, indices
 
 
-def audit(posture_map: PostureMap, samples: np.ndarray) -> dict:
-    """Validity figures: each neuron's distance to its nearest training posture."""
-    distance, _ = cKDTree(samples).query(posture_map.weights)
+def audit(posture_map: PostureMap, samples: np.ndarray, space: PostureSpace) -> dict:
+    """Validity figures: each neuron's distance to its nearest training posture (degrees)."""
+    distance = nearest_distances(posture_map.weights, samples, space)
     radius = posture_map.params.radius
     return {
         "neurons": int(posture_map.n_neurons),
@@ -248,6 +274,25 @@ def audit(posture_map: PostureMap, samples: np.ndarray) -> dict:
         "neurons_beyond_radius": int(np.count_nonzero(distance > radius * (1 + 1e-9))),
         "valid": bool(np.all(distance <= radius * (1 + 1e-9))),
     }
+
+
+def nearest_distances(points: np.ndarray, data: np.ndarray, space: PostureSpace) -> np.ndarray:
+    """Per posture of ``points``, the posture distance to the nearest of ``data`` (degrees)."""
+    out = np.empty(points.shape[0])
+    _nearest_distances(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(data, dtype=np.float64),
+                       space.kinds, space.coord_start, out)
+    return np.sqrt(out)
+
+
+@numba.njit(cache=True)
+def _nearest_distances(points, data, kinds, cstart, out):
+    for i in range(points.shape[0]):
+        best = np.inf
+        for k in range(data.shape[0]):
+            d = distance2_below(points[i], data[k], kinds, cstart, best)
+            if d < best:
+                best = d
+        out[i] = best
 
 
 class _Progress:

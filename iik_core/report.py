@@ -133,7 +133,7 @@ def sweep_figure(model, path: Path, max_iterations: int):
     solver = Solver(model)
     solved = [solver.solve(t, refine=True, max_iterations=max_iterations) for t in targets]
     positions = np.array([s.positions for s in solved])
-    dofs = _continuous(limb, np.array([s.dofs for s in solved]))
+    dofs = _continuous(model.space, np.array([s.dofs for s in solved]))
     errors = np.array([s.error for s in solved]) / limb.limb_length * 100
     length = limb.limb_length
 
@@ -172,7 +172,9 @@ def sweep_figure(model, path: Path, max_iterations: int):
     fig.suptitle(f"Fig. 6 — {model.model_id}: one target swept through the reachable region", fontsize=13)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     _save(fig, path)
-    jumps = np.abs(np.diff(dofs, axis=0)).max() if len(dofs) > 1 else 0.0
+    from .streaming import rotation_changes
+
+    jumps = rotation_changes(model.space, dofs).max() if len(dofs) > 1 else 0.0
     details = {
         "axis": AXIS_NAME[axis], "targets": int(len(targets)), "step": float(step),
         "from": float(targets[0, axis]), "to": float(targets[-1, axis]),
@@ -180,7 +182,7 @@ def sweep_figure(model, path: Path, max_iterations: int):
         "largest_step_change_deg": float(jumps),
     }
     summary = (f"{len(targets)} targets along {AXIS_NAME[axis]} from {targets[0, axis]:.3g} to "
-               f"{targets[-1, axis]:.3g} in steps of {step:.3g}; largest change of any joint angle between "
+               f"{targets[-1, axis]:.3g} in steps of {step:.3g}; largest rotation of any joint between "
                f"neighbouring targets {jumps:.1f}°")
     return {"file": path.name, "title": "Fig. 6: target sweep, IIK postures in sequence", "summary": summary}, details
 
@@ -305,50 +307,51 @@ def train_som(postures: np.ndarray, grid: tuple[int, int], sigma: float, seed: i
     return som.get_weights().reshape(-1, postures.shape[1]).copy()
 
 
-def _change(a: np.ndarray, b: np.ndarray) -> dict:
-    from scipy.spatial import cKDTree
+def _change(space, a: np.ndarray, b: np.ndarray) -> dict:
+    from .posture_map import nearest_distances
 
-    same = float(np.linalg.norm(a - b, axis=1).mean()) if a.shape == b.shape else None
-    nearest = 0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
+    same = float(space.distance(a, b).mean()) if a.shape == b.shape else None
+    nearest = 0.5 * (nearest_distances(a, b, space).mean() + nearest_distances(b, a, space).mean())
     return {"same_neuron_mean_deg": same, "nearest_neuron_mean_deg": float(nearest),
             "identical": bool(a.shape == b.shape and np.array_equal(a, b))}
 
 
 def upm_vs_som_figure(model, paths, path: Path, given: bool):
     import matplotlib.pyplot as plt
-    from scipy.spatial import cKDTree
 
     from .model import load_training_data
-    from .posture_map import train_upm
+    from .posture_map import nearest_distances, train_upm
 
-    limb = model.limb
+    limb, space = model.limb, model.space
     data = load_training_data(paths, list(limb.joint_names), limb.end_effector)
-    postures = data.postures
+    coords = data.coords
+    # The classic SOM needs vectors: it is trained in the flat chart around the reference
+    # posture, and its neurons are judged as postures like the UPM's.
+    postures = space.tangent(coords)
     params = model.posture_map.params
     radius = params.radius
-    first = train_upm(postures, params, progress=False)
-    second = train_upm(postures, params, progress=False)
-    upm_change = _change(first.weights, second.weights)
+    first = train_upm(coords, space, params, progress=False)
+    second = train_upm(coords, space, params, progress=False)
+    upm_change = _change(space, first.weights, second.weights)
     upm_change["identical"] = bool(upm_change["identical"] and np.array_equal(first.graph_indices, second.graph_indices)
                                    and np.array_equal(first.graph_indptr, second.graph_indptr))
     same_as_model = bool(first.weights.shape == model.posture_map.weights.shape
                          and np.array_equal(first.weights, model.posture_map.weights))
     grid = som_grid(first.n_neurons)
-    soms = {sigma: train_som(postures, grid, sigma, seed=0) for sigma in SOM_SIGMAS}
+    soms = {sigma: space.from_tangent(train_som(postures, grid, sigma, seed=0)) for sigma in SOM_SIGMAS}
     default_sigma = SOM_SIGMAS[0]
-    som_again = train_som(postures, grid, default_sigma, seed=1)
-    som_change = _change(soms[default_sigma], som_again)
+    som_again = space.from_tangent(train_som(postures, grid, default_sigma, seed=1))
+    som_change = _change(space, soms[default_sigma], som_again)
 
-    tree = cKDTree(postures)
-    upm_d = tree.query(first.weights)[0]
-    som_d = {sigma: tree.query(w)[0] for sigma, w in soms.items()}
+    upm_d = nearest_distances(first.weights, coords, space)
+    som_d = {sigma: nearest_distances(w, coords, space) for sigma, w in soms.items()}
     beyond = lambda d: float(np.mean(d > radius * (1 + 1e-9)) * 100)  # noqa: E731
 
     # a 2-D picture of the posture space: the training postures' two principal components
     mean = postures.mean(axis=0)
     _, _, vt = np.linalg.svd(postures - mean, full_matrices=False)
-    project = lambda x: (x - mean) @ vt[:2].T  # noqa: E731
-    cloud = project(postures)
+    project = lambda x: (space.tangent(x) - mean) @ vt[:2].T  # noqa: E731
+    cloud = (postures - mean) @ vt[:2].T
 
     fig, axes = plt.subplots(2, 2, figsize=(14, 11))
     for ax, weights, distances, title in (
@@ -381,7 +384,7 @@ def upm_vs_som_figure(model, paths, path: Path, given: bool):
                 label=f"{label}: {beyond(distances):.1f} % beyond R")
     ax.axvline(radius, color="black", ls="--", lw=1.2, label=f"R = {radius:g}°")
     ax.set_xlim(0, top)
-    ax.set_xlabel("distance from a neuron to the nearest real posture (degrees, all DOFs)")
+    ax.set_xlabel("distance from a neuron to the nearest real posture (degrees, joint rotations)")
     ax.set_ylabel("neurons at most this far (%)")
     ax.set_title("Do the maps invent postures? (share of neurons beyond R)")
     ax.legend(fontsize=8, loc="lower right")
@@ -431,18 +434,9 @@ def upm_vs_som_figure(model, paths, path: Path, given: bool):
 
 # --- streaming ----------------------------------------------------------------------------------
 
-def _continuous(limb, dofs: np.ndarray) -> np.ndarray:
-    from .skeleton import continuous_dofs
-
-    return continuous_dofs(dofs, limb.dof_slices) if len(dofs) else dofs
-
-
-def rotation_jumps(limb, dofs: np.ndarray) -> np.ndarray:
-    """Per frame change ``(n - 1, n_joints)``: the angle of each joint's rotation from one frame to the next."""
-    local = limb.local_rotations(dofs)
-    relative = np.einsum("tjki,tjkl->tjil", local[:-1], local[1:])
-    cosine = np.clip((np.trace(relative, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
-    return np.degrees(np.arccos(cosine))
+def _continuous(space, dofs: np.ndarray) -> np.ndarray:
+    """Channel values to plot: frame to frame the encoding nearest the last (no turn or branch jumps)."""
+    return space.continuous(space.from_channels(dofs)) if len(dofs) else dofs
 
 
 def streaming_figure(model, clip, path: Path, max_iterations: int):
@@ -451,10 +445,11 @@ def streaming_figure(model, clip, path: Path, max_iterations: int):
     import matplotlib.pyplot as plt
 
     from .peers import free_kinematics
-    from .refine import Kinematics, refine_ccd
+    from .refine import refine_ccd
     from .solver import Solver
+    from .streaming import rotation_changes
 
-    limb = model.limb
+    limb, space = model.limb, model.space
     solver = Solver(model)
     targets = clip.targets
     solved, micros = [], []
@@ -480,16 +475,16 @@ def streaming_figure(model, clip, path: Path, max_iterations: int):
         previous = answer.dofs
         tracked.append(answer.dofs)
     tracked = np.array(tracked)
-    kin = free_kinematics(Kinematics.of(limb, model.ranges))
-    previous = np.zeros(limb.dof)
+    kin = free_kinematics(solver.kinematics)
+    previous = space.from_channels(np.zeros(limb.dof))
     streamed = []
     for t in targets:
-        previous = refine_ccd(kin, previous, t, model.default_tolerance, max_iterations, polish=False).dofs
+        previous = refine_ccd(kin, previous, t, model.default_tolerance, max_iterations, polish=False).coords
         streamed.append(previous)
-    streamed = np.array(streamed)
+    streamed = space.continuous(np.array(streamed))
 
     def worst(dofs):
-        jumps = rotation_jumps(limb, dofs)
+        jumps = rotation_changes(space, dofs)
         if jumps.size == 0:
             return {"deg": 0.0, "joint": None, "frame": None, "p99_deg": 0.0, "inner_joint_error_pct": None}
         frame, joint = np.unravel_index(int(np.argmax(jumps)), jumps.shape)
@@ -501,8 +496,8 @@ def streaming_figure(model, clip, path: Path, max_iterations: int):
 
     figures = {"capture": worst(clip.dofs), "iik+refine": worst(refined), "iik+track": worst(tracked),
                "iik": worst(lookup), "iik+refine warm-started": worst(warm), "ccd_free warm-started": worst(streamed)}
-    shown = _continuous(limb, refined)
-    shown_tracked = _continuous(limb, tracked)
+    shown = _continuous(space, refined)
+    shown_tracked = _continuous(space, tracked)
     seconds = np.arange(len(targets)) * clip.frame_time
     fig, axes = plt.subplots(limb.n_joints, 1, figsize=(16, 3.0 * limb.n_joints + 1.4), sharex=True, squeeze=False)
     channel_colours = ("tab:blue", "tab:orange", "tab:green")

@@ -9,10 +9,8 @@ Conventions (shared by the whole package):
   with upper-case (intrinsic) axes.
 * Every function is vectorised over any leading batch shape.
 
-A rotation has two Tait-Bryan decompositions, ``(a, b, c)`` and ``(a + 180, 180 - b, c + 180)``,
-each defined up to multiples of 360° per channel. Motion capture switches between them freely,
-so :func:`nearest_euler` picks the representative closest to a reference posture; that is what
-keeps the posture space free of artificial ±180° jumps.
+A rotation has endless channel encodings (both Tait-Bryan branches, any whole turn on any
+channel): :mod:`.posture` turns channels into rotations and picks the encoding of an answer.
 """
 from __future__ import annotations
 
@@ -70,28 +68,6 @@ def matrix_to_euler(matrix: np.ndarray, axes: str) -> np.ndarray:
     a = np.arctan2(-s * m[..., j, k], m[..., k, k])
     c = np.arctan2(-s * m[..., i, j], m[..., i, i])
     return np.degrees(np.stack([a, b, c], axis=-1))
-
-
-def _shift_near(angles: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    return angles + 360.0 * np.round((reference - angles) / 360.0)
-
-
-def nearest_euler(angles_deg: np.ndarray, reference_deg: np.ndarray) -> np.ndarray:
-    """The representative of the same rotation(s) nearest ``reference_deg``.
-
-    For three channels both Tait-Bryan branches are considered, for fewer channels only the
-    360° periodicity of each channel. Shapes ``(..., n)``.
-    """
-    angles = np.asarray(angles_deg, dtype=float)
-    reference = np.asarray(reference_deg, dtype=float)
-    first = _shift_near(angles, reference)
-    if angles.shape[-1] != 3:
-        return first
-    flipped = angles + np.array([180.0, 0.0, 180.0])
-    flipped[..., 1] = 180.0 - angles[..., 1]
-    second = _shift_near(flipped, reference)
-    use_second = np.sum((second - reference) ** 2, axis=-1) < np.sum((first - reference) ** 2, axis=-1)
-    return np.where(use_second[..., None], second, first)
 
 
 def matrix_to_quaternion_wxyz(matrix: np.ndarray) -> np.ndarray:

@@ -92,11 +92,13 @@ def model_summary(model) -> dict:
 
 
 def model_detail(model) -> dict:
-    """ModelSummary plus channels, DOF ranges, training information and limb space."""
+    """ModelSummary plus channels, DOF ranges, joint limits, training information and limb space."""
+    limb = model.limb
     return {
         **model_summary(model),
-        "channels": [list(c) for c in model.limb.channels],
+        "channels": [list(c) for c in limb.channels],
         "dof_ranges": model.ranges.as_list(),
+        "joint_limits": model.limits.detail(model.space, limb.joint_names, limb.channels),
         "training": model.training_info(),
         "space": limb_space(model),
     }

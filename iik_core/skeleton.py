@@ -4,14 +4,10 @@ Limb space (see the service contract): the frame of the first chain joint's pare
 so that the first chain joint is the origin. The first joint's own rotation is therefore part of
 the limb's posture, its parent's rotation is not.
 
-Posture space. Captures wrap channels at ±180° and switch between the two Tait-Bryan branches
-of a rotation (``(a, b, c)`` vs ``(a+180, 180-b, c+180)``) from one frame to the next. A posture
-map measuring distances in raw channel values would see such frames as far apart although the
-joint barely moved. :func:`continuous_dofs` therefore re-expresses every frame of a clip in the
-representative nearest the previous frame (both branches, any multiple of 360°), then shifts
-each channel of the clip by a whole number of turns so that its median lies in [-180, 180).
-We chose this over quaternions or rotation vectors because the contract's posture vector *is*
-the channel values: the map, the DOF range table and the answers all stay in that one space.
+The posture of a limb is a rotation per joint; :mod:`.posture` turns the file's channel values
+into rotations and back. What this module adds is the geometry: bones, forward kinematics, and
+how two files' skeletons compare (:meth:`Limb.transfer_to`): rotations carry over between
+skeletons whose bones differ in length, so clips of several actors train one model.
 """
 from __future__ import annotations
 
@@ -21,10 +17,12 @@ from functools import cached_property
 import numpy as np
 
 from .bvh import BVHError, Motion
-from .rotations import axes_of, euler_to_matrix, nearest_euler
+from .posture import PostureSpace
+from .rotations import axes_of, euler_to_matrix
 
 END_SITE = "end-site"
-OFFSET_TOLERANCE = 0.01  # fraction of a bone's length two files of one skeleton may differ by
+BONE_SCALE_WARNING = 0.15  # a clip whose limb is this much longer or shorter than the model's is named
+BONE_TURN_WARNING_DEG = 10.0  # ... and one whose bone directions differ by more than this
 
 
 @dataclass(frozen=True)
@@ -83,6 +81,11 @@ class Limb:
         return tuple(axes_of(c) for c in self.channels)
 
     @cached_property
+    def space(self) -> PostureSpace:
+        """The chain's posture space (reference posture: the rest posture)."""
+        return PostureSpace.of(self.channels)
+
+    @cached_property
     def dof(self) -> int:
         return sum(len(c) for c in self.channels)
 
@@ -126,7 +129,10 @@ class Limb:
 
     def forward(self, dofs: np.ndarray) -> np.ndarray:
         """Limb-space positions ``(..., n_joints + 1, 3)``: chain joints, then the end effector."""
-        local = self.local_rotations(dofs)
+        return self.forward_local(self.local_rotations(dofs))
+
+    def forward_local(self, local: np.ndarray) -> np.ndarray:
+        """:meth:`forward` from local joint rotations ``(..., n_joints, 3, 3)``."""
         batch = local.shape[:-3]
         positions = np.zeros(batch + (self.n_joints + 1, 3))
         frame = np.broadcast_to(np.eye(3), batch + (3, 3))
@@ -143,38 +149,34 @@ class Limb:
         columns = [motion.joint(name).rotation_columns for name in self.joint_names]
         return motion.frames[:, np.concatenate(columns)].astype(float)
 
-    def continuous_dofs(self, motion: Motion) -> np.ndarray:
-        """The chain's posture per frame with no artificial ±180° jumps (see the module notes)."""
-        return continuous_dofs(self.raw_dofs(motion), self.dof_slices)
+    def transfer_to(self, model: "Limb", path: str) -> float:
+        """How this limb's rotations (read from ``path``) carry over to ``model``'s skeleton:
+        returns the bone scale (this limb's length over the model's). BVHError when they cannot:
+        a joint with another number of rotation channels, or a hinge about other axes (an Euler
+        order of a ball joint may differ: its rotation is the same)."""
+        for name, mine, theirs in zip(self.joint_names, self.channels, model.channels):
+            if len(mine) != len(theirs):
+                raise BVHError(f"{path}: joint {name!r} has {len(mine)} rotation channel(s) "
+                               f"({', '.join(mine) or 'none'}), the model's {len(theirs)} ({', '.join(theirs) or 'none'}); "
+                               "a joint's rotations carry over only between joints of the same kind")
+            if len(mine) != 3 and mine != theirs:
+                raise BVHError(f"{path}: hinge joint {name!r} turns about {', '.join(mine)}, the model's about "
+                               f"{', '.join(theirs)}")
+        return self.limb_length / max(model.limb_length, 1e-300)
 
-    def check_compatible(self, other: "Limb", path: str) -> None:
-        """Refuse ``other`` (read from ``path``) when its chain differs from this one."""
-        if other.channels != self.channels:
-            raise BVHError(f"{path}: the chain's rotation channels differ from the first training file's")
+    def replay(self, source: "Limb", dofs: np.ndarray) -> np.ndarray:
+        """Limb-space positions ``(frames, n_joints + 1, 3)`` of this limb's bones turned by the
+        rotations that ``source``'s channel values ``dofs`` encode (another file's chain: its own
+        Euler orders, any actor; see :meth:`transfer_to`)."""
+        return self.forward_local(source.space.local_rotations(source.space.from_channels(dofs)))
+
+    def bone_turns(self, model: "Limb") -> np.ndarray:
+        """Per bone, the angle between this limb's and ``model``'s rest directions (degrees)."""
         mine = np.vstack([self.offsets[1:], self.end_offset[None]])
-        theirs = np.vstack([other.offsets[1:], other.end_offset[None]])
-        names = list(self.joint_names[1:]) + [self.end_effector_label]
-        for name, a, b in zip(names, mine, theirs):
-            allowed = OFFSET_TOLERANCE * max(float(np.linalg.norm(a)), 1e-12)
-            if float(np.linalg.norm(a - b)) > allowed:
-                raise BVHError(
-                    f"{path}: OFFSET of joint {name!r} differs from the first training file's by "
-                    f"more than {OFFSET_TOLERANCE:.0%} of the bone's length"
-                )
-
-
-def continuous_dofs(raw: np.ndarray, dof_slices: tuple[slice, ...]) -> np.ndarray:
-    """Re-express a clip's channel values frame by frame in the branch nearest the previous frame."""
-    out = np.array(raw, dtype=float)
-    for s in dof_slices:
-        block = out[:, s]
-        if block.shape[0] == 0 or block.shape[1] == 0:
-            continue
-        for t in range(1, block.shape[0]):
-            block[t] = nearest_euler(block[t], block[t - 1])
-        turns = np.floor((np.median(block, axis=0) + 180.0) / 360.0)
-        out[:, s] = block - 360.0 * turns
-    return out
+        theirs = np.vstack([model.offsets[1:], model.end_offset[None]])
+        norms = np.linalg.norm(mine, axis=1) * np.linalg.norm(theirs, axis=1)
+        cosine = np.where(norms > 0, np.sum(mine * theirs, axis=1) / np.maximum(norms, 1e-300), 1.0)
+        return np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
 
 
 def _bone_offset(motion: Motion, index: int) -> np.ndarray:

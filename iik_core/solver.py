@@ -5,11 +5,14 @@
 * **candidates**: every neuron whose end effector lies within ``max_distance`` of the target,
   grouped into posture families. Best first (by end-effector distance), a neuron starts a new
   family only when its posture differs from every family already chosen by more than
-  ``separation`` degrees (Euclidean over all DOFs; default twice the map radius, i.e. the two
-  postures' radius-R cells do not touch). Knee-in and knee-out postures differ by tens of
+  ``separation`` degrees (the posture distance of :mod:`.posture`: each joint's rotation angle;
+  default twice the map radius, i.e. the two postures' radius-R cells do not touch). Knee-in and knee-out postures differ by tens of
   degrees at the hip and come out as separate candidates; neighbouring neurons of one family
   do not.
-* **refine**: limited CCD (see :mod:`.refine`) from a given posture.
+* **refine**: limited CCD (see :mod:`.refine`) from a given posture, in any channel encoding.
+
+Answers report channel values (:mod:`.posture`): the encoding nearest the model's reference
+posture, or for a tracked answer the one nearest the previous answer's channels.
 
 ``reachable``: for a refined answer, whether the end effector came within the tolerance; for
 an unrefined one, whether the target lies in the limb's reach grid (:mod:`.workspace`).
@@ -39,13 +42,13 @@ from functools import cached_property
 import numpy as np
 import numba
 
+from .costs import goal_costs, least_cost
+from .kinematics import Kinematics, _frame_quaternion, joint_quaternions_into, quaternion_frame
+from .limits import project
 from .model import IKModel
 from .nearest import NearestIndex, nearest_in
-from .refine import (
-    Kinematics, end_frames, frame_quaternion, joint_quaternions, prepare_start, quaternion_frame, refine_ccd_posed,
-    refine_dls,
-)
-from .costs import goal_costs, least_cost
+from .posture import distance2, from_channels, to_channels
+from .refine import refine_ccd_posed, refine_dls
 from .tracking import track_step
 from .workspace import contains_in
 
@@ -165,9 +168,12 @@ class Solver:
     def __init__(self, model: IKModel) -> None:
         self.model = model
         self.limb = model.limb
-        self.kinematics = Kinematics.of(model.limb, model.ranges)
+        self.space = model.space
+        self.kinematics = Kinematics.of(model.limb, model.space, model.limits)
         self._table = model.fk_table
-        self._weights = model.posture_map.weights
+        self._weights = np.ascontiguousarray(model.posture_map.weights)
+        self._neuron_dofs = np.ascontiguousarray(model.neuron_dofs)
+        self._reference = self.space.reference
         self._index = NearestIndex(self._table.end_effectors)
         ws = model.workspace
         # One compiled call answers a single target: search and reach test together.
@@ -175,11 +181,24 @@ class Solver:
         self._scan_args = (
             np.ascontiguousarray(self._table.end_effectors), np.ascontiguousarray(self._table.orientations),
             np.ascontiguousarray(self._table.positions[:, min(1, self.limb.n_joints), :]),
-            np.ascontiguousarray(self._weights),
         )
         self._cost_scales = (POSITION_SCALE * self.limb.limb_length, float(np.radians(ORIENTATION_SCALE_DEG)),
-                             float(np.radians(HINT_SCALE_DEG)), float(model.posture_map.params.radius))
-        self._zero_dofs = np.zeros(self.limb.dof)
+                             float(np.radians(HINT_SCALE_DEG)))
+
+    # --- channels <-> coordinates ------------------------------------------------------
+    def coords_of(self, dofs: np.ndarray) -> np.ndarray:
+        """One posture's channel values (any encoding, checked) as coordinates inside the
+        joint regions."""
+        q = np.empty(self.space.size)
+        from_channels(dofs, *self.space.layout, q)
+        project(q, *self.space.layout, *self.model.limits.arrays)
+        return q
+
+    def channels_of(self, coords: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
+        """One posture's channel values: the encoding nearest ``near`` (default the reference)."""
+        out = np.empty(self.limb.dof)
+        to_channels(coords, self._reference if near is None else near, *self.space.layout, out)
+        return out
 
     # --- solve -------------------------------------------------------------------------
     def solve(
@@ -195,17 +214,16 @@ class Solver:
 
     def _solve(self, target: np.ndarray, goal: Goal, refine: bool, tolerance, max_iterations) -> Solution:
         neuron, distance, reachable = self._lookup(target) if goal.plain else self.best(target, goal)
-        if refine:  # from the neuron's posture, clipped into the table (by the refinement itself when plain)
-            start = self._weights[neuron] if goal.plain else \
-                np.clip(self._weights[neuron], self.kinematics.lo, self.kinematics.hi)
-            return self._refined(start, target, goal, tolerance, max_iterations, neuron)
+        if refine:  # from the neuron's posture (moved into the regions by the refinement itself)
+            return self._refined(self._weights[neuron], target, goal, tolerance, max_iterations, neuron)
         return self._neuron_solution(neuron, distance, reachable, goal)
 
     def lookup(self, target) -> tuple[int, float, bool]:
         """The unrefined answer in brief: ``(neuron, end-effector distance, reachable)``.
 
         For callers that keep each neuron's answer ready-made (a service caching its encoded
-        JSON, say): the rest of the answer is the neuron's FK-table row.
+        JSON, say): the rest of the answer is the neuron's FK-table row and
+        :attr:`IKModel.neuron_dofs` row.
         """
         return self._lookup(_vector3(target))
 
@@ -217,31 +235,24 @@ class Solver:
         distances, neurons = self._index.query_batch(targets)
         return neurons, np.asarray(distances, dtype=np.float64), self.model.workspace.contains(targets)
 
-    def _cost_args(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None, continuity: float) -> tuple:
+    def _cost_args(self, target: np.ndarray, goal: Goal) -> tuple:
         goal_q = _ZERO4 if goal.quaternion is None else goal.quaternion
         hint = _ZERO3 if goal.hint is None else goal.hint
         w_o = 0.0 if goal.quaternion is None else goal.orientation_weight
         w_h = 0.0 if goal.hint is None or self.limb.n_joints < 2 else goal.hint_weight
-        prev = self._zero_dofs if previous is None else previous
-        w_c = 0.0 if previous is None else continuity
-        return (*self._scan_args, target, goal_q, w_o, hint, w_h, prev, w_c, *self._cost_scales)
+        return (*self._scan_args, target, goal_q, w_o, hint, w_h, *self._cost_scales)
 
-    def costs(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None = None,
-              continuity: float = 0.0) -> np.ndarray:
-        """Every neuron's combined cost for ``target`` and ``goal`` (see the module notes);
-        with ``previous``, plus ``continuity`` × the squared posture distance to it in units of
-        the map radius."""
-        return goal_costs(*self._cost_args(target, goal, previous, continuity))
+    def costs(self, target: np.ndarray, goal: Goal) -> np.ndarray:
+        """Every neuron's combined cost for ``target`` and ``goal`` (see the module notes)."""
+        return goal_costs(*self._cost_args(target, goal))
 
-    def best(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None = None,
-             continuity: float = 0.0) -> tuple[int, float, bool]:
+    def best(self, target: np.ndarray, goal: Goal) -> tuple[int, float, bool]:
         """``(neuron, end-effector distance, reachable)`` for the least combined cost."""
         ws = self.model.workspace
-        return best_of(*self._cost_args(target, goal, previous, continuity), ws.origin, ws.cell, ws.occupied)
+        return best_of(*self._cost_args(target, goal), ws.origin, ws.cell, ws.occupied)
 
-    def best_neuron(self, target: np.ndarray, goal: Goal, previous: np.ndarray | None = None,
-                    continuity: float = 0.0) -> int:
-        return self.best(target, goal, previous, continuity)[0]
+    def best_neuron(self, target: np.ndarray, goal: Goal) -> int:
+        return self.best(target, goal)[0]
 
     def solve_batch(
         self, targets, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
@@ -260,7 +271,7 @@ class Solver:
         if goals is None and not refine:
             neurons, distances, reachable = self.lookup_batch(targets)
             return BatchSolution(
-                self._weights[neurons], self._table.positions[neurons], self._table.quaternions[neurons],
+                self._neuron_dofs[neurons], self._table.positions[neurons], self._table.quaternions[neurons],
                 distances, reachable, neurons,
                 False, np.zeros(len(neurons), dtype=np.int64), self._table.orientations[neurons],
                 np.full(len(neurons), np.nan),
@@ -297,7 +308,8 @@ class Solver:
     def track(self, target, previous, goal: Goal = NO_GOAL, tolerance: float | None = None,
               max_iterations: int | None = None) -> Solution:
         """One frame of a track: ``target`` answered from the caller's last answer ``previous``
-        (its ``dofs``: an array of them, as a Solution holds, skips the conversion)."""
+        (its ``dofs``, in any encoding: an array of them, as a Solution holds, skips the
+        conversion). The answer's channels are the encoding nearest ``previous``."""
         return self._track(_vector3(target), previous, goal, tolerance, max_iterations)
 
     def _track(self, target: np.ndarray, previous, goal: Goal, tolerance, max_iterations) -> Solution:
@@ -308,8 +320,10 @@ class Solver:
         step = track_step(self, target, previous, goal, tolerance, max_iterations)
         if step is None:  # first frame after a jump: the stateless answer, tracked from here on
             answer = self._solve(target, goal, True, tolerance, max_iterations)
-            return dataclasses.replace(answer, tracked=True)
-        dofs, positions, quaternions, orientation, error, neuron, iterations = step
+            answer.dofs = self.channels_of(self.coords_of(answer.dofs), previous)
+            answer.tracked = True
+            return answer
+        dofs, _, positions, quaternions, orientation, error, neuron, iterations = step
         return Solution(dofs, positions, quaternions, error, error <= tolerance, neuron, True, iterations,
                         orientation, orientation_error(goal, orientation), True)
 
@@ -339,13 +353,8 @@ class Solver:
             near = np.array([nearest if goal.plain else self.best_neuron(target, goal)])
         distance = np.linalg.norm(self._table.end_effectors[near] - target, axis=1)
         rank = distance if goal.plain else self.costs(target, goal)[near]
-        chosen: list[int] = []  # positions in near, best first
-        for i in np.lexsort((near, rank)):
-            posture = self._weights[near[i]]
-            if all(np.linalg.norm(posture - self._weights[near[c]]) > separation for c in chosen):
-                chosen.append(int(i))
-                if len(chosen) == max_candidates:
-                    break
+        chosen = _distinct(self._weights, near, np.lexsort((near, rank)), separation * separation, max_candidates,
+                           *self.space.layout[:2])
         return [self._neuron_solution(int(near[i]), float(distance[i]), reachable, goal) for i in chosen]
 
     # --- refine ------------------------------------------------------------------------
@@ -357,14 +366,13 @@ class Solver:
         dofs = self.check_dofs(dofs)
         goal = NO_GOAL if orientation is None and hint is None else \
             Goal.of(orientation, orientation_weight, hint, hint_weight)
-        start = prepare_start(self.kinematics, self.limb, dofs)
-        return self._refined(start, target, goal, tolerance, max_iterations, None)
+        return self._refined(self.coords_of(dofs), target, goal, tolerance, max_iterations, None)
 
     # --- helpers -----------------------------------------------------------------------
     def _neuron_solution(self, neuron: int, distance: float, reachable: bool, goal: Goal = NO_GOAL) -> Solution:
         orientation = self._table.orientations[neuron]
         return Solution(
-            self._weights[neuron], self._table.positions[neuron], self._table.quaternions[neuron],
+            self._neuron_dofs[neuron], self._table.positions[neuron], self._table.quaternions[neuron],
             distance, reachable, neuron, False, 0, orientation, orientation_error(goal, orientation),
         )
 
@@ -378,25 +386,48 @@ class Solver:
     def _refined(self, start, target, goal: Goal, tolerance, max_iterations, neuron) -> Solution:
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
         if goal.plain:
-            dofs, positions, quaternions, orientation, error, iterations = refine_ccd_posed(
-                self.kinematics, start, target, tolerance, max_iterations)
+            dofs, _, positions, quaternions, orientation, error, iterations = refine_ccd_posed(
+                self.kinematics, start, target, tolerance, max_iterations, self._reference, self.limb.limb_length)
             return Solution(dofs, positions, quaternions, error, error <= tolerance, neuron, True, iterations,
                             orientation, orientation_error(goal, orientation))
-        else:
-            result = refine_dls(self.kinematics, start, target, tolerance, max_iterations, self.limb.limb_length,
-                                goal.frame, goal.orientation_weight, goal.hint, goal.hint_weight)
-        return self._assemble(result.dofs, result.positions, target, goal, tolerance, neuron, result.iterations,
-                              frame=result.frame)
+        start = np.array(start, dtype=np.float64)
+        project(start, *self.space.layout, *self.model.limits.arrays)
+        result = refine_dls(self.kinematics, start, target, tolerance, max_iterations, self.limb.limb_length,
+                            goal.frame, goal.orientation_weight, goal.hint, goal.hint_weight)
+        return self._assemble(result.coords, result.positions, target, goal, tolerance, neuron, result.iterations,
+                              result.frame)
 
-    def _assemble(self, dofs, positions, target, goal: Goal, tolerance, neuron, iterations,
-                  tracked: bool = False, frame: np.ndarray | None = None) -> Solution:
+    def _assemble(self, coords, positions, target, goal: Goal, tolerance, neuron, iterations,
+                  frame: np.ndarray) -> Solution:
         (px, py, pz), (tx, ty, tz) = positions[-1].tolist(), target.tolist()
         error = math.sqrt((px - tx) ** 2 + (py - ty) ** 2 + (pz - tz) ** 2)
-        orientation = frame_quaternion(end_frames(self.kinematics, dofs) if frame is None else frame)
+        orientation = _frame_quaternion(frame)
+        quaternions = np.empty((self.limb.n_joints, 4))
+        joint_quaternions_into(self.kinematics.arrays, coords, quaternions)
         return Solution(
-            dofs, positions, joint_quaternions(self.kinematics, dofs), error, error <= tolerance, neuron, True,
-            int(iterations), orientation, orientation_error(goal, orientation), tracked,
+            self.channels_of(coords), positions, quaternions, error, error <= tolerance, neuron, True,
+            int(iterations), orientation, orientation_error(goal, orientation),
         )
+
+
+@numba.njit(cache=True, nogil=True)
+def _distinct(weights, near, order, separation2, limit, kinds, cstart):
+    """Positions in ``near`` (visited in ``order``, best first) of neurons whose postures differ
+    from every one chosen before by more than the separation (squared, degrees²)."""
+    chosen = np.empty(min(limit, order.shape[0]), dtype=np.int64)
+    count = 0
+    for i in order:
+        distinct = True
+        for c in range(count):
+            if distance2(weights[near[i]], weights[near[chosen[c]]], kinds, cstart) <= separation2:
+                distinct = False
+                break
+        if distinct:
+            chosen[count] = i
+            count += 1
+            if count == limit:
+                break
+    return chosen[:count]
 
 
 def orientation_error(goal: Goal, orientation: np.ndarray) -> float | None:
@@ -458,12 +489,12 @@ def _lookup_kernel(points, dim, split, left, right, start, end, order, origin, c
 
 
 @numba.njit(cache=True, nogil=True)
-def best_of(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
-            position_scale, orientation_scale, hint_scale, radius, origin, cell, occupied):
+def best_of(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale, hint_scale,
+            origin, cell, occupied):
     """The least-cost neuron of :func:`goal_costs`, its end-effector distance and the target's
     reach test, in one compiled call."""
-    best = least_cost(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, previous, w_c,
-                      position_scale, orientation_scale, hint_scale, radius)
+    best = least_cost(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale,
+                      hint_scale)
     d = np.sqrt((ee[best, 0] - target[0]) ** 2 + (ee[best, 1] - target[1]) ** 2 + (ee[best, 2] - target[2]) ** 2)
     return best, d, contains_in(origin, cell, occupied, target)
 

@@ -20,7 +20,7 @@ reached within the tolerance; inner-joint error mean (% of limb length, against 
 the largest per-frame change of any joint's rotation (geodesic angle between consecutive local
 rotations, degrees) and its mean over transitions; transitions where some joint turned by
 more than 30°; the largest step of the first inner joint (knee, elbow), % of limb length; DOFs
-outside the range table (%); and median microseconds per frame.
+outside their joint limits (% of frames × joints); and median microseconds per frame.
 """
 from __future__ import annotations
 
@@ -44,12 +44,11 @@ class Stream:
     targets: list[np.ndarray] | None = None  # what the method was given, when not the truth
 
 
-def rotation_changes(limb, dofs: np.ndarray) -> np.ndarray:
-    """``(frames - 1, n_joints)``: each joint's rotation angle between consecutive frames (degrees)."""
-    local = limb.local_rotations(dofs)
-    relative = np.einsum("tjki,tjkl->tjil", local[:-1], local[1:])
-    cosine = np.clip((np.trace(relative, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
-    return np.degrees(np.arccos(cosine))
+def rotation_changes(space, dofs: np.ndarray) -> np.ndarray:
+    """``(frames - 1, n_joints)``: each joint's rotation angle between consecutive frames
+    (degrees; channel values in any encoding: the angle is the rotation's)."""
+    coords = space.from_channels(dofs)
+    return space.joint_angles(coords[:-1], coords[1:])
 
 
 def _run(answer, targets_per_clip) -> Stream:
@@ -97,9 +96,9 @@ def stream_methods(model, targets_per_clip, truth_dofs, truth_positions, max_ite
         return s.dofs, s.positions
 
     def ccd_last(t, previous):
-        start = np.zeros(limb.dof) if previous is None else previous[0]
+        start = model.space.from_channels(np.zeros(limb.dof) if previous is None else previous[0])
         r = refine_ccd(free, start, t, tolerance, max_iterations, polish=False)
-        return r.dofs, r.positions
+        return model.space.to_channels(r.coords, previous[0] if previous is not None else None), r.positions
 
     def fabrik_last(t, previous):
         # FABRIK warm-starts from its own points, not from the posture's FK.
@@ -135,14 +134,13 @@ def score_stream(model, run: Stream, targets_per_clip, truth_positions, timed: b
     ee = np.concatenate([np.linalg.norm(p[:, -1] - t, axis=-1) for p, t in zip(run.positions, given)])
     inner = np.concatenate([np.linalg.norm(p[:, 1:-1] - tp[:, 1:-1], axis=-1).ravel()
                             for p, tp in zip(run.positions, truth_positions)])
-    changes = [rotation_changes(limb, d).max(axis=1) for d in run.dofs if len(d) > 1]
+    changes = [rotation_changes(model.space, d).max(axis=1) for d in run.dofs if len(d) > 1]
     changes = np.concatenate(changes) if changes else np.zeros(0)
     knee = [np.linalg.norm(np.diff(p[:, min(1, limb.n_joints)], axis=0), axis=1) for p in run.positions if len(p) > 1]
     knee = np.concatenate(knee) if knee else np.zeros(0)
-    from .evaluate import table_representation
+    from .evaluate import outside_limits_pct
 
-    dofs = np.concatenate(run.dofs)
-    outside = model.ranges.outside_share(table_representation(limb, model.ranges, dofs)) * 100.0
+    outside = outside_limits_pct(model, np.concatenate(run.dofs))
     return {
         "frames": int(len(ee)),
         "transitions": int(len(changes)),
@@ -153,7 +151,7 @@ def score_stream(model, run: Stream, targets_per_clip, truth_positions, timed: b
         "mean_largest_change_deg": float(changes.mean()) if changes.size else 0.0,
         "changes_over_30": int(np.sum(changes > JUMP_DEG)),
         "first_inner_step_max_pct": float(knee.max() / length * 100.0) if knee.size else 0.0,
-        "dofs_outside_table_pct": float(outside),
+        "outside_limits_pct": float(outside),
         "us_per_frame_median": float(np.median(run.micros)) if timed else None,
     }
 
@@ -190,7 +188,7 @@ def stream_table(results: dict) -> str:
             f"({capture['frames']} frames, {capture['transitions']} transitions)",
             "",
             "| method | end effector mean % | reached % | inner joints mean % | largest change ° "
-            f"| mean largest change ° | changes > 30° | {inner} step max % | DOFs outside table % | µs per frame |",
+            f"| mean largest change ° | changes > 30° | {inner} step max % | outside limits % | µs per frame |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for name, m in methods.items():
@@ -199,7 +197,7 @@ def stream_table(results: dict) -> str:
                 f"| `{name}` | {m['end_effector_error_mean_pct']:.4f} | {m['reached_pct']:.1f} "
                 f"| {m['inner_joint_error_mean_pct']:.2f} | {m['largest_change_deg']:.1f} "
                 f"| {m['mean_largest_change_deg']:.2f} | {m['changes_over_30']} "
-                f"| {m['first_inner_step_max_pct']:.2f} | {m['dofs_outside_table_pct']:.1f} | {us} |"
+                f"| {m['first_inner_step_max_pct']:.2f} | {m['outside_limits_pct']:.1f} | {us} |"
             )
         lines.append("")
     noise = results.get("noise_pct")

@@ -10,8 +10,9 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    stateless answer: crawling toward it from a posture that no longer applies would be worse.
 2. **The natural goal.** The ``BLEND`` neurons of least cost for the target (end-effector
    distance, plus the orientation and hint when given), each weighted by ``(1 - cost / cost of
-   the next one)²`` and averaged DOF by DOF, then refined exactly onto the target (and
-   orientation) by damped least squares. A blend of the nearest neurons estimates the posture a
+   the next one)²`` and averaged as rotations (:func:`~.posture.blend`: per joint a weighted
+   quaternion mean), then refined exactly onto the target (and orientation) by damped least
+   squares. A blend of the nearest neurons estimates the posture a
    target comes from better than any one of them does (k-nearest-neighbour regression: on the
    CMU leg's held-out clip, each frame alone, the blend of the 16 nearest refined puts the
    inner joints 5.0 % of the limb from the capture's, the nearest neuron refined 6.1 %). Since a
@@ -21,24 +22,23 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    fitting the motion; continuity is step 3's job. For a plain target the cost is the
    end-effector distance alone, so the neurons come from the solver's KD-tree (a few leaves)
    rather than from a scan of the whole map's costs (about 3 µs less a frame on a map of 1,043).
-3. **A rate-limited step toward it.** From the previous answer, every DOF moves a share
-   ``PULL`` of the way to the goal, but by no more than its rate cap: the training motion's
-   99th-percentile change per frame (:class:`~iik_core.model.MotionRates`), scaled by how far
-   the target moved against the training motion's median end-effector travel per frame (never
-   below one frame's worth). The cap is thus the joint speed the motion itself asks for, and it
-   does not depend on the caller's frame rate.
+3. **A rate-limited step toward it.** From the previous answer, every joint turns a share
+   ``PULL`` of the way to the goal (along the shortest rotation), but by no more than its rate
+   cap: the training motion's 99th-percentile rotation angle per frame
+   (:class:`~iik_core.model.MotionRates`), scaled by how far the target moved against the
+   training motion's median end-effector travel per frame (never below one frame's worth). The
+   cap is thus the angular speed the motion itself asks for, and it does not depend on the
+   caller's frame rate.
 4. **Exact again.** Damped least squares from that stepped posture onto the target, inside the
-   DOF table. It moves every DOF at once by the smallest step that reaches the target, so a
-   correction is spread over the chain rather than taken at the last joint, and near a straight
-   knee (a singular posture) the damping keeps a small move of the target a small move of the
-   limb. "Smallest" is measured as each joint's actual rotation (``ROTATION_METRIC``, see
-   :func:`~iik_core.refine._metric_columns`), not as the sum of its squared Euler channels,
-   which would count one turn twice where two channels' axes nearly align.
-5. **Walled off.** When the table keeps the stepped posture from the target (a straight knee
+   joint regions. It moves every joint at once by the smallest rotation that reaches the
+   target, so a correction is spread over the chain rather than taken at the last joint, and
+   near a straight knee (a singular posture) the damping keeps a small move of the target a
+   small move of the limb.
+5. **Walled off.** When a region keeps the stepped posture from the target (a straight knee
    stuck on its bound that must fold, say), the frame is solved from starts ever farther along
    the way to the natural goal (``WAY_OUT``) and takes the first that reaches, else the goal
    itself, else the least-cost neuron refined (where a stateless answer starts): the smallest
-   change that reaches. Where none reaches, the target lies beyond what the table lets the limb
+   change that reaches. Where none reaches, the target lies beyond what the regions let the limb
    reach. Then the search from the previous answer itself, without the step toward the goal,
    is kept when it ends within ``UNREACHED_SLACK`` limb lengths as near the target: out of
    reach, that step only drags the limb into another family of the postures nearest the
@@ -47,7 +47,7 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
    every refinement of a tracked frame ends after three steps in a row that each gain less
    than ``STALL`` of its cost: that halves the cost of such frames (CMU arm, 131_03's 43 frames
    out of reach: 166 → 68 µs median) and leaves their error as it was.
-6. **Re-routes spread over frames.** When a DOF sits on a bound of the table, reaching the next
+6. **Re-routes spread over frames.** When a joint sits on a bound of its region, reaching the next
    target can ask the other joints to re-route at once, and the knee or elbow then swings by
    several times the target's own travel. A frame whose inner joints would travel more than
    ``REROUTE`` × ``INNER_TRAVEL`` × the target's travel (or the training motion's 99th
@@ -62,7 +62,9 @@ posture). With an orientation, steps 2 and 4 meet it too (position first); with 
 prefers goals with the knee or elbow toward it and step 4 keeps it there.
 
 A track holds no state here: the caller (or the service's WebSocket track) passes the previous
-answer's DOFs with each frame. The whole frame is one compiled call (:func:`_track`): at
+answer's channel values with each frame, in any encoding; the answer's channels are the
+encoding nearest them (:func:`~.posture.to_channels`), so a track never jumps by a turn or
+switches branch. The whole frame is one compiled call (:func:`_track`): at
 tens of frames per second per limb and per client, the Python glue between the steps would
 cost more than the steps.
 """
@@ -74,11 +76,11 @@ import numba
 import numpy as np
 
 from .costs import goal_costs
+from .kinematics import _frame_quaternion, distance, forward, joint_quaternions_into
+from .limits import ARC, SWING_TWIST, boundary_normals, hinge_pressed, on_boundary, project
 from .nearest import k_nearest_in
-from .refine import (
-    HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _distance, _forward, _frame_quaternion, _prepare,
-    _quaternions, _dls_scratch, _refine_dls_in,
-)
+from .posture import blend, from_channels, step_toward, to_channels, toward
+from .refine import HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _dls_scratch, refine_dls_in
 
 if TYPE_CHECKING:  # the solver imports this module
     from .solver import Goal, Solver
@@ -87,19 +89,20 @@ TELEPORT = 0.4  # limb lengths between the previous end effector and the target
 PULL = 0.25  # share of the way to the natural goal taken per frame, before the rate cap
 INNER_TRAVEL = 1.2  # an inner joint may travel this many times the target's travel in one frame
 REROUTE = 2.0  # ... and a frame counts as a re-route only when it asks for this many times more
-UNPIN = 0.2  # share of its range a DOF stuck on a bound is moved inward when the table walls a frame off
+UNPIN = 0.2  # share of the way to its region's middle a joint stuck on a bound is moved when walled off
 RATE_FLOOR = 1.0  # the rate caps never fall below this many training frames' worth
-ROTATION_METRIC = 0.1  # > 0: steps of least joint rotation (the metric's regularisation); 0: of least channel change
 BLEND = 32  # neurons of least cost blended into the natural goal
 UNREACHED_SLACK = 0.001  # limb lengths: out of reach, the search from the previous answer wins within this
 STALL = 1e-6  # a refinement ends after three steps in a row that each gain less than this share of its cost
-WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when the table walls a frame off
+WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when a region walls a frame off
+BOUND_SLACK_DEG = 1e-6  # a joint this close to a bound of its region rests on it
 
 
 class TrackStep(NamedTuple):
     """One tracked frame's answer (a named tuple: one is built per frame)."""
 
-    dofs: np.ndarray
+    dofs: np.ndarray  # channel values, the encoding nearest the previous answer's
+    coords: np.ndarray
     positions: np.ndarray
     quaternions: np.ndarray  # (n_joints, 4) each joint's local rotation
     orientation: np.ndarray  # (4,) the end-effector frame as a quaternion
@@ -113,8 +116,9 @@ _WAY_OUT = np.array(WAY_OUT)
 
 def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal: "Goal",
                tolerance: float, max_iterations: int) -> TrackStep | None:
-    """One tracked frame (see the module notes); None when the target jumped (re-seed).
-    ValueError when ``previous`` holds a NaN or an infinity."""
+    """One tracked frame (see the module notes) from the previous answer's channel values
+    ``previous``; None when the target jumped (re-seed). ValueError when ``previous`` holds a
+    NaN or an infinity."""
     static = solver.__dict__.get("_track_static") or _static(solver)
     limb = solver.limb
     oriented = goal.quaternion is not None and goal.orientation_weight > 0.0
@@ -135,15 +139,15 @@ def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal:
         asked = _PLAIN_ASKED.copy()
         asked[4], asked[5] = tolerance, max_iterations
     n = limb.n_joints
-    dofs, positions = np.empty(limb.dof), np.empty((n + 1, 3))
+    dofs, coords, positions = np.empty(limb.dof), np.empty(solver.space.size), np.empty((n + 1, 3))
     quaternions, orientation = np.empty((n, 4)), np.empty(4)
-    neuron, iterations, status, error = _track(*static, asked, target, previous, dofs, positions, quaternions,
-                                               orientation)
+    neuron, iterations, status, error = _track(*static, asked, target, previous, dofs, coords, positions,
+                                               quaternions, orientation)
     if status == 1:
         return None
     if status == 2:
         raise ValueError("previous must hold finite numbers")
-    return TrackStep(dofs, positions, quaternions, orientation, float(error), int(neuron), int(iterations))
+    return TrackStep(dofs, coords, positions, quaternions, orientation, float(error), int(neuron), int(iterations))
 
 
 _ZERO3, _ZERO4 = [0.0] * 3, [0.0] * 4
@@ -156,151 +160,173 @@ def _static(solver: "Solver") -> tuple:
     kin, rates = solver.kinematics, solver.model.motion_rates
     fixed = np.array([*solver._cost_scales, rates.end_effector_step, rates.inner_step, solver.limb.limb_length,
                       TELEPORT, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE, RATE_FLOOR, BLEND,
-                      ROTATION_METRIC, STALL, UNREACHED_SLACK])
-    static = (kin.offsets, kin.end_offset, kin.channel_axis, kin.joint_start, kin.lo, kin.hi, *solver._scan_args,
-              (*solver._index.arrays, solver._index.order), np.ascontiguousarray(rates.dof_step, dtype=np.float64),
-              fixed, _WAY_OUT)
+                      STALL, UNREACHED_SLACK])
+    static = (kin.arrays, *solver._scan_args, solver._weights, (*solver._index.arrays, solver._index.order),
+              np.ascontiguousarray(rates.joint_step, dtype=np.float64), fixed, _WAY_OUT, kin.limits.centers)
     solver.__dict__["_track_static"] = static
     return static
 
 
 @numba.njit(cache=True, nogil=True)
-def _track(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, weights, tree, dof_step, fixed,
-           way_out, asked, target, previous, out_dofs, out_positions, out_quaternions, out_orientation):
+def _track(kin, ee, orientations, inner, weights, tree, joint_step, fixed, way_out, centers, asked, target,
+           previous, out_dofs, out_coords, out_positions, out_quaternions, out_orientation):
     """One tracked frame, assembled: ``(neuron, iterations, status, error)``, status 0 with the
     answer in the ``out_`` arrays, 1 for a jump (re-seed), 2 for a non-finite ``previous``.
-    The joint quaternions and the end-effector orientation are computed here too: one
-    compiled call per frame rather than three."""
+    The channels, joint quaternions and end-effector orientation are computed here too: one
+    compiled call per frame rather than several."""
     for c in range(previous.shape[0]):
         if not np.isfinite(previous[c]):
             return -1, 0, 2, np.nan
     frame = np.empty((3, 3))
-    neuron, iterations, status = _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner,
-                                              weights, tree, dof_step, fixed, way_out, asked, target, previous,
-                                              out_dofs, out_positions, frame)
+    neuron, iterations, status = _track_frame(kin, ee, orientations, inner, weights, tree, joint_step, fixed,
+                                              way_out, centers, asked, target, previous, out_coords, out_positions,
+                                              frame)
     if status != 0:
         return neuron, iterations, status, np.nan
-    out_quaternions[:, :] = _quaternions(out_dofs, axes, starts)
+    joint_quaternions_into(kin, out_coords, out_quaternions)
     out_orientation[:] = _frame_quaternion(frame)
-    return neuron, iterations, 0, _distance(out_positions[out_positions.shape[0] - 1], target)
+    to_channels(out_coords, previous, kin[2], kin[3], kin[4], kin[5], out_dofs)
+    return neuron, iterations, 0, distance(out_positions[out_positions.shape[0] - 1], target)
 
 
 @numba.njit(cache=True, nogil=True)
-def _track_frame(offsets, end_offset, axes, starts, lo, hi, ee, orientations, inner, weights, tree, dof_step,
-                 fixed, way_out, asked, target, previous, out_dofs, out_positions, out_frame):
+def _track_frame(kin, ee, orientations, inner, weights, tree, joint_step, fixed, way_out, centers, asked, target,
+                 previous, out_q, out_positions, out_frame):
     """Steps 1 to 6 of the module notes; returns ``(neuron, iterations, status)``, status 1 for
     a jump (re-seed), else 0, the answer in the ``out_`` arrays."""
-    position_scale, orientation_scale, hint_scale, radius = fixed[0], fixed[1], fixed[2], fixed[3]
-    ee_step, inner_step, length = fixed[4], fixed[5], fixed[6]
-    teleport, pull, inner_travel, reroute, unpin = fixed[7], fixed[8], fixed[9], fixed[10], fixed[11]
-    orient_tolerance, rate_floor, blend, metric, stall = fixed[12], fixed[13], int(fixed[14]), fixed[15], fixed[16]
-    unreached_slack = fixed[17]
+    kinds, cstart, chstart, axes, lkinds, lstart, ldata = kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9]
+    position_scale, orientation_scale, hint_scale = fixed[0], fixed[1], fixed[2]
+    ee_step, inner_step, length = fixed[3], fixed[4], fixed[5]
+    teleport, pull, inner_travel, reroute, unpin = fixed[6], fixed[7], fixed[8], fixed[9], fixed[10]
+    orient_tolerance, rate_floor, blend_count, stall = fixed[11], fixed[12], int(fixed[13]), fixed[14]
+    unreached_slack = fixed[15]
     w_o, dls_weight, w_h, hint_pull, tolerance = asked[0], asked[1], asked[2], asked[3], asked[4]
     max_iterations = int(asked[5])
     goal_q = asked[6:10].copy()
     goal_frame = asked[10:19].copy().reshape(3, 3)
     hint = asked[19:22].copy()
-    n = offsets.shape[0]
-    last = previous.copy()
-    _prepare(last, starts, lo, hi)
+    n = kin[0].shape[0]
+    size = cstart[-1]
+    last = np.empty(size)
+    from_channels(previous, kinds, cstart, chstart, axes, last)
+    project(last, kinds, cstart, chstart, axes, lkinds, lstart, ldata)
     before = np.empty((n + 1, 3))
     parents = np.empty((n, 3, 3))
-    _forward(last, offsets, end_offset, axes, starts, before, parents)
+    scratch_frame = np.empty((3, 3))
+    forward(kin, last, before, parents, scratch_frame)
     travel = np.sqrt(np.sum((target - before[n]) ** 2))
-    # what every refinement of the frame passes
-    goals = (offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance,
-             orient_tolerance, max_iterations, length, _dls_scratch(starts, last.shape[0], metric, stall))
     if travel > teleport * length:  # step 1
         return -1, 0, 1
+    free = np.ones(n, dtype=np.int64)
+    # what every refinement of the frame passes
+    goals = (kin, target, goal_frame, dls_weight, hint, hint_pull, tolerance, orient_tolerance, max_iterations,
+             length, _dls_scratch(kin, stall))
 
     # step 2: the natural goal
-    natural = np.empty_like(last)
+    natural = np.empty(size)
     if w_o > 0.0 or w_h > 0.0:
-        costs = goal_costs(ee, orientations, inner, weights, target, goal_q, w_o, hint, w_h, last, 0.0,
-                           position_scale, orientation_scale, hint_scale, radius)
-        neuron = _blend(costs, weights, blend, natural)
+        costs = goal_costs(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale,
+                           orientation_scale, hint_scale)
+        neuron = _blend(costs, weights, blend_count, kinds, cstart, natural)
     else:  # the cost is the end-effector distance alone: the tree finds the least without a scan
-        neuron = _blend_nearest(tree, target, weights, blend, natural)
+        neuron = _blend_nearest(tree, target, weights, blend_count, kinds, cstart, natural)
+    project(natural, kinds, cstart, chstart, axes, lkinds, lstart, ldata)
     natural_positions = np.empty((n + 1, 3))
     natural_frame = np.empty((3, 3))
-    natural_error, used = _onto(goals, np.minimum(hi, np.maximum(lo, natural)), lo, hi, natural,
-                               natural_positions, natural_frame)
+    natural_error, used = _onto(goals, natural, free, natural, natural_positions, natural_frame)
     # step 3: a rate-limited step toward it
     scale = max(rate_floor, travel / ee_step)
-    stepped = np.empty_like(last)
-    for c in range(last.shape[0]):
-        cap = dof_step[c] * scale
-        stepped[c] = min(hi[c], max(lo[c], last[c] + min(cap, max(-cap, pull * (natural[c] - last[c])))))
+    stepped = np.empty(size)
+    step_toward(last, natural, pull, joint_step, scale, kinds, cstart, stepped)
+    project(stepped, kinds, cstart, chstart, axes, lkinds, lstart, ldata)
     # step 4: exact again
-    error, more = _onto(goals, stepped, lo, hi, out_dofs, out_positions, out_frame)
+    error, more = _onto(goals, stepped, free, out_q, out_positions, out_frame)
     used += more
     if error > tolerance:  # step 5: walled off
-        trial = np.empty_like(last)
+        start = np.empty(size)
+        trial = np.empty(size)
         trial_positions = np.empty((n + 1, 3))
         trial_frame = np.empty((3, 3))
         for k in range(way_out.shape[0] + 1):
-            if k == 0:  # the stuck posture, its DOFs on a bound moved inward
-                start = out_dofs.copy()
-                for c in range(start.shape[0]):
-                    span = hi[c] - lo[c]
-                    if start[c] >= hi[c] - 1e-6:
-                        start[c] = hi[c] - unpin * span
-                    elif start[c] <= lo[c] + 1e-6:
-                        start[c] = lo[c] + unpin * span
+            if k == 0:  # the stuck posture, its joints on a bound moved toward their regions' middles
+                _unpin(out_q, centers, unpin, kin, start)
             else:  # postures on the way to the natural goal
-                start = last + way_out[k - 1] * (natural - last)
-            tried, more = _onto(goals, start, lo, hi, trial, trial_positions, trial_frame)
+                toward(last, natural, way_out[k - 1], kinds, cstart, start)
+                project(start, kinds, cstart, chstart, axes, lkinds, lstart, ldata)
+            tried, more = _onto(goals, start, free, trial, trial_positions, trial_frame)
             used += more
             if tried <= tolerance:
-                _copy_answer(trial, trial_positions, trial_frame, out_dofs, out_positions, out_frame)
+                _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
                 return neuron, used, 0
         if natural_error <= tolerance:
-            _copy_answer(natural, natural_positions, natural_frame, out_dofs, out_positions, out_frame)
+            _copy_answer(natural, natural_positions, natural_frame, out_q, out_positions, out_frame)
             return neuron, used, 0
         # the least-cost neuron alone (the blend's first), as a stateless answer starts
-        tried, more = _onto(goals, np.minimum(hi, np.maximum(lo, weights[neuron])), lo, hi, trial, trial_positions,
-                           trial_frame)
+        start[:] = weights[neuron]
+        project(start, kinds, cstart, chstart, axes, lkinds, lstart, ldata)
+        tried, more = _onto(goals, start, free, trial, trial_positions, trial_frame)
         used += more
         if tried <= tolerance:
-            _copy_answer(trial, trial_positions, trial_frame, out_dofs, out_positions, out_frame)
+            _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
             return neuron, used, 0
         # Out of reach: the search from the previous answer itself, kept when it ends as near
         # the target as the pulled one (the pull toward the goal only drags the limb into
         # another family of the postures nearest the target).
-        tried, more = _onto(goals, last, lo, hi, trial, trial_positions, trial_frame)
+        tried, more = _onto(goals, last, free, trial, trial_positions, trial_frame)
         used += more
         if tried <= error + unreached_slack * length:
-            _copy_answer(trial, trial_positions, trial_frame, out_dofs, out_positions, out_frame)
+            _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
             return neuron, used, 0
     # step 6: a re-route against a bound spread over frames
-    if n >= 2 and _at_bound(out_dofs, lo, hi):
+    if n >= 2 and on_boundary(out_q, kinds, cstart, lkinds, lstart, ldata, BOUND_SLACK_DEG):
         limit = max(inner_step, inner_travel * travel)
         if _inner_travel(out_positions, before) > reroute * limit:
-            exact = out_dofs.copy()
-            probe = np.empty_like(last)
+            exact = out_q.copy()
+            probe = np.empty(size)
             probe_positions = np.empty((n + 1, 3))
             low, high = 0.0, 1.0  # share of the way from last to exact: low keeps within the limit
             for _ in range(16):
                 mid = 0.5 * (low + high)
-                probe[:] = last + mid * (exact - last)
-                _forward(probe, offsets, end_offset, axes, starts, probe_positions, parents)
+                toward(last, exact, mid, kinds, cstart, probe)
+                forward(kin, probe, probe_positions, parents, scratch_frame)
                 if _inner_travel(probe_positions, before) <= limit:
                     low = mid
                 else:
                     high = mid
-            kept = last + low * (exact - last)
+            kept = np.empty(size)
+            toward(last, exact, low, kinds, cstart, kept)
             # the last joint alone closes what it can of the gap: it moves no inner joint
-            first = starts[n - 1]
-            frozen_lo, frozen_hi = kept.copy(), kept.copy()
-            frozen_lo[first:] = lo[first:]
-            frozen_hi[first:] = hi[first:]
-            error, more = _onto(goals, kept, frozen_lo, frozen_hi, out_dofs, out_positions, out_frame)
+            for j in range(n - 1):
+                free[j] = 0
+            error, more = _onto(goals, kept, free, out_q, out_positions, out_frame)
             used += more
     return neuron, used, 0
 
 
 @numba.njit(cache=True, nogil=True)
-def _blend(costs, weights, k, out):
+def _unpin(q, centers, share, kin, out):
+    """``out`` ← ``q`` with each joint that rests on a bound of its region turned a share
+    ``share`` of the way to the region's middle."""
+    kinds, cstart, chstart, axes, lkinds, lstart, ldata = kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9]
+    moved = np.empty(q.shape[0])
+    toward(q, centers, share, kinds, cstart, moved)
+    normals = np.empty((2, 3))
+    out[:] = q
+    for j in range(kinds.shape[0]):
+        pressed = False
+        if lkinds[j] == SWING_TWIST:
+            pressed = boundary_normals(q, j, kinds, cstart, lkinds, lstart, ldata, BOUND_SLACK_DEG, normals) > 0
+        elif lkinds[j] == ARC:
+            for c in range(cstart[j + 1] - cstart[j]):
+                if hinge_pressed(q, j, c, kinds, cstart, lkinds, lstart, ldata, BOUND_SLACK_DEG) != 0:
+                    pressed = True
+        if pressed:
+            for c in range(cstart[j], cstart[j + 1]):
+                out[c] = moved[c]
+
+
+@numba.njit(cache=True, nogil=True)
+def _blend(costs, weights, k, kinds, cstart, out):
     """The blend of the ``k`` neurons of least cost into ``out`` (see :func:`_weighted_blend`);
     returns the least-cost neuron."""
     n = costs.shape[0]
@@ -318,12 +344,12 @@ def _blend(costs, weights, k, out):
             j -= 1
         best[j] = i
         count = min(count + 1, k + 1)
-    _weighted_blend(best, costs[best], weights, out)
+    _weighted_blend(best, costs[best], weights, kinds, cstart, out)
     return best[0]
 
 
 @numba.njit(cache=True, nogil=True)
-def _blend_nearest(tree, target, weights, k, out):
+def _blend_nearest(tree, target, weights, k, kinds, cstart, out):
     """:func:`_blend` where the cost is the squared end-effector distance alone (its scale
     cancels in the weights): the ``k + 1`` nearest come from the KD-tree, a few leaves rather
     than the whole map."""
@@ -333,56 +359,44 @@ def _blend_nearest(tree, target, weights, k, out):
     found = np.empty(k + 1, dtype=np.int64)
     k_nearest_in(points, dim, split, left, right, start, end, target, d2, found)
     neurons = order[found]
-    _weighted_blend(neurons, d2, weights, out)
+    _weighted_blend(neurons, d2, weights, kinds, cstart, out)
     return neurons[0]
 
 
 @numba.njit(cache=True, nogil=True)
-def _weighted_blend(neurons, costs, weights, out):
-    """``out`` ← the average of the first ``k`` of ``neurons`` (``k + 1`` of them, by increasing
-    ``costs``), each weighted by ``(1 - cost / cost of the (k+1)-th)²``: a neuron enters and
-    leaves the blend with a weight of zero, so the blend moves continuously with the target."""
-    k = neurons.shape[0] - 1
-    edge = max(costs[k], 1e-300)
-    out[:] = 0.0
-    total = 0.0
+def _weighted_blend(neurons, costs, weights, kinds, cstart, out):
+    """``out`` ← the rotation mean of the first ``k`` of ``neurons`` (``k + 1`` of them, by
+    increasing ``costs``), each weighted by ``(1 - cost / cost of the (k+1)-th)²``: a neuron
+    enters and leaves the blend with a weight of zero, so the blend moves continuously with the
+    target."""
+    k = max(neurons.shape[0] - 1, 1)
+    edge = max(costs[neurons.shape[0] - 1], 1e-300)
+    w = np.empty(k)
     for a in range(k):
-        w = (1.0 - costs[a] / edge) ** 2
-        total += w
-        for c in range(out.shape[0]):
-            out[c] += w * weights[neurons[a], c]
-    if total <= 0.0:
-        out[:] = weights[neurons[0]]
-    else:
-        out /= total
+        w[a] = (1.0 - costs[a] / edge) ** 2 if neurons.shape[0] > 1 else 1.0
+    blend(weights, neurons[:k], w, kinds, cstart, out)
 
 
 @numba.njit(cache=True, nogil=True)
-def _copy_answer(dofs, positions, frame, out_dofs, out_positions, out_frame):
+def _copy_answer(q, positions, frame, out_q, out_positions, out_frame):
     """A refinement's posture, positions and end frame as the frame's answer."""
-    out_dofs[:] = dofs
+    out_q[:] = q
     out_positions[:] = positions
     out_frame[:] = frame
 
 
 @numba.njit(cache=True, nogil=True)
-def _onto(goals, start, lo, hi, q, positions, frame):
+def _onto(goals, start, free, q, positions, frame):
     """Damped least squares from ``start`` onto the frame's goals, into ``q``, ``positions`` and
-    ``frame``; ``(error, iterations)``."""
-    offsets, end_offset, axes, starts, target, goal_frame, dls_weight, hint, hint_pull, tolerance, \
-        orient_tolerance, max_iterations, length, scratch = goals
+    ``frame`` (``q`` may be ``start``); ``(error, iterations)``."""
+    kin, target, goal_frame, dls_weight, hint, hint_pull, tolerance, orient_tolerance, max_iterations, length, \
+        scratch = goals
     q[:] = start
-    return _refine_dls_in(offsets, end_offset, axes, starts, lo, hi, q, target, goal_frame, dls_weight, hint,
-                          hint_pull, tolerance, orient_tolerance, max_iterations, length, positions, frame, scratch)
-
-
-@numba.njit(cache=True, nogil=True)
-def _at_bound(q, lo, hi):
-    """Whether a DOF with a range of its own sits on a bound of the table."""
-    for c in range(q.shape[0]):
-        if hi[c] > lo[c] and (q[c] <= lo[c] + 1e-6 or q[c] >= hi[c] - 1e-6):
-            return True
-    return False
+    error, iterations = refine_dls_in(kin, q, target, goal_frame, dls_weight, hint, hint_pull, tolerance,
+                                      orient_tolerance, max_iterations, length, free, scratch)
+    positions[:, :] = scratch[0]
+    frame[:, :] = scratch[4]
+    return error, iterations
 
 
 @numba.njit(cache=True, nogil=True)

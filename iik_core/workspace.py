@@ -1,7 +1,7 @@
-"""Where a limb can reach: an occupancy grid of end-effector positions inside the DOF table.
+"""Where a limb can reach: an occupancy grid of end-effector positions inside the joint regions.
 
 ``reachable`` in an answer that was not refined says whether the target lies in this grid. It
-is built by sampling postures uniformly inside the range table (plus the training postures),
+is built by sampling postures inside the joint regions (plus the training postures),
 marking the voxel of each end effector, and growing the marks by one voxel so that the thin
 gaps left by sampling close. It answers in O(1) per target.
 """
@@ -13,7 +13,8 @@ import numba
 import numpy as np
 from scipy.ndimage import binary_dilation
 
-from .limits import DofRanges
+from .limits import JointLimits
+from .posture import PostureSpace
 from .skeleton import Limb
 
 CELL_FRACTION = 0.025  # voxel edge as a share of the limb length
@@ -27,10 +28,12 @@ class Workspace:
     occupied: np.ndarray  # (nx, ny, nz) bool
 
     @classmethod
-    def build(cls, limb: Limb, ranges: DofRanges, postures: np.ndarray, seed: int = 0) -> "Workspace":
+    def build(cls, limb: Limb, space: PostureSpace, limits: JointLimits, coords: np.ndarray,
+              seed: int = 0) -> "Workspace":
         rng = np.random.default_rng(seed)
-        sampled = rng.uniform(ranges.lo, ranges.hi, size=(SAMPLES, limb.dof))
-        ends = [limb.forward(chunk)[:, -1] for chunk in np.array_split(np.vstack([sampled, postures]), 20)]
+        sampled = limits.sample(space, SAMPLES, rng)
+        ends = [limb.forward_local(space.local_rotations(chunk))[:, -1]
+                for chunk in np.array_split(np.vstack([sampled, coords]), 20)]
         points = np.vstack(ends)
         cell = CELL_FRACTION * max(limb.limb_length, 1e-12)
         origin = points.min(axis=0) - 2 * cell

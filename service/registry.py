@@ -262,10 +262,10 @@ def _id_of(models_dir: Path, path: Path) -> tuple[str, str | None]:
 
 def _encoded_neurons(model: IKModel) -> list[tuple]:
     """Per neuron, its Solution's posture fields as pre-encoded JSON fragments."""
-    table, weights = model.fk_table, model.posture_map.weights
-    n = len(weights)
+    table, dofs = model.fk_table, model.neuron_dofs
+    n = len(dofs)
     every = BatchSolution(
-        dofs=weights, positions=table.positions, quaternions=table.quaternions, errors=np.zeros(n),
+        dofs=dofs, positions=table.positions, quaternions=table.quaternions, errors=np.zeros(n),
         reachable=np.zeros(n, dtype=bool), neurons=np.arange(n), refined=False,
         iterations=np.zeros(n, dtype=np.int64), orientations=table.orientations,
         orientation_errors=np.full(n, np.nan), tracked=False,
@@ -291,7 +291,7 @@ class _Probe:
         reachable = table.end_effectors[0]
         targets = np.vstack([reachable, reachable + 0.01 * solver.limb.limb_length])
         return cls(reachable, targets[1], targets, table.orientations[0], table.positions[0, 1],
-                   solver.model.posture_map.weights[0])
+                   solver.model.neuron_dofs[0])
 
     @property
     def six_dof(self) -> dict:

@@ -13,7 +13,6 @@ from iik_core.rotations import (
     euler_to_matrix,
     matrix_to_euler,
     matrix_to_quaternion_wxyz,
-    nearest_euler,
 )
 
 TAIT_BRYAN = ["".join(p) for p in itertools.permutations("XYZ")]
@@ -94,69 +93,6 @@ def test_matrix_to_euler_round_trip(axes):
 def test_matrix_to_euler_needs_three_distinct_axes(axes):
     with pytest.raises(ValueError):
         matrix_to_euler(np.eye(3), axes)
-
-
-def brute_force_nearest(angles, reference):
-    """Both Tait-Bryan branches times all turns in [-3, 3]^3: the representative nearest reference."""
-    a, b, c = angles
-    branches = [np.array([a, b, c]), np.array([a + 180, 180 - b, c + 180])]
-    best, best_d = None, np.inf
-    for branch in branches:
-        for turns in itertools.product(range(-3, 4), repeat=3):
-            v = branch + 360.0 * np.array(turns)
-            d = np.sum((v - reference) ** 2)
-            if d < best_d:
-                best, best_d = v, d
-    return best
-
-
-@pytest.mark.parametrize("axes", TAIT_BRYAN)
-def test_nearest_euler_recovers_the_branch_and_turn_nearest_the_reference(axes):
-    rng = np.random.default_rng(11)
-    reference = rng.uniform(-170, 170, (50, 3))
-    reference[:, 1] = rng.uniform(-80, 80, 50)
-    truth = reference + rng.uniform(-5, 5, (50, 3))  # a posture close to the reference
-    # The same rotations written the way a capture might: the other branch and whole turns off.
-    a, b, c = truth[:, 0], truth[:, 1], truth[:, 2]
-    disguised = np.stack([a + 180 - 720, 180 - b + 360, c + 180 + 360], axis=-1)
-    np.testing.assert_allclose(euler_to_matrix(disguised, axes), euler_to_matrix(truth, axes), atol=1e-12)
-    got = nearest_euler(disguised, reference)
-    np.testing.assert_allclose(got, truth, atol=1e-9)
-    np.testing.assert_allclose(euler_to_matrix(got, axes), euler_to_matrix(disguised, axes), atol=1e-12)
-    # Against an exhaustive search from random (far) representations.
-    wild = random_angles((50, 3), seed=12, low=-500, high=500)
-    got = nearest_euler(wild, reference)
-    np.testing.assert_allclose(euler_to_matrix(got, axes), euler_to_matrix(wild, axes), atol=1e-12)
-    for g, w, r in zip(got, wild, reference):
-        best = brute_force_nearest(w, r)
-        assert np.sum((g - r) ** 2) <= np.sum((best - r) ** 2) + 1e-9
-
-
-def test_nearest_euler_across_the_wrap():
-    # 179 -> -179 is a 2 degree step, not 358.
-    np.testing.assert_allclose(nearest_euler(np.array([-179.0, 10.0, 20.0]), np.array([179.0, 10.0, 20.0])),
-                               [181.0, 10.0, 20.0], atol=1e-12)
-    # The flipped branch of (10, 20, 30) is (190, 160, 210); nearest (10, 20, 30) it comes back.
-    np.testing.assert_allclose(nearest_euler(np.array([190.0, 160.0, 210.0]), np.array([10.0, 20.0, 30.0])),
-                               [10.0, 20.0, 30.0], atol=1e-12)
-
-
-@pytest.mark.parametrize("axes", ["Z", "X"] + TWO_CHANNELS)
-def test_nearest_euler_fewer_channels_only_shifts_by_turns(axes):
-    n = len(axes)
-    rng = np.random.default_rng(13)
-    reference = rng.uniform(-170, 170, (40, n))
-    truth = reference + rng.uniform(-20, 20, (40, n))
-    shifted = truth + 360.0 * rng.integers(-3, 4, (40, n))
-    got = nearest_euler(shifted, reference)
-    np.testing.assert_allclose(got, truth, atol=1e-9)
-    np.testing.assert_allclose(euler_to_matrix(got, axes), euler_to_matrix(shifted, axes), atol=1e-12)
-    # A two-channel joint has no second branch: (a+180, 180-b) is a different rotation.
-    if n == 2:
-        pair = np.array([100.0, 170.0])
-        np.testing.assert_allclose(nearest_euler(pair, np.array([-70.0, 10.0])), [100.0, 170.0])
-    assert nearest_euler(np.array([350.0]), np.array([0.0]))[0] == pytest.approx(-10.0)
-    assert nearest_euler(np.array([-190.0]), np.array([180.0]))[0] == pytest.approx(170.0)
 
 
 def test_quaternion_by_hand():

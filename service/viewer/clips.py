@@ -105,14 +105,14 @@ def _played(path: Path, name: str, model_id: str, limb: Limb) -> dict:
     try:
         motion = read_bvh(path)
         clip_limb = Limb.from_motion(motion, limb.joint_names, limb.end_effector)
-        limb.check_compatible(clip_limb, f"clip {name}")
+        clip_limb.transfer_to(limb, f"clip {name}")
     except BVHError as err:
         # The core names the file by its path; users know the clip by its name.
         problem = str(err).replace(f"{path}: ", "").replace(str(path), name)
         raise ClipError(f"clip {name} cannot drive {model_id}: {problem}") from None
     if motion.n_frames > MAX_FRAMES:
         raise ClipError(f"clip {name} has {motion.n_frames} frames; the viewer plays at most {MAX_FRAMES}")
-    positions = clip_limb.forward(clip_limb.continuous_dofs(motion))
+    positions = limb.replay(clip_limb, clip_limb.raw_dofs(motion))  # the clip's rotations on the model's bones
     return {
         "clip": name,
         "model": model_id,
