@@ -746,26 +746,28 @@ def project(q, kinds, cstart, chstart, axes, lkinds, lstart, ldata):
 @numba.njit(cache=True, nogil=True)
 def boundary_normals(q, j, kinds, cstart, lkinds, lstart, ldata, slack, out):
     """Outward normals (parent-frame rotation vectors, unit) of the bounds joint ``j`` of ``q``
-    rests on, within ``slack`` degrees, into the rows of ``out`` (2, 3); returns their count.
+    rests on, within ``slack`` degrees, into the rows of ``out`` (3, 3); returns their count.
     Turning the joint by ``exp(ω)`` (left, in its parent's frame) with ``ω`` along a normal leaves
     the region. A ball's twist bound has the bone's direction ``R·bone`` as normal (exactly:
-    turning about it changes the twist alone); a swing edge, the rotation vector along that
-    edge's outward normal in the chart (exact for small swings). Hinges and Euler boxes are
-    handled per channel by the caller (:func:`hinge_pressed`); they give none here."""
+    turning about it changes the twist alone); a swing edge (two at a corner), the rotation
+    vector along that edge's outward normal in the chart (exact for small swings). Hinges and
+    Euler boxes are handled per channel by the caller (:func:`hinge_pressed`); they give none
+    here."""
     if lkinds[j] != SWING_TWIST:
         return 0
     at, a = lstart[j], cstart[j]
     w, x, y, z = q[a], q[a + 1], q[a + 2], q[a + 3]
     s1, s2, twist = _decompose(w, x, y, z, ldata, at)
     count = 0
-    excess, edge = _polygon_excess(s1, s2, ldata, at)
-    if excess > -slack:
-        k = int(ldata[at + 14])
-        e = at + _SWING_HEADER + 2 * k + 3 * edge
+    k = int(ldata[at + 14])
+    edges = at + _SWING_HEADER + 2 * k
+    for edge in range(k):
+        e = edges + 3 * edge
         n1, n2 = ldata[e], ldata[e + 1]
-        for i in range(3):
-            out[count, i] = n1 * ldata[at + 3 + i] + n2 * ldata[at + 6 + i]
-        count += 1
+        if n1 * s1 + n2 * s2 - ldata[e + 2] > -slack and count < 2:
+            for i in range(3):
+                out[count, i] = n1 * ldata[at + 3 + i] + n2 * ldata[at + 6 + i]
+            count += 1
     lo, hi = _band(s1, s2, ldata, at)
     if hi - lo < 360.0:
         rel = wrap180(twist - ldata[at + 9])
@@ -820,7 +822,7 @@ def hinge_pressed(q, j, c, kinds, cstart, lkinds, lstart, ldata, slack):
 @numba.njit(cache=True, nogil=True)
 def on_boundary(q, kinds, cstart, lkinds, lstart, ldata, slack):
     """Whether any joint of ``q`` rests on a bound of its region (within ``slack`` degrees)."""
-    normals = np.empty((2, 3))
+    normals = np.empty((3, 3))
     for j in range(kinds.shape[0]):
         if lkinds[j] == SWING_TWIST:
             if boundary_normals(q, j, kinds, cstart, lkinds, lstart, ldata, slack, normals) > 0:

@@ -171,6 +171,7 @@ def _ccd_ball(kin, q, j, t, positions, parents, frame, halvings):
     saved = np.empty(4)
     for c in range(4):
         saved[c] = q[first + c]
+    full = angle
     for _ in range(halvings + 1):
         for c in range(4):
             q[first + c] = saved[c]
@@ -178,14 +179,25 @@ def _ccd_ball(kin, q, j, t, positions, parents, frame, halvings):
         if joint_inside(q, j, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9]):
             return
         angle *= 0.5
-    # The smallest turn still leaves the region: its projection, if that brings the end closer.
+    # Every turn leaves the region: the projection of the smallest one or of the whole turn (a
+    # region as narrow as a hinge's keeps only the turn's share about its axis), whichever
+    # brings the end effector closer, and only if it does.
     before = distance(positions[n], t)
-    project_joint(q, j, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
-    forward(kin, q, positions, parents, frame)
-    if distance(positions[n], t) >= before:
+    best, best_error = saved.copy(), before
+    for turn in (2.0 * angle, full):
         for c in range(4):
             q[first + c] = saved[c]
+        turn_joint(kin, q, j, parents[j], axis[0] * turn, axis[1] * turn, axis[2] * turn)
+        project_joint(q, j, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
         forward(kin, q, positions, parents, frame)
+        error = distance(positions[n], t)
+        if error < best_error:
+            best_error = error
+            for c in range(4):
+                best[c] = q[first + c]
+    for c in range(4):
+        q[first + c] = best[c]
+    forward(kin, q, positions, parents, frame)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -243,25 +255,30 @@ def _ccd_sweep(kin, q, t, positions, parents, frame, halvings):
 @numba.njit(cache=True, nogil=True)
 def _refine(kin, q, t, tolerance, max_iterations, halvings, polish, scale, scratch):
     """Limited CCD sweeps until the tolerance, the iteration limit or a stall; after a stall
-    (with ``polish``) damped least squares on the position. ``(error, iterations)``; the
-    posture's positions and end frame are left in ``scratch``."""
+    (with ``polish``) damped least squares on the position; where that ends short of the
+    target, CCD again from there (its joint-by-joint turns leave a bound that held the damped
+    steps), and so on while either gains. ``(error, iterations)``; the posture's positions and
+    end frame are left in ``scratch``."""
     positions, parents, frame = scratch[0], scratch[2], scratch[4]
     project(q, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
     forward(kin, q, positions, parents, frame)
     n = kin[0].shape[0]
     error = distance(positions[n], t)
     iterations = 0
+    free = np.ones(n, dtype=np.int64)
     while error > tolerance and iterations < max_iterations:
         iterations += 1
         _ccd_sweep(kin, q, t, positions, parents, frame, halvings)
         new_error = distance(positions[n], t)
         stalled = error - new_error < STALL_GAIN * error
         error = new_error
-        if stalled and polish:
-            free = np.ones(n, dtype=np.int64)
+        if stalled and polish and error > tolerance and iterations < max_iterations:
             iterations += _dls_phase(kin, q, t, _EYE, 0.0, _ZERO3, 0.0, tolerance, _ORIENTATION_TOLERANCE,
                                      max_iterations - iterations, scale, free, scratch)
-            break
+            polished = distance(positions[n], t)
+            if polished > error * (1.0 - 1e-9):
+                break  # neither gains any more: the target is out of reach
+            error = polished
     return distance(positions[n], t), iterations
 
 
@@ -294,7 +311,7 @@ def _dls_scratch(kin, stall):
     return (np.empty((n + 1, 3)), np.empty((n + 1, 3)), np.empty((n, 3, 3)), np.empty((n, 3, 3)),
             np.empty((3, 3)), np.empty((3, 3)), np.empty((columns, 3)), col_joint, np.zeros((10, columns)),
             np.zeros((10, 10)), np.zeros((10, 10)), np.zeros(10), np.zeros(10), np.zeros(3), np.zeros(3),
-            np.empty(size), np.zeros(columns), np.zeros(columns), np.zeros(10), np.empty((2, 3)),
+            np.empty(size), np.zeros(columns), np.zeros(columns), np.zeros(10), np.empty((3, 3)),
             np.array([stall]))
 
 
@@ -343,6 +360,7 @@ def _hold_pressed(kin, q, parents, jac, gradient, rows, normals):
     """Hold each joint that rests on a bound its step would cross: a hinge channel's column is
     zeroed, a ball's three columns lose their component along each such outward normal."""
     kinds, cstart, colstart, lkinds, lstart, ldata = kin[2], kin[3], kin[6], kin[7], kin[8], kin[9]
+    kept = np.empty((3, 3))
     for j in range(kinds.shape[0]):
         c0 = colstart[j]
         if lkinds[j] == ARC:
@@ -357,15 +375,15 @@ def _hold_pressed(kin, q, parents, jac, gradient, rows, normals):
             count = boundary_normals(q, j, kinds, cstart, lkinds, lstart, ldata, PRESSED_SLACK_DEG, normals)
             held = 0
             for m in range(count):
-                # the normal in limb space, made orthogonal to one already held
+                # the normal in limb space, made orthogonal to those already held
                 v = np.empty(3)
                 for i in range(3):
                     v[i] = parents[j, i, 0] * normals[m, 0] + parents[j, i, 1] * normals[m, 1] \
                         + parents[j, i, 2] * normals[m, 2]
-                if held > 0:
-                    along = dot(v, normals[0])
+                for h in range(held):
+                    along = dot(v, kept[h])
                     for i in range(3):
-                        v[i] -= along * normals[0, i]
+                        v[i] -= along * kept[h, i]
                 length = np.sqrt(dot(v, v))
                 if length < 1e-9:
                     continue
@@ -379,7 +397,7 @@ def _hold_pressed(kin, q, parents, jac, gradient, rows, normals):
                         jac[r, c0 + i] -= s * v[i]
                 for i in range(3):
                     gradient[c0 + i] -= g * v[i]
-                    normals[0, i] = v[i]  # the held normal, for the second one's orthogonality
+                    kept[held, i] = v[i]
                 held += 1
 
 

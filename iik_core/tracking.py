@@ -310,7 +310,7 @@ def _unpin(q, centers, share, kin, out):
     kinds, cstart, chstart, axes, lkinds, lstart, ldata = kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9]
     moved = np.empty(q.shape[0])
     toward(q, centers, share, kinds, cstart, moved)
-    normals = np.empty((2, 3))
+    normals = np.empty((3, 3))
     out[:] = q
     for j in range(kinds.shape[0]):
         pressed = False

@@ -150,6 +150,17 @@ def check_solution():
     return check_solution_dict
 
 
+def inside_limits_of(model, dofs) -> np.ndarray:
+    """Per posture of channel values ``dofs`` (any encoding): every joint inside its region."""
+    dofs = np.asarray(dofs, dtype=float)
+    return model.limits.contains(model.space, model.space.from_channels(dofs)).all(axis=-1)
+
+
+@pytest.fixture(scope="session")
+def inside_limits():
+    return inside_limits_of
+
+
 # --- data and trained models ---------------------------------------------------------------
 
 

@@ -79,7 +79,7 @@ def test_bounds_give_outward_normals(cone):
 
     space, limits, _, _ = cone
     edge = limits.project(space, Rotation.from_rotvec([np.radians(60.0), 0, 0]).as_quat(scalar_first=True)[None])[0]
-    normals = np.empty((2, 3))
+    normals = np.empty((3, 3))
     count = boundary_normals(edge, 0, space.kinds, space.coord_start, *limits.arrays, 1e-6, normals)
     assert count == 1
     # Turning further about +X (the way out) increases the swing: the normal points that way.

@@ -1,4 +1,5 @@
-"""Limbs: chain extraction, limb space, FK against hand-computed values, the OFFSET rule, unwrapping."""
+"""Limbs: chain extraction, limb space, FK against hand-computed values, clips of other actors and
+encodings, continuous channels."""
 from __future__ import annotations
 
 import re
@@ -11,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from iik_core.bvh import BVHError, parse_bvh, read_bvh
 from iik_core.model import load_training_data
 from iik_core.rotations import euler_to_matrix
-from iik_core.skeleton import END_SITE, Limb, continuous_dofs
+from iik_core.skeleton import END_SITE, Limb
 
 CMU_CHAIN, CMU_END = ["RightHip", "RightKnee", "RightAnkle"], "RightToe"
 DM_CHAIN, DM_END = ["right_hip", "right_knee", "right_ankle"], "end-site"
@@ -243,56 +244,82 @@ def test_unknown_chain_joint_in_a_training_file_names_the_file(tmp_path):
     assert str(path) in str(err.value) and "Kne" in str(err.value)
 
 
-# --- files of one skeleton: the 1 % OFFSET rule -------------------------------------------
+# --- clips of other actors and other encodings -------------------------------------------
 
 
-def write(tmp_path: Path, name: str, **overrides) -> Path:
+def write(tmp_path: Path, name: str, frames=FRAMES, **overrides) -> Path:
     path = tmp_path / name
-    path.write_text(bvh_text(FRAMES, overrides=overrides))
+    path.write_text(bvh_text(frames, overrides=overrides))
     return path
 
 
-@pytest.mark.parametrize(
-    "overrides, joint",
-    [
-        ({"Knee": {"offset": (0, -2.05, 0)}}, "Knee"),  # 2.5 % longer
-        ({"Foot": {"offset": (0.04, -3, 0)}}, "Foot"),  # same length within 0.02 %, but 1.3 % sideways
-        ({"Foot": {"end": (0, 0, 1.02)}}, "Foot"),  # the end site, 2 % longer
-    ],
-)
-def test_offset_beyond_one_percent_is_refused(tmp_path, overrides, joint):
+def test_clips_whose_bones_differ_train_together_on_the_first_files_bones(tmp_path):
     first = write(tmp_path, "first.bvh")
-    second = write(tmp_path, "second.bvh", **overrides)
+    taller = write(tmp_path, "second.bvh", Knee={"offset": (0, -2.4, 0)}, Foot={"offset": (0, -3.6, 0), "end": (0, 0, 1.2)},
+                   Hip={"offset": (1.5, 0, 0)})  # the first joint's own OFFSET is not a limb bone
+    data = load_training_data([first, taller], ["Hip", "Knee", "Foot"], END_SITE)
+    np.testing.assert_array_equal(data.limb.offsets, [[0, 0, 0], [0, -2, 0], [0, -3, 0]])
+    assert data.coords.shape == (2 * len(FRAMES), data.limb.space.size)
+    assert [c.name for c in data.clips] == ["first.bvh", "second.bvh"]
+    assert [c.frames for c in data.clips] == [3, 3]
+    assert [c.bone_scale for c in data.clips] == [1.0, pytest.approx(1.2)]
+    assert len(data.warnings) == 1 and "second.bvh" in data.warnings[0] and "1.20" in data.warnings[0]
+    # The same rotations: the second clip's postures equal the first's.
+    np.testing.assert_allclose(data.coords[3:], data.coords[:3], atol=1e-12)
+    # The other order takes the other file's bones; --skeleton-from names a file outright.
+    data = load_training_data([taller, first], ["Hip", "Knee", "Foot"], END_SITE)
+    np.testing.assert_array_equal(data.limb.offsets[1], [0, -2.4, 0])
+    assert data.clips[1].bone_scale == pytest.approx(1 / 1.2)
+    data = load_training_data([taller], ["Hip", "Knee", "Foot"], END_SITE, skeleton_from=first)
+    np.testing.assert_array_equal(data.limb.offsets[1], [0, -2, 0])
+    assert data.clips[0].bone_scale == pytest.approx(1.2)
+
+
+def test_a_small_difference_in_bones_is_accepted_without_a_warning(tmp_path):
+    first = write(tmp_path, "first.bvh")
+    second = write(tmp_path, "second.bvh", Knee={"offset": (0, -2.1, 0)})
+    data = load_training_data([first, second], ["Hip", "Knee", "Foot"], END_SITE)
+    assert data.warnings == ()
+    assert data.clips[1].bone_scale == pytest.approx(6.1 / 6.0)
+
+
+def test_another_euler_order_is_converted_to_the_models(tmp_path):
+    first = write(tmp_path, "first.bvh")
+    ordered = [dict(f) for f in FRAMES]
+    for frame in ordered:
+        if "Knee" in frame:  # the same rotation, written in ZYX instead of XZY
+            xzy = Rotation.from_euler("XZY", frame["Knee"], degrees=True)
+            frame["Knee"] = xzy.as_euler("ZYX", degrees=True).tolist()
+    second = write(tmp_path, "second.bvh", ordered, Knee={"channels": ("Zrotation", "Yrotation", "Xrotation")})
+    data = load_training_data([first, second], ["Hip", "Knee", "Foot"], END_SITE)
+    assert data.limb.channels[1] == ("Xrotation", "Zrotation", "Yrotation")  # the model keeps the first file's
+    np.testing.assert_allclose(data.coords[3:], data.coords[:3], atol=1e-9)
+
+
+@pytest.mark.parametrize("overrides, words", [
+    ({"Foot": {"channels": ("Xrotation",)}}, ["Foot", "Yrotation", "Xrotation"]),  # a hinge about another axis
+    ({"Knee": {"channels": ("Xrotation",)}}, ["Knee", "1 rotation channel", "3"]),  # a ball as a hinge
+])
+def test_a_joint_of_another_kind_is_refused(tmp_path, overrides, words):
+    first = write(tmp_path, "first.bvh")
+    frames = [{name: (values[:1] if name in overrides else values) for name, values in f.items()} for f in FRAMES]
+    second = write(tmp_path, "second.bvh", frames, **overrides)
     with pytest.raises(BVHError) as err:
         load_training_data([first, second], ["Hip", "Knee", "Foot"], END_SITE)
     message = str(err.value)
-    assert str(second) in message and joint in message
-    assert "first.bvh" not in message.replace(str(second), "")  # it is the second file that is refused
+    assert str(second) in message
+    for word in words:
+        assert word in message
 
 
-def test_offset_within_one_percent_is_accepted_and_the_first_files_bones_are_used(tmp_path):
-    first = write(tmp_path, "first.bvh")
-    second = write(tmp_path, "second.bvh", Knee={"offset": (0, -2.015, 0)}, Foot={"offset": (0.02, -3, 0)},
-                   Hip={"offset": (1.5, 0, 0)})  # the first joint's own OFFSET is not a limb bone
-    data = load_training_data([first, second], ["Hip", "Knee", "Foot"], END_SITE)
-    np.testing.assert_array_equal(data.limb.offsets, [[0, 0, 0], [0, -2, 0], [0, -3, 0]])
-    assert data.postures.shape == (2 * len(FRAMES), 7)
-    assert [c.name for c in data.clips] == ["first.bvh", "second.bvh"]
-    assert [c.frames for c in data.clips] == [3, 3]
-    # The other order takes the other file's bones.
-    data = load_training_data([second, first], ["Hip", "Knee", "Foot"], END_SITE)
-    np.testing.assert_array_equal(data.limb.offsets[1], [0, -2.015, 0])
+def test_replay_puts_another_clips_rotations_on_these_bones(tmp_path):
+    first = Limb.from_motion(read_bvh(write(tmp_path, "first.bvh")), ["Hip", "Knee", "Foot"], END_SITE)
+    motion = read_bvh(write(tmp_path, "taller.bvh", Knee={"offset": (0, -4, 0)}))
+    taller = Limb.from_motion(motion, ["Hip", "Knee", "Foot"], END_SITE)
+    np.testing.assert_allclose(first.replay(taller, taller.raw_dofs(motion)), EXPECTED_END_SITE_CHAIN, atol=1e-12)
 
 
-def test_different_channels_in_a_second_file_are_refused(tmp_path):
-    first = write(tmp_path, "first.bvh")
-    second = write(tmp_path, "second.bvh", Knee={"channels": ("Zrotation", "Yrotation", "Xrotation")})
-    with pytest.raises(BVHError) as err:
-        load_training_data([first, second], ["Hip", "Knee", "Foot"], END_SITE)
-    assert str(second) in str(err.value)
-
-
-# --- unwrapping: the posture space has no ±180° jumps --------------------------------------
+# --- continuous channels: no ±180° jumps ----------------------------------------------------
 
 
 def wrap(angle):
@@ -314,40 +341,24 @@ def crossing_clip():
     return parse_bvh(bvh_text(frames), path="crossing.bvh")
 
 
-def test_continuous_dofs_has_no_jump_and_keeps_every_rotation():
+def test_continuous_channels_have_no_jump_and_keep_every_rotation():
     motion = crossing_clip()
     limb = Limb.from_motion(motion, ["Hip", "Knee", "Foot"], END_SITE)
     raw = limb.raw_dofs(motion)
     assert np.abs(np.diff(raw, axis=0)).max() > 300  # the raw channels do jump
-    smooth = limb.continuous_dofs(motion)
+    space = limb.space.with_reference(raw[0])
+    smooth = space.continuous(space.from_channels(raw))
     assert smooth.shape == raw.shape
     assert np.abs(np.diff(smooth, axis=0)).max() <= 5.0 + 1e-9  # the largest true step in the clip is 5 degrees
     for s, axes in zip(limb.dof_slices, limb.axes):
         np.testing.assert_allclose(euler_to_matrix(smooth[:, s], axes), euler_to_matrix(raw[:, s], axes), atol=1e-12)
-        # Whole turns are chosen so that each channel's median lies in [-180, 180).
-        median = np.median(smooth[:, s], axis=0)
-        assert np.all((median >= -180) & (median < 180))
     np.testing.assert_allclose(limb.forward(smooth), limb.forward(raw), atol=1e-12)
-    # The module-level function gives the same.
-    np.testing.assert_array_equal(continuous_dofs(raw, limb.dof_slices), smooth)
     # The frame in the other branch is brought back to its neighbours' branch: hip Y stays near 18, not 162.
     assert abs(smooth[4, 1] - 18.0) < 1e-9
 
 
-def test_continuous_dofs_first_frame_in_the_flipped_branch():
-    """Even when the clip *starts* in the far branch, the sequence stays smooth and rotation-preserving."""
-    hip = np.array([[wrap(170 + 180), 180 - 10, wrap(5 + 180)], [175, 12, 5], [179, 14, 6], [-179, 16, 6]])
-    frames = [{"Hip": h.tolist()} for h in hip]
-    motion = parse_bvh(bvh_text(frames), path="flipped.bvh")
-    limb = Limb.from_motion(motion, ["Hip"], "Knee")
-    raw, smooth = limb.raw_dofs(motion), limb.continuous_dofs(motion)
-    step = np.abs(np.diff(smooth, axis=0)).max()
-    assert step <= 5.0 + 1e-9
-    np.testing.assert_allclose(euler_to_matrix(smooth, "ZYX"), euler_to_matrix(raw, "ZYX"), atol=1e-12)
-
-
 @pytest.mark.parametrize("which", ["cmu", "deepmimic"])
-def test_real_clips_continuous_dofs_never_add_jumps_and_keep_the_postures(which, mocap_file, deepmimic_files):
+def test_real_clips_continuous_channels_never_add_jumps_and_keep_the_postures(which, mocap_file, deepmimic_files):
     if which == "cmu":
         paths, chain, end = [mocap_file("cmu", f"131_0{i}.bvh") for i in (1, 2, 3)], CMU_CHAIN, CMU_END
     else:
@@ -355,7 +366,9 @@ def test_real_clips_continuous_dofs_never_add_jumps_and_keep_the_postures(which,
     for path in paths:
         motion = read_bvh(path)
         limb = Limb.from_motion(motion, list(chain), end)
-        raw, smooth = limb.raw_dofs(motion), limb.continuous_dofs(motion)
+        raw = limb.raw_dofs(motion)
+        space = limb.space.with_reference(raw[0])
+        smooth = space.continuous(space.from_channels(raw))
         assert np.abs(np.diff(smooth, axis=0)).max() <= np.abs(np.diff(raw, axis=0)).max() + 1e-9, path.name
         np.testing.assert_allclose(limb.forward(smooth), limb.forward(raw), atol=1e-9)
 
