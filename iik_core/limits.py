@@ -600,14 +600,14 @@ def _wrap360(a):
 
 
 @numba.njit(cache=True, nogil=True)
-def _arc_inside(v, lo, width):
-    return width >= 360.0 or _wrap360(v - lo) <= width + TOLERANCE_DEG
+def _arc_inside(v, lo, width, slack):
+    return width >= 360.0 or _wrap360(v - lo) <= width + slack
 
 
 @numba.njit(cache=True, nogil=True)
 def _arc_clip(v, lo, width):
     """``v`` if inside the arc, else its nearer end (degrees in [-180, 180))."""
-    if _arc_inside(v, lo, width):
+    if _arc_inside(v, lo, width, 0.0):
         return v
     past = _wrap360(v - lo) - width  # how far beyond the upper end, going up
     before = 360.0 - _wrap360(v - lo)  # how far below the lower end
@@ -615,8 +615,10 @@ def _arc_clip(v, lo, width):
 
 
 @numba.njit(cache=True, nogil=True)
-def joint_inside(q, j, kinds, cstart, chstart, axes, lkinds, lstart, ldata):
-    """Whether joint ``j`` of posture ``q`` lies inside its region."""
+def joint_inside(q, j, kinds, cstart, chstart, axes, lkinds, lstart, ldata, slack):
+    """Whether joint ``j`` of posture ``q`` lies inside its region, or within ``slack`` degrees
+    of it. A projection lands exactly on a bound, so the kernels test with no slack (a posture
+    they keep then also passes after channels' rounding), reports with ``TOLERANCE_DEG``."""
     region = lkinds[j]
     if region == FREE:
         return True
@@ -624,17 +626,17 @@ def joint_inside(q, j, kinds, cstart, chstart, axes, lkinds, lstart, ldata):
     if region == SWING_TWIST:
         s1, s2, twist = _decompose(q[a], q[a + 1], q[a + 2], q[a + 3], ldata, at)
         excess, _ = _polygon_excess(s1, s2, ldata, at)
-        if excess > TOLERANCE_DEG:
+        if excess > slack:
             return False
         lo, hi = _band(s1, s2, ldata, at)
         rel = wrap180(twist - ldata[at + 9])
-        return hi - lo >= 360.0 or (lo - TOLERANCE_DEG <= rel <= hi + TOLERANCE_DEG)
+        return hi - lo >= 360.0 or (lo - slack <= rel <= hi + slack)
     if region == ARC:
         for c in range(cstart[j + 1] - a):
-            if not _arc_inside(q[a + c], ldata[at + 2 * c], ldata[at + 2 * c + 1]):
+            if not _arc_inside(q[a + c], ldata[at + 2 * c], ldata[at + 2 * c + 1], slack):
                 return False
         return True
-    return _box_distance(q, j, kinds, cstart, chstart, axes, ldata, at, np.empty(3)) <= TOLERANCE_DEG
+    return _box_distance(q, j, kinds, cstart, chstart, axes, ldata, at, np.empty(3)) <= slack
 
 
 @numba.njit(cache=True, nogil=True)
@@ -698,13 +700,13 @@ def project_joint(q, j, kinds, cstart, chstart, axes, lkinds, lstart, ldata):
         s1, s2, twist = _decompose(q[a], q[a + 1], q[a + 2], q[a + 3], ldata, at)
         moved = False
         excess, _ = _polygon_excess(s1, s2, ldata, at)
-        if excess > TOLERANCE_DEG:
+        if excess > 0.0:
             s1, s2 = _nearest_on_polygon(s1, s2, ldata, at)
             moved = True
         lo, hi = _band(s1, s2, ldata, at)
         center = ldata[at + 9]
         rel = wrap180(twist - center)
-        if hi - lo < 360.0 and not (lo - TOLERANCE_DEG <= rel <= hi + TOLERANCE_DEG):
+        if hi - lo < 360.0 and not (lo <= rel <= hi):
             # the nearer bound, going round the circle
             below, above = wrap180(lo - rel), wrap180(rel - hi)
             rel = lo if abs(below) <= abs(above) else hi
@@ -721,7 +723,7 @@ def project_joint(q, j, kinds, cstart, chstart, axes, lkinds, lstart, ldata):
                 moved = True
         return moved
     best = np.empty(3)
-    if _box_distance(q, j, kinds, cstart, chstart, axes, ldata, at, best) <= TOLERANCE_DEG:
+    if _box_distance(q, j, kinds, cstart, chstart, axes, ldata, at, best) <= 0.0:
         return False
     dofs = np.zeros(chstart[-1])
     for c in range(3):
@@ -744,45 +746,68 @@ def project(q, kinds, cstart, chstart, axes, lkinds, lstart, ldata):
 
 
 @numba.njit(cache=True, nogil=True)
+def _bound_value(w, x, y, z, ldata, at, bound):
+    """A swing-twist region's bound as a function (≤ 0 inside): edge ``bound`` of the polygon
+    (``n·s - h``), or for ``bound`` = -1 / -2 the twist's lower / upper bound."""
+    s1, s2, twist = _decompose(w, x, y, z, ldata, at)
+    if bound >= 0:
+        k = int(ldata[at + 14])
+        e = at + _SWING_HEADER + 2 * k + 3 * bound
+        return ldata[e] * s1 + ldata[e + 1] * s2 - ldata[e + 2]
+    lo, hi = _band(s1, s2, ldata, at)
+    rel = wrap180(twist - ldata[at + 9])
+    return lo - rel if bound == -1 else rel - hi
+
+
+@numba.njit(cache=True, nogil=True)
 def boundary_normals(q, j, kinds, cstart, lkinds, lstart, ldata, slack, out):
     """Outward normals (parent-frame rotation vectors, unit) of the bounds joint ``j`` of ``q``
-    rests on, within ``slack`` degrees, into the rows of ``out`` (3, 3); returns their count.
-    Turning the joint by ``exp(ω)`` (left, in its parent's frame) with ``ω`` along a normal leaves
-    the region. A ball's twist bound has the bone's direction ``R·bone`` as normal (exactly:
-    turning about it changes the twist alone); a swing edge (two at a corner), the rotation
-    vector along that edge's outward normal in the chart (exact for small swings). Hinges and
-    Euler boxes are handled per channel by the caller (:func:`hinge_pressed`); they give none
-    here."""
+    rests on, within ``slack`` degrees, into the rows of ``out`` (3, 3); returns their count
+    (up to two polygon edges at a corner, and the twist). A normal is the gradient of its
+    bound's function under a turn ``exp(ω) ⊗ q`` of the joint in its parent's frame, by finite
+    differences: the chart is far from flat at large swings, and the twist band's slope ties
+    the twist bound to the swing. Hinges and Euler boxes are handled per channel by the caller
+    (:func:`hinge_pressed`); they give none here."""
     if lkinds[j] != SWING_TWIST:
         return 0
     at, a = lstart[j], cstart[j]
     w, x, y, z = q[a], q[a + 1], q[a + 2], q[a + 3]
     s1, s2, twist = _decompose(w, x, y, z, ldata, at)
+    bounds = np.empty(3, dtype=np.int64)
     count = 0
     k = int(ldata[at + 14])
     edges = at + _SWING_HEADER + 2 * k
     for edge in range(k):
         e = edges + 3 * edge
-        n1, n2 = ldata[e], ldata[e + 1]
-        if n1 * s1 + n2 * s2 - ldata[e + 2] > -slack and count < 2:
-            for i in range(3):
-                out[count, i] = n1 * ldata[at + 3 + i] + n2 * ldata[at + 6 + i]
+        if ldata[e] * s1 + ldata[e + 1] * s2 - ldata[e + 2] > -slack and count < 2:
+            bounds[count] = edge
             count += 1
     lo, hi = _band(s1, s2, ldata, at)
     if hi - lo < 360.0:
         rel = wrap180(twist - ldata[at + 9])
-        sign = 0.0
         if rel >= hi - slack:
-            sign = 1.0
-        elif rel <= lo + slack:
-            sign = -1.0
-        if sign != 0.0:
-            # R·bone: the bone's direction in the parent frame
-            m = np.empty((3, 3))
-            _matrix(w, x, y, z, m)
-            for i in range(3):
-                out[count, i] = sign * (m[i, 0] * ldata[at] + m[i, 1] * ldata[at + 1] + m[i, 2] * ldata[at + 2])
+            bounds[count] = -2
             count += 1
+        elif rel <= lo + slack:
+            bounds[count] = -1
+            count += 1
+    step = 1e-6  # radians
+    s = np.sin(0.5 * step)
+    c = np.cos(0.5 * step)
+    for m in range(count):
+        base = _bound_value(w, x, y, z, ldata, at, bounds[m])
+        length = 0.0
+        for i in range(3):
+            ex = s if i == 0 else 0.0
+            ey = s if i == 1 else 0.0
+            ez = s if i == 2 else 0.0
+            pw, px, py, pz = qmul(c, ex, ey, ez, w, x, y, z)
+            g = (_bound_value(pw, px, py, pz, ldata, at, bounds[m]) - base) / step
+            out[m, i] = g
+            length += g * g
+        length = np.sqrt(length)
+        for i in range(3):
+            out[m, i] = out[m, i] / length if length > 0.0 else 0.0
     return count
 
 
@@ -874,4 +899,4 @@ def _compose_batch(chart, twist, block, out):
 def _contains_batch(coords, kinds, cstart, chstart, axes, lkinds, lstart, ldata, out):
     for r in range(coords.shape[0]):
         for j in range(kinds.shape[0]):
-            out[r, j] = joint_inside(coords[r], j, kinds, cstart, chstart, axes, lkinds, lstart, ldata)
+            out[r, j] = joint_inside(coords[r], j, kinds, cstart, chstart, axes, lkinds, lstart, ldata, TOLERANCE_DEG)

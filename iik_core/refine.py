@@ -118,12 +118,13 @@ def refine_ccd_posed(kin: Kinematics, start: np.ndarray, target: np.ndarray, tol
 
 def refine_dls(kin: Kinematics, start: np.ndarray, target: np.ndarray, tolerance: float, max_iterations: int,
                scale: float, orientation: np.ndarray | None = None, orientation_weight: float = 1.0,
-               hint: np.ndarray | None = None, hint_weight: float = 1.0) -> RefineResult:
+               hint: np.ndarray | None = None, hint_weight: float = 1.0, free: np.ndarray | None = None) -> RefineResult:
     """Refine ``start`` (coordinates inside the regions) onto ``target`` and, if given, the
     end-effector orientation ``orientation`` (a 3×3 limb-space rotation matrix), swinging the
     first inner joint toward ``hint`` where that costs neither; see the module notes.
 
-    ``scale`` is the limb length (position errors are measured in it).
+    ``scale`` is the limb length (position errors are measured in it); ``free`` (one flag per
+    joint, default all) names the joints that may move.
     """
     q = np.array(start, dtype=np.float64)  # a copy: refined in place
     t = target if type(target) is np.ndarray and target.dtype == np.float64 else np.asarray(target, dtype=np.float64)
@@ -133,7 +134,7 @@ def refine_dls(kin: Kinematics, start: np.ndarray, target: np.ndarray, tolerance
     pull = 0.0 if hint is None else (HINT_SCALE * float(hint_weight)) ** 2
     arrays = kin.arrays
     scratch = _dls_scratch(arrays, 0.0)
-    free = np.ones(kin.offsets.shape[0], dtype=np.int64)
+    free = np.ones(kin.offsets.shape[0], dtype=np.int64) if free is None else np.asarray(free, dtype=np.int64)
     error, iterations = refine_dls_in(arrays, q, t, goal, weight, pole, pull, float(tolerance),
                                       _ORIENTATION_TOLERANCE, int(max_iterations), float(scale), free, scratch)
     return RefineResult(q, scratch[0].copy(), float(error), int(iterations), scratch[4].copy())
@@ -176,7 +177,7 @@ def _ccd_ball(kin, q, j, t, positions, parents, frame, halvings):
         for c in range(4):
             q[first + c] = saved[c]
         turn_joint(kin, q, j, parents[j], axis[0] * angle, axis[1] * angle, axis[2] * angle)
-        if joint_inside(q, j, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9]):
+        if joint_inside(q, j, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9], 0.0):
             return
         angle *= 0.5
     # Every turn leaves the region: the projection of the smallest one or of the whole turn (a
@@ -227,7 +228,7 @@ def _ccd_hinge(kin, q, j, t, positions, parents, frame, halvings):
         accepted = False
         for _ in range(halvings + 1):
             value = wrap180(current + step)
-            if not arc or _arc_inside(value, ldata[at], ldata[at + 1]):
+            if not arc or _arc_inside(value, ldata[at], ldata[at + 1], 0.0):
                 q[k] = value
                 accepted = True
                 break

@@ -81,9 +81,10 @@ def test_bounds_give_outward_normals(cone):
     edge = limits.project(space, Rotation.from_rotvec([np.radians(60.0), 0, 0]).as_quat(scalar_first=True)[None])[0]
     normals = np.empty((3, 3))
     count = boundary_normals(edge, 0, space.kinds, space.coord_start, *limits.arrays, 1e-6, normals)
-    assert count == 1
-    # Turning further about +X (the way out) increases the swing: the normal points that way.
-    assert normals[0] @ [1.0, 0.0, 0.0] > 0.9
+    assert count in (1, 2)  # an edge, or a corner of the polygon
+    # Turning further about +X (the way out) increases the swing: the normals point that way.
+    for normal in normals[:count]:
+        assert normal @ [1.0, 0.0, 0.0] > 0.9
     assert on_boundary(edge, space.kinds, space.coord_start, *limits.arrays, 1e-6)
     centre = Rotation.identity().as_quat(scalar_first=True)
     assert not on_boundary(centre, space.kinds, space.coord_start, *limits.arrays, 1e-6)
