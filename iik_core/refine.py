@@ -58,6 +58,7 @@ HINT_SCALE = 1.0  # the hint's arc, in limb lengths, weighs as the position erro
 HINT_DISTANCE_WEIGHT = 1.0  # the knee's distance to the hint, relative to the hint's distance
 MAX_STEP_DEG = 30.0  # no joint turns by more than this in one step
 PRESSED_SLACK_DEG = 1e-6  # a joint this close to a bound rests on it
+GOAL_STALL = 1e-6  # a compromise with an orientation or hint ends after three steps gaining less than this share
 _ORIENTATION_TOLERANCE = float(np.radians(ORIENTATION_TOLERANCE_DEG))
 _EYE = np.eye(3)
 _ZERO3 = np.zeros(3)
@@ -610,12 +611,44 @@ def refine_dls_in(kin, q, t, goal, weight, hint, hint_weight, tolerance, orient_
     off) onto the position alone: ``(error, iterations)``; the posture's positions and end
     frame are left in ``scratch[0]`` and ``scratch[4]``."""
     n = kin[0].shape[0]
+    goals = weight > 0.0 or hint_weight > 0.0
+    everyone = True
+    for j in range(n):
+        everyone = everyone and free[j] != 0
+    start = q.copy()
+    # With an orientation or a hint, half the iterations are kept for the position alone (it
+    # wins), and the compromise ends once its steps stop gaining (a hint far out is never met).
+    settings = scratch[-1]
+    stall = settings[0]
+    if goals:
+        settings[0] = max(stall, GOAL_STALL)
+    first = max(1, max_iterations // 2) if goals else max_iterations
     iterations = _dls_phase(kin, q, t, goal, weight, hint, hint_weight, tolerance, orient_tolerance,
-                            max_iterations, scale, free, scratch)
+                            min(first, max_iterations), scale, free, scratch)
+    settings[0] = stall
     positions = scratch[0]
-    if (weight > 0.0 or hint_weight > 0.0) and distance(positions[n], t) > tolerance and iterations < max_iterations:
-        # Position wins: from the compromise, reach the target and let orientation and hint give.
-        iterations += _dls_phase(kin, q, t, goal, 0.0, hint, 0.0, tolerance, orient_tolerance,
-                                 max_iterations - iterations, scale, free, scratch)
+    if goals and distance(positions[n], t) > tolerance and iterations < max_iterations:
+        # Position wins: from the compromise, reach the target and let orientation and hint give,
+        # as a refinement of the position alone (CCD and damped steps while either gains).
+        if everyone:  # half of what is left: the rest for a search from the start, should this one fail
+            left = max_iterations - iterations
+            iterations += _refine(kin, q, t, tolerance, max(1, left // 2), HALVINGS, True, scale, scratch)[1]
+        else:
+            iterations += _dls_phase(kin, q, t, goal, 0.0, hint, 0.0, tolerance, orient_tolerance,
+                                     max_iterations - iterations, scale, free, scratch)
+        if everyone and distance(positions[n], t) > tolerance and iterations < max_iterations:
+            # the compromise led where the position cannot be met: from the start again
+            reached = q.copy()
+            error = distance(positions[n], t)
+            q[:] = start
+            iterations += _refine(kin, q, t, tolerance, max_iterations - iterations, HALVINGS, True, scale,
+                                  scratch)[1]
+            if distance(positions[n], t) >= error:
+                q[:] = reached
+                _position_of(kin, q, scratch)
     return distance(positions[n], t), iterations
 
+
+@numba.njit(cache=True, nogil=True)
+def _position_of(kin, q, scratch):
+    forward(kin, q, scratch[0], scratch[2], scratch[4])

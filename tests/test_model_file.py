@@ -258,3 +258,54 @@ def test_failed_write_midway_leaves_nothing_behind(tmp_path, cmu_model, monkeypa
     monkeypatch.setattr(model_file.os, "fsync", real_fsync)
     assert not target.exists()
     assert os.listdir(target.parent) == []
+
+
+def rewrite_array(raw: bytes, name: str, change) -> bytes:
+    """The same file with array ``name`` changed by ``change`` (same shape and dtype) and a valid checksum."""
+    _, version, length = PREFIX.unpack_from(raw)
+    header = json.loads(raw[PREFIX.size : PREFIX.size + length])
+    entry = header["arrays"][name]
+    start = PREFIX.size + length + entry["offset"]
+    array = np.frombuffer(raw[start : start + entry["nbytes"]], dtype=np.dtype(entry["dtype"])).reshape(entry["shape"])
+    new = np.ascontiguousarray(change(array.copy()), dtype=array.dtype).tobytes()
+    body = raw[:start] + new + raw[start + len(new) : -32]
+    return body + hashlib.sha256(body).digest()
+
+
+@pytest.mark.parametrize("name, change, words", [
+    ("weights", lambda w: w * 1e300, ["neuron", "out of range"]),  # a checksum proves a file whole, not sane
+    ("weights", lambda w: w * 2.0, ["neuron", "rotation"]),  # quaternions of norm 2
+    ("reference_dofs", lambda r: r + 1e6, ["reference"]),
+    ("limit_kinds", lambda k: k + 7, ["region"]),
+    ("limit_start", lambda s: s[::-1], ["region"]),
+])
+def test_a_whole_file_whose_postures_are_no_rotations_is_refused(saved, name, change, words):
+    saved.write_bytes(rewrite_array(saved.read_bytes(), name, change))
+    with pytest.raises(ModelFileError) as err:
+        load_model(saved)
+    message = str(err.value)
+    assert str(saved) in message and "\n" not in message
+    for word in words:
+        assert word in message
+
+
+def test_a_file_of_the_euler_format_names_the_command_that_rebuilds_it(saved):
+    raw = saved.read_bytes()
+    _, _, length = PREFIX.unpack_from(raw)
+    body = PREFIX.pack(MAGIC, 1, length) + raw[PREFIX.size : -32]
+    saved.write_bytes(body + hashlib.sha256(body).digest())
+    with pytest.raises(ModelFileError) as err:
+        load_model(saved)
+    message = str(err.value)
+    assert str(saved) in message and "version 1" in message and "models/build.sh" in message and "iik train" in message
+    assert "\n" not in message
+
+
+def test_round_trip_keeps_the_posture_space_and_the_regions(saved, cmu_model):
+    loaded = load_model(saved)
+    np.testing.assert_array_equal(loaded.space.reference, cmu_model.space.reference)
+    for got, want in zip(loaded.limits.arrays, cmu_model.limits.arrays):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(loaded.limits.centers, cmu_model.limits.centers)
+    np.testing.assert_array_equal(loaded.neuron_dofs, cmu_model.neuron_dofs)
+    np.testing.assert_array_equal(loaded.motion_rates.joint_step, cmu_model.motion_rates.joint_step)

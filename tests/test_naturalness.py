@@ -7,12 +7,11 @@ far closer to the real ones than those of CCD started from the rest posture, whi
 """
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
-from iik_core.refine import Kinematics, refine_ccd
+from iik_core.kinematics import Kinematics
+from iik_core.refine import refine_ccd
 
 # From the issue's "Figures to reach" (as % of limb length on this held-out clip).
 IIK_LOOKUP_INNER_MAX = 7.6
@@ -28,11 +27,16 @@ def inner_joint_error(positions, truth, limb_length) -> float:
 @pytest.fixture(scope="module")
 def ccd_from_rest(cmu_model, heldout):
     """The paper's CCD with no joint limits, started from the rest posture (all channels zero)."""
-    kin = Kinematics.of(cmu_model.limb, cmu_model.ranges)
-    free = dataclasses.replace(kin, lo=np.full(kin.lo.shape, -np.inf), hi=np.full(kin.hi.shape, np.inf))
-    results = [refine_ccd(free, np.zeros(cmu_model.limb.dof), t, cmu_model.default_tolerance, 100, polish=False)
-               for t in heldout.targets]
-    return np.array([r.positions for r in results]), np.array([r.error for r in results]), np.array([r.dofs for r in results])
+    space = cmu_model.space
+    free = Kinematics.of(cmu_model.limb, space, cmu_model.limits).unlimited()
+    rest = space.from_channels(np.zeros(cmu_model.limb.dof))
+    results = [refine_ccd(free, rest, t, cmu_model.default_tolerance, 100, polish=False) for t in heldout.targets]
+    return (np.array([r.positions for r in results]), np.array([r.error for r in results]),
+            space.to_channels(np.array([r.coords for r in results])))
+
+
+def outside(model, dofs) -> float:
+    return model.limits.outside_share(model.space, model.space.from_channels(dofs))
 
 
 def test_iik_inner_joints_are_far_more_natural_than_ccd_from_rest(cmu_model, cmu_solver, heldout, ccd_from_rest, ref_fk):
@@ -50,7 +54,7 @@ def test_iik_inner_joints_are_far_more_natural_than_ccd_from_rest(cmu_model, cmu
     # ... yet its knee and ankle are where no leg puts them.
     assert iik < 0.6 * ccd, f"IIK inner-joint error {iik:.2f}% vs CCD from rest {ccd:.2f}% of limb length"
     assert iik <= IIK_LOOKUP_INNER_MAX, f"IIK lookup inner-joint error {iik:.2f}% of limb length"
-    assert cmu_model.ranges.outside_share(lookup.dofs) == 0.0
+    assert outside(cmu_model, lookup.dofs) == 0.0
 
 
 def test_iik_with_refine_keeps_the_natural_posture_and_hits_the_target(cmu_model, cmu_solver, heldout, ccd_from_rest):
@@ -62,10 +66,10 @@ def test_iik_with_refine_keeps_the_natural_posture_and_hits_the_target(cmu_model
     assert end <= IIK_REFINED_END_MAX, f"IIK + refine end-effector error {end:.3f}% of limb length"
     assert inner <= IIK_REFINED_INNER_MAX, f"IIK + refine inner-joint error {inner:.2f}% of limb length"
     assert inner < 0.6 * ccd
-    assert cmu_model.ranges.outside_share(refined.dofs) == 0.0
+    assert outside(cmu_model, refined.dofs) == 0.0
 
 
 def test_unlimited_ccd_from_rest_leaves_the_range_of_real_postures(cmu_model, ccd_from_rest):
-    """The reason CCD looks wrong: a large share of its DOFs lie outside anything in the captures."""
+    """The reason CCD looks wrong: a large share of its joints turn where nothing in the captures does."""
     _, _, dofs = ccd_from_rest
-    assert cmu_model.ranges.outside_share(dofs) > 0.1
+    assert outside(cmu_model, dofs) > 0.1

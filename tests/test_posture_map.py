@@ -8,6 +8,7 @@ import pytest
 
 from iik_core.model import train_model
 from iik_core.model_file import encode_model
+from iik_core.posture import PostureSpace
 from iik_core.posture_map import UPMParams, audit, train_upm
 
 SINGLE_PASS = dict(learning_rate=0.5, learning_rate_step=0.5)  # schedule: one pass, eta = 0.5
@@ -25,8 +26,21 @@ def clusters(n_clusters=8, per_cluster=40, dof=9, spread=0.3, separation=60.0, s
     return samples[order], labels[order], centres
 
 
-def brute_force_distance_to_data(weights, samples):
-    """Each neuron's distance to its nearest sample, by full pairwise comparison."""
+def hinges(dof: int) -> PostureSpace:
+    """A chain of one-channel joints: postures within ±180° of zero are plain vectors of degrees,
+    so synthetic clusters test the training rule by itself."""
+    return PostureSpace.of((("Xrotation",),) * dof)
+
+
+def train(samples, params):
+    return train_upm(samples, hinges(samples.shape[1]), params, progress=False)
+
+
+def brute_force_distance_to_data(weights, samples, space=None):
+    """Each neuron's distance to its nearest sample, by full pairwise comparison (posture
+    distance for a model's rotations, Euclidean for synthetic vectors)."""
+    if space is not None:
+        return np.array([space.distance(w[None], samples).min() for w in weights])
     diff = weights[:, None, :] - samples[None, :, :]
     return np.sqrt(np.min(np.sum(diff * diff, axis=-1), axis=1))
 
@@ -63,11 +77,11 @@ def test_bad_parameters_are_refused(bad):
 
 def test_training_input_is_checked():
     with pytest.raises(ValueError):
-        train_upm(np.zeros((0, 3)), progress=False)
+        train_upm(np.zeros((0, 3)), hinges(3), progress=False)
     with pytest.raises(ValueError):
-        train_upm(np.array([[0.0, np.nan, 0.0]]), progress=False)
+        train_upm(np.array([[0.0, np.nan, 0.0]]), hinges(3), progress=False)
     with pytest.raises(ValueError):
-        train_upm(np.array([[0.0, np.inf, 0.0]]), progress=False)
+        train_upm(np.array([[0.0, np.inf, 0.0]]), hinges(3), progress=False)
 
 
 # --- growth rule -----------------------------------------------------------------------
@@ -76,10 +90,14 @@ def test_training_input_is_checked():
 def test_isolated_samples_each_become_a_neuron_with_exactly_their_weights():
     """Samples pairwise much farther apart than R: every one is born as a neuron and stays exactly there."""
     rng = np.random.default_rng(0)
-    samples = rng.uniform(-1, 1, (12, 5)) + 100.0 * np.arange(12)[:, None]
+    samples = np.empty((0, 5))
+    while len(samples) < 12:  # within ±170° (the hinges' angles), pairwise farther than 6 R
+        point = rng.uniform(-170, 170, (1, 5))
+        if len(samples) == 0 or np.linalg.norm(samples - point, axis=1).min() > 70.0:
+            samples = np.vstack([samples, point])
     gaps = np.linalg.norm(samples[:, None] - samples[None], axis=-1) + 1e9 * np.eye(12)
     assert gaps.min() > 6 * 10.0
-    result = train_upm(samples, UPMParams(), progress=False)
+    result = train(samples, UPMParams())
     assert result.n_neurons == 12
     # Exactly the samples' weights (the set of rows; birth order is the visiting order).
     np.testing.assert_array_equal(np.unique(result.weights, axis=0), np.unique(samples, axis=0))
@@ -90,7 +108,7 @@ def test_isolated_samples_each_become_a_neuron_with_exactly_their_weights():
 @pytest.mark.parametrize("distance, neurons", [(10.5, 2), (9.5, 1)])
 def test_a_sample_grows_a_neuron_only_when_farther_than_r(distance, neurons):
     samples = np.array([[0.0, 0.0], [distance, 0.0]])
-    result = train_upm(samples, UPMParams(radius=10.0, **SINGLE_PASS), progress=False)
+    result = train(samples, UPMParams(radius=10.0, **SINGLE_PASS))
     assert result.n_neurons == neurons
     if neurons == 2:
         np.testing.assert_array_equal(np.unique(result.weights, axis=0), samples)
@@ -98,7 +116,7 @@ def test_a_sample_grows_a_neuron_only_when_farther_than_r(distance, neurons):
 
 def test_one_neuron_per_tight_cluster():
     samples, labels, centres = clusters()
-    result = train_upm(samples, UPMParams(), progress=False)
+    result = train(samples, UPMParams())
     assert result.n_neurons == len(centres)
     # Each neuron belongs to exactly one cluster, and lies inside that cluster's bounding box:
     # born at one of its samples, it only ever moves toward samples of the same cluster.
@@ -114,12 +132,12 @@ def test_one_neuron_per_tight_cluster():
 
 def test_cap_stops_growth():
     samples, _, centres = clusters()
-    capped = train_upm(samples, UPMParams(max_neurons=5), progress=False)
+    capped = train(samples, UPMParams(max_neurons=5))
     assert capped.n_neurons == 5
     assert capped.graph_indptr.shape == (6,)
     # A cap the map never reaches changes nothing.
-    free = train_upm(samples, UPMParams(), progress=False)
-    roomy = train_upm(samples, UPMParams(max_neurons=len(centres)), progress=False)
+    free = train(samples, UPMParams())
+    roomy = train(samples, UPMParams(max_neurons=len(centres)))
     np.testing.assert_array_equal(roomy.weights, free.weights)
 
 
@@ -129,11 +147,11 @@ def test_at_the_cap_a_sample_that_would_grow_updates_its_winner():
     One pass with eta = 0.5 in either visiting order: (0 then 100) gives 50, (100 then 0) gives 25.
     """
     samples = np.array([[0.0], [100.0]])
-    result = train_upm(samples, UPMParams(max_neurons=1, **SINGLE_PASS), progress=False)
+    result = train(samples, UPMParams(max_neurons=1, **SINGLE_PASS))
     assert result.n_neurons == 1
     assert result.weights[0, 0] in (pytest.approx(50.0), pytest.approx(25.0))
     # Without the cap the far sample is a neuron of its own.
-    free = train_upm(samples, UPMParams(**SINGLE_PASS), progress=False)
+    free = train(samples, UPMParams(**SINGLE_PASS))
     np.testing.assert_array_equal(np.sort(free.weights[:, 0]), [0.0, 100.0])
 
 
@@ -149,9 +167,9 @@ def test_training_is_deterministic_byte_for_byte(cmu_training, cmu_model):
 
 def test_the_seed_is_the_only_source_of_variation():
     samples, _, _ = clusters(n_clusters=3, per_cluster=200, spread=12.0)
-    a = train_upm(samples, UPMParams(seed=1), progress=False)
-    b = train_upm(samples, UPMParams(seed=1), progress=False)
-    c = train_upm(samples, UPMParams(seed=2), progress=False)
+    a = train(samples, UPMParams(seed=1))
+    b = train(samples, UPMParams(seed=1))
+    c = train(samples, UPMParams(seed=2))
     np.testing.assert_array_equal(a.weights, b.weights)
     assert a.weights.shape != c.weights.shape or not np.array_equal(a.weights, c.weights)
 
@@ -161,10 +179,10 @@ def test_the_seed_is_the_only_source_of_variation():
 
 def test_every_neuron_lies_within_r_of_a_training_posture(cmu_training, cmu_model):
     weights = cmu_model.posture_map.weights
-    distance = brute_force_distance_to_data(weights, cmu_training.postures)
+    distance = brute_force_distance_to_data(weights, cmu_training.coords, cmu_model.space)
     radius = cmu_model.posture_map.params.radius
     assert np.all(distance <= radius + 1e-9)
-    report = audit(cmu_model.posture_map, cmu_training.postures)
+    report = audit(cmu_model.posture_map, cmu_training.coords, cmu_model.space)
     assert report["neurons"] == len(weights)
     assert report["radius"] == radius
     assert report["max_distance_to_data"] == pytest.approx(distance.max(), rel=1e-9, abs=1e-12)
@@ -176,9 +194,9 @@ def test_every_neuron_lies_within_r_of_a_training_posture(cmu_training, cmu_mode
 
 def test_audit_counts_neurons_beyond_r_when_the_cap_pulls_winners_away():
     samples, _, _ = clusters()
-    capped = train_upm(samples, UPMParams(max_neurons=3), progress=False)
+    capped = train(samples, UPMParams(max_neurons=3))
     distance = brute_force_distance_to_data(capped.weights, samples)
-    report = audit(capped, samples)
+    report = audit(capped, samples, hinges(samples.shape[1]))
     beyond = int(np.count_nonzero(distance > capped.params.radius))
     assert report["neurons_beyond_radius"] == beyond
     assert report["valid"] is (beyond == 0)
@@ -190,8 +208,8 @@ def test_audit_counts_neurons_beyond_r_when_the_cap_pulls_winners_away():
 def test_map_is_much_smaller_than_the_data_and_covers_it(cmu_training, cmu_model):
     """Every training posture has a neuron within 2R (each sample grew one or was within R of one)."""
     weights = cmu_model.posture_map.weights
-    assert 1 < len(weights) < len(cmu_training.postures)
-    coverage = brute_force_distance_to_data(cmu_training.postures, weights)
+    assert 1 < len(weights) < len(cmu_training.coords)
+    coverage = brute_force_distance_to_data(cmu_training.coords, weights, cmu_model.space)
     assert coverage.max() <= 2 * cmu_model.posture_map.params.radius
 
 
@@ -230,14 +248,14 @@ def test_graph_is_symmetric_and_connected(cmu_model):
 
 def test_graph_is_connected_for_separate_clusters_too():
     samples, _, _ = clusters()
-    check_graph(train_upm(samples, UPMParams(), progress=False))
+    check_graph(train(samples, UPMParams()))
 
 
 def test_graph_links_similar_postures(cmu_model):
     """Neighbours are close postures: the median link is far shorter than the median pair of neurons."""
-    w = cmu_model.posture_map.weights
-    links = [(i, j) for i, others in enumerate(graph_sets(cmu_model.posture_map)) for j in others if i < j]
-    link_length = np.median([np.linalg.norm(w[i] - w[j]) for i, j in links])
+    w, space = cmu_model.posture_map.weights, cmu_model.space
+    links = np.array([(i, j) for i, others in enumerate(graph_sets(cmu_model.posture_map)) for j in others if i < j])
+    link_length = np.median(space.distance(w[links[:, 0]], w[links[:, 1]]))
     rng = np.random.default_rng(0)
     a, b = rng.integers(0, len(w), 2000), rng.integers(0, len(w), 2000)
-    assert link_length < 0.5 * np.median(np.linalg.norm(w[a] - w[b], axis=1))
+    assert link_length < 0.5 * np.median(space.distance(w[a], w[b]))

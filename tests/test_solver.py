@@ -20,7 +20,7 @@ def targets(heldout, cmu_model):
 def fk_ends(cmu_model, ref_fk):
     """Every neuron's end effector, recomputed independently from its weights."""
     limb = cmu_model.limb
-    return ref_fk(limb.offsets, limb.end_offset, limb.axes, cmu_model.posture_map.weights)
+    return ref_fk(limb.offsets, limb.end_offset, limb.axes, cmu_model.neuron_dofs)
 
 
 def test_fk_table_holds_every_neurons_positions_and_quaternions(cmu_model, fk_ends, ref_quaternions):
@@ -30,12 +30,12 @@ def test_fk_table_holds_every_neurons_positions_and_quaternions(cmu_model, fk_en
     np.testing.assert_allclose(table.positions, fk_ends, atol=1e-9)
     np.testing.assert_array_equal(table.end_effectors, table.positions[:, -1])
     for i in range(0, n, 37):
-        np.testing.assert_allclose(table.quaternions[i], ref_quaternions(cmu_model.limb.axes, cmu_model.posture_map.weights[i]),
+        np.testing.assert_allclose(table.quaternions[i], ref_quaternions(cmu_model.limb.axes, cmu_model.neuron_dofs[i]),
                                    atol=1e-9)
 
 
 def test_solve_returns_the_neuron_with_the_nearest_end_effector(cmu_model, cmu_solver, targets, fk_ends):
-    weights = cmu_model.posture_map.weights
+    weights = cmu_model.neuron_dofs
     for target in targets:
         distances = np.linalg.norm(fk_ends[:, -1] - target, axis=1)
         s = cmu_solver.solve(target)
@@ -119,7 +119,7 @@ def test_empty_batch(cmu_solver):
 
 
 def test_candidates_are_distinct_sorted_and_start_with_the_solution(cmu_model, cmu_solver, heldout, fk_ends):
-    weights = cmu_model.posture_map.weights
+    weights = cmu_model.neuron_dofs
     separation = 2 * cmu_model.posture_map.params.radius
     radius = cmu_model.default_max_distance
     assert radius == pytest.approx(0.05 * cmu_model.limb.limb_length)
@@ -138,15 +138,16 @@ def test_candidates_are_distinct_sorted_and_start_with_the_solution(cmu_model, c
         if len(found) > 1:
             several += 1
             assert all(c.error <= radius + 1e-9 for c in found)
+        space = cmu_model.space
+        postures = space.from_channels(np.array([c.dofs for c in found]))
         for a in range(len(found)):
-            for b in range(a + 1, len(found)):
-                assert np.linalg.norm(found[a].dofs - found[b].dofs) > separation
+            for b in range(a + 1, len(found)):  # distinct as rotations (each joint's angle), whatever the channels
+                assert space.distance(postures[a], postures[b]) > separation
         # Fewer than asked for: every neuron within reach of the target belongs to a family already offered.
         if len(found) < 8:
             near = np.flatnonzero(distances <= radius)
-            chosen = np.array([c.dofs for c in found])
             for n in near:
-                assert np.min(np.linalg.norm(chosen - weights[n], axis=1)) <= separation + 1e-9
+                assert np.min(space.distance(postures, cmu_model.posture_map.weights[n])) <= separation + 1e-9
     assert several > 0, "no held-out target offered more than one posture family"
 
 
@@ -239,7 +240,7 @@ def test_model_summary_and_detail(cmu_model):
 
 def test_solver_on_a_second_skeleton(dm_model, dm_solver, ref_fk):
     limb = dm_model.limb
-    ends = ref_fk(limb.offsets, limb.end_offset, limb.axes, dm_model.posture_map.weights)[:, -1]
+    ends = ref_fk(limb.offsets, limb.end_offset, limb.axes, dm_model.neuron_dofs)[:, -1]
     rng = np.random.default_rng(4)
     for target in rng.uniform(-0.8, 0.8, (30, 3)):
         s = dm_solver.solve(target)

@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from iik_core.evaluate import load_heldout
 from iik_core.model_file import decode_model, encode_model
-from iik_core.refine import frame_quaternion
+from iik_core.kinematics import frame_quaternion
 from iik_core.serialize import solution_to_dict
 
 
@@ -27,7 +27,7 @@ def angle_deg(q1, q2) -> float:
 
 def test_fk_orientation_is_the_product_of_the_joint_rotations(cmu_model):
     """Hand-computed with scipy: hip (ZYX) · knee (ZYX) · ankle (ZYX), intrinsic."""
-    table, weights = cmu_model.fk_table, cmu_model.posture_map.weights
+    table, weights = cmu_model.fk_table, cmu_model.neuron_dofs
     for n in (0, 7, len(weights) - 1):
         w = weights[n]
         expect = (Rotation.from_euler("ZYX", w[0:3], degrees=True) * Rotation.from_euler("ZYX", w[3:6], degrees=True)
@@ -43,7 +43,7 @@ def test_fk_orientation_is_the_product_of_the_joint_rotations(cmu_model):
 def test_model_files_keep_the_orientations_and_motion_rates(cmu_model):
     again = decode_model(encode_model(cmu_model))
     np.testing.assert_array_equal(again.fk_table.orientations, cmu_model.fk_table.orientations)
-    np.testing.assert_array_equal(again.motion.dof_step, cmu_model.motion.dof_step)
+    np.testing.assert_array_equal(again.motion.joint_step, cmu_model.motion.joint_step)
     assert again.motion.end_effector_step == cmu_model.motion.end_effector_step
 
 
@@ -58,7 +58,7 @@ def test_every_solution_carries_its_end_effector_orientation(cmu_solver, cmu_mod
         assert doc["orientation_error_deg"] is None and doc["tracked"] is False
 
 
-def test_refine_meets_position_and_orientation_inside_the_table(cmu_solver, cmu_model, clip):
+def test_refine_meets_position_and_orientation_inside_the_regions(cmu_solver, cmu_model, clip, inside_limits):
     frames = range(0, len(clip.dofs), 10)
     met = []
     for f in frames:
@@ -66,7 +66,7 @@ def test_refine_meets_position_and_orientation_inside_the_table(cmu_solver, cmu_
         answer = cmu_solver.solve(clip.targets[f], refine=True, orientation=wanted)
         assert answer.error <= cmu_model.default_tolerance * (1 + 1e-9)
         assert answer.orientation_error_deg == pytest.approx(angle_deg(answer.orientation, wanted), abs=1e-4)
-        assert cmu_model.ranges.contains(answer.dofs)
+        assert inside_limits(cmu_model, answer.dofs)
         met.append(answer.orientation_error_deg <= 1.0)
     assert np.mean(met) >= 0.95
 
@@ -98,7 +98,7 @@ def test_lookup_searches_position_and_orientation_together(cmu_solver, cmu_model
         assert answer.orientation_error_deg == pytest.approx(0.0, abs=1e-5)
 
 
-def test_position_wins_when_the_orientation_cannot_be_met(cmu_solver, cmu_model, clip):
+def test_position_wins_when_the_orientation_cannot_be_met(cmu_solver, cmu_model, clip, inside_limits):
     target = clip.targets[200]
     upside_down = (Rotation.from_quat([1.0, 0.0, 0.0, 0.0]) *  # half a turn about X: no foot can point there
                    Rotation.from_quat(np.roll(true_orientation(cmu_model, clip.dofs[200]), -1))).as_quat()
@@ -107,37 +107,30 @@ def test_position_wins_when_the_orientation_cannot_be_met(cmu_solver, cmu_model,
     assert answer.error <= cmu_model.default_tolerance * (1 + 1e-9)
     assert answer.reachable
     assert answer.orientation_error_deg > 30.0  # reported, not hidden
-    assert cmu_model.ranges.contains(answer.dofs)
+    assert inside_limits(cmu_model, answer.dofs)
 
 
-def test_a_hint_flips_the_knee_to_its_side(cmu_solver, cmu_model):
-    """Where the map holds two distinct postures for one target with the knee on opposite sides
-    of the hip → target axis, a hint on either side picks that side."""
+def test_a_hint_swings_the_knee_toward_its_side(cmu_solver, cmu_model):
+    """A pole target on one side of the hip → target axis swings the knee toward that side, as
+    far as the joint regions let it, and the target is still reached."""
     table = cmu_model.fk_table
-    found = None
-    for n in range(0, len(table.end_effectors), 3):
+    toward, count = 0, 0
+    for n in range(0, len(table.end_effectors), 11):
         target = table.end_effectors[n]
-        cands = cmu_solver.candidates(target, max_candidates=8)
         axis = target / np.linalg.norm(target)
-        sides = [c.positions[1] - np.dot(c.positions[1], axis) * axis for c in cands]
-        for i in range(len(cands)):
-            for j in range(i + 1, len(cands)):
-                if np.dot(sides[i], sides[j]) < -0.2 * np.linalg.norm(sides[i]) * np.linalg.norm(sides[j]):
-                    found = target, sides[i], sides[j]
-                    break
-            if found:
-                break
-        if found:
-            break
-    assert found is not None, "no target with knees on opposite sides among the candidates"
-    target, side_a, side_b = found
-    for side in (side_a, side_b):
-        hint = target * 0.5 + 3.0 * side  # a pole target out on that side
-        answer = cmu_solver.solve(target, refine=True, hint=hint)
-        axis = target / np.linalg.norm(target)
-        knee = answer.positions[1] - np.dot(answer.positions[1], axis) * axis
-        assert np.dot(knee, side) > 0, "the knee is not on the hint's side"
-        assert answer.error <= cmu_model.default_tolerance * (1 + 1e-9)
+        plain = cmu_solver.solve(target, refine=True)
+        knee = plain.positions[1] - np.dot(plain.positions[1], axis) * axis
+        if np.linalg.norm(knee) < 0.05 * cmu_model.limb.limb_length:
+            continue  # a straight leg: no side to swing from
+        side = np.cross(axis, knee)  # a quarter turn round the axis from where the knee is
+        side /= np.linalg.norm(side)
+        hinted = cmu_solver.solve(target, refine=True, hint=target * 0.5 + 3.0 * side * cmu_model.limb.limb_length)
+        assert hinted.error <= cmu_model.default_tolerance * (1 + 1e-9)
+        moved = hinted.positions[1] - np.dot(hinted.positions[1], axis) * axis
+        count += 1
+        toward += np.dot(moved, side) > np.dot(knee, side) + 1e-6
+    assert count >= 20
+    assert toward >= 0.9 * count, (toward, count)
 
 
 def test_the_true_knee_as_hint_makes_the_answer_more_natural(cmu_solver, clip):
