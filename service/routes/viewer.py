@@ -16,7 +16,7 @@ from starlette.concurrency import run_in_threadpool
 
 from .. import codec
 from ..errors import ApiError, unknown_model
-from ..viewer.clips import ClipError, ClipLibrary, clip_answer
+from ..viewer.clips import ClipError, ClipLibrary, clip_answer, clips_for
 
 STATIC = Path(__file__).resolve().parents[1] / "viewer" / "static"
 _TYPES = {".js": "text/javascript; charset=utf-8", ".css": "text/css; charset=utf-8",
@@ -66,9 +66,19 @@ def _library(request: Request) -> ClipLibrary:
 
 
 @router.get("/viewer/clips", summary="The clips the viewer can play (set by IIK_VIEWER_CLIPS)")
-async def list_clips(request: Request) -> Response:
-    return Response(codec.dumps({"clips": [{"name": n} for n in _library(request).names]}),
-                    media_type="application/json")
+async def list_clips(request: Request, model: str | None = Query(
+        None, description="the model id SKELETON/LIMB: list only the clips that can drive it")) -> Response:
+    library = _library(request)
+    if model is None:
+        body = {"clips": [{"name": n} for n in library.names]}
+    else:
+        entry = request.app.state.registry.get(model)
+        if entry is None:
+            raise unknown_model(model, request.app.state.registry.ids)
+        # A stat per clip, and the first time each file's head is parsed: off the event loop.
+        names = await run_in_threadpool(clips_for, library, entry.id, entry.limb)
+        body = {"clips": [{"name": n} for n in names], "model": entry.id, "left_out": len(library.names) - len(names)}
+    return Response(codec.dumps(body), media_type="application/json")
 
 
 @router.get("/viewer/clips/{name:path}", summary="One clip on one model: targets and captured positions per frame",

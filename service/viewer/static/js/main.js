@@ -22,6 +22,7 @@ const state = {
   inFlight: false,
   pending: null,       // the newest target not yet sent: { target, at }
   clip: null,
+  clips: null,         // the clips offered for the model: { model, names, leftOut }
   resetTrack: true,    // the next tracked drag request starts its track afresh
   redrawFrom: null,    // the input time of the oldest answer not yet in a frame handed over
   undrawn: [],         // records of the answers set in the scene that no frame has drawn yet
@@ -99,11 +100,20 @@ async function chooseModel(id) {
   $("candidate-list").replaceChildren();
   $("refine-here").disabled = true;
   await probeSupport(id);
-  selectClipFor(id);
-  // Start straight below the first joint, at 70 % of the limb's length (a bent limb).
-  const start = [0, -0.7 * L, 0.15 * L];
+  const [start] = await Promise.all([firstTarget(id, L), loadClips(detail).catch((err) => clipListFailed(detail, err))]);
+  if (state.model !== detail) return;  // another model was chosen meanwhile
   setTarget(start, performance.now());
   loadReach(id, L).catch(showError);
+}
+
+// The first target is the end effector of one of the model's own postures (the unrefined
+// answer is a neuron of its map, whose end effector is in the model's FK table), so it is
+// within reach whatever the skeleton's axes, units and rest posture. The posture is the one
+// nearest a point 70 % of the limb's length below the first joint: a bent leg or arm on a Y-up
+// skeleton.
+async function firstTarget(id, L) {
+  const { answer } = await stream.send({ op: "solve", model: id, target: [0, -0.7 * L, 0.15 * L] });
+  return resultOf(answer).end_effector;
 }
 
 // Tracking and 6-DOF targets came with the contract's v1.1: enable their toggles only when the
@@ -373,13 +383,41 @@ async function refineFromHere() {
 }
 
 // --- clips --------------------------------------------------------------------------------------
-async function loadClips() {
-  const { clips } = await getJson("viewer/clips");
+// Only the clips that can drive the model are offered: the service checks each clip's skeleton
+// for the model's chain (GET viewer/clips?model=).
+async function loadClips(detail) {
+  $("play").disabled = true;  // until the list for this model is in
+  const { clips, left_out: leftOut } = await getJson(`viewer/clips?model=${encodeURIComponent(detail.id)}`);
+  if (state.model !== detail) return;
+  const names = clips.map((c) => c.name);
+  state.clips = { model: detail.id, names, leftOut };
   const select = $("clip");
-  select.replaceChildren(...clips.map((c) => new Option(c.name, c.name)));
-  $("play").disabled = !clips.length;
-  if (!clips.length) $("clip-info").textContent = "no clip is configured (IIK_VIEWER_CLIPS)";
-  if (state.model) selectClipFor(state.model.id);
+  const info = $("clip-info");
+  $("play").disabled = !names.length;
+  select.disabled = !names.length;
+  info.classList.toggle("warn", !names.length);
+  if (names.length) {
+    select.replaceChildren(...names.map((n) => new Option(n, n)));
+    selectClipFor(detail.id);
+    const of = leftOut ? ` (${names.length} of the ${names.length + leftOut} listed fit this model)` : "";
+    info.textContent = `The captured limb is drawn faint, beside the answer${of}.`;
+  } else if (leftOut) {
+    select.replaceChildren(new Option("no clip fits this model", ""));
+    const chain = [...detail.joints, detail.end_effector_joint].join(" → ");
+    info.textContent = `No listed clip fits ${detail.id}: none of the ${leftOut} clip${leftOut === 1 ? "" : "s"} ` +
+      `has its chain ${chain} with the same channels and bone lengths. Add clips of its skeleton to IIK_VIEWER_CLIPS.`;
+  } else {
+    select.replaceChildren(new Option("no clip", ""));
+    info.textContent = "No clip is configured (IIK_VIEWER_CLIPS).";
+  }
+}
+
+// Shown in the clip section: the status line belongs to the answers, which would overwrite it.
+function clipListFailed(detail, err) {
+  if (state.model !== detail) return;
+  $("clip").replaceChildren(new Option("no clip", ""));
+  $("clip-info").textContent = `The clip list could not be loaded: ${err.message || err}`;
+  $("clip-info").classList.add("warn");
 }
 
 // Prefer a clip of the model's own skeleton (clips in a folder named like it).
@@ -528,7 +566,6 @@ async function start() {
   installControls();
   installDrag();
   await loadModels();
-  await loadClips();
   window.iikViewer.ready = true;
 }
 
