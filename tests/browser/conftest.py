@@ -59,6 +59,12 @@ def chromium_path() -> str:
 
 
 @pytest.fixture(scope="session")
+def serving():
+    """tests/service/conftest.py as a module, for a test module that starts a server of its own."""
+    return service_helpers()
+
+
+@pytest.fixture(scope="session")
 def clip_files() -> list[Path]:
     cmu = MOCAP / "cmu" / "131_03.bvh"
     deepmimic = MOCAP / "deepmimic"

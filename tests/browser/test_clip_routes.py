@@ -118,3 +118,71 @@ def test_the_clip_setting_is_read_as_documented(tmp_path, clip_files, caplog):
     assert ClipLibrary.from_env({ENV: ""}).names == []
     default = ClipLibrary.from_env({})
     assert DEV_CLIPS.is_dir() and "cmu/131_03" in default.names
+
+
+def test_the_clips_of_a_model_are_those_that_can_drive_it(http, clip_files):
+    listed = [c["name"] for c in http.get("/viewer/clips").json()["clips"]]
+    deepmimic = sorted(p.relative_to(clip_files[1]).with_suffix("").as_posix() for p in clip_files[1].rglob("*.bvh"))
+    for model, expected in {"cmu/right_leg": ["131_03"], "cmu/left_arm": ["131_03"], "deepmimic/right_leg": deepmimic}.items():
+        for _ in range(2):  # the second answer comes from what the first one learnt
+            body = http.get("/viewer/clips", params={"model": model}).json()
+            assert body == {"clips": [{"name": n} for n in expected], "model": model,
+                            "left_out": len(listed) - len(expected)}, model
+        for name in expected:
+            assert http.get(f"/viewer/clips/{name}", params={"model": model}).status_code == 200, (name, model)
+        refused = next(n for n in listed if n not in expected)
+        assert http.get(f"/viewer/clips/{refused}", params={"model": model}).status_code == 422, (refused, model)
+    unknown = http.get("/viewer/clips", params={"model": "cmu/no_such_limb"})
+    assert unknown.status_code == 404 and unknown.json()["error"]["code"] == "unknown_model"
+
+
+def test_a_clips_fit_is_the_rule_playing_applies(tmp_path):
+    # Every capture file beside the project against every shipped model: a clip is offered to a
+    # model exactly when the whole file can drive it (the list reads only each file's head).
+    from iik_core.bvh import BVHError
+    from service.viewer.clips import ClipLibrary, _clip_limb, clips_for
+
+    library = ClipLibrary.from_env({"IIK_VIEWER_CLIPS": str(PROJECT.parent / "shared" / "mocap")})
+    motions = {name: read_bvh(path) for name, path in library.paths.items()}
+    offered_somewhere = set()
+    for path in sorted((PROJECT / "models").glob("*/*.iikm")):
+        model = load_model(path)
+        model_id = f"{path.parent.name}/{path.stem}"
+        expected = []
+        for name, motion in motions.items():
+            try:
+                _clip_limb(motion, name, model.limb)
+                expected.append(name)
+            except BVHError:
+                pass
+        assert clips_for(library, model_id, model.limb) == expected, model_id
+        offered_somewhere.update(expected)
+    # Both kinds occur: clips of other skeletons, other channel orders or other bone lengths are left out.
+    assert offered_somewhere and "variants/131_02_order" not in offered_somewhere
+    assert "variants/131_02_tall" not in offered_somewhere and "cmu/131_03" in offered_somewhere
+
+
+def test_clip_files_that_cannot_be_read_are_offered_to_no_model(tmp_path, clip_files, caplog):
+    from service.viewer.clips import ENV, ClipLibrary, clips_for
+
+    walk = (clip_files[1] / "walk.bvh").read_text()
+    motion_at = walk.index("MOTION")
+    (tmp_path / "walk.bvh").write_text(walk)
+    (tmp_path / "empty.bvh").write_text("")
+    (tmp_path / "no_motion.bvh").write_text(walk[:motion_at])
+    (tmp_path / "no_frames.bvh").write_text(walk[:motion_at] + "MOTION\nFrames: 0\nFrame Time: 0.0333\n")
+    (tmp_path / "bad_first_frame.bvh").write_text(walk[:motion_at] + "MOTION\nFrames: 2\nFrame Time: 0.0333\n1 2 x\n")
+    (tmp_path / "crlf.bvh").write_bytes(walk.replace("\n", "\r\n").encode())
+    model = load_model(PROJECT / "models" / "deepmimic" / "right_leg.iikm")
+    library = ClipLibrary.from_env({ENV: str(tmp_path)})
+    with caplog.at_level("WARNING", logger="iik.service"):
+        offered = clips_for(library, "deepmimic/right_leg", model.limb)
+        assert clips_for(library, "deepmimic/right_leg", model.limb) == offered
+    # A file with no frame still has the chain; playing it gives a clip of no frame.
+    assert offered == ["crlf", "no_frames", "walk"]
+    for name in ("empty", "no_motion", "bad_first_frame"):
+        assert f"clip {name} (" in caplog.text and "offered to no model" in caplog.text, name
+    assert caplog.text.count("clip empty (") == 1, "a file that cannot be read is reported once per version"
+    # A replaced file is checked again.
+    (tmp_path / "walk.bvh").write_text(walk.replace("right_hip", "hip_r"))
+    assert "walk" not in clips_for(library, "deepmimic/right_leg", model.limb)

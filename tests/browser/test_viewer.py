@@ -193,7 +193,7 @@ def test_a_clip_plays(browser_page, http, screenshot, spread):
     # renderer draws a clip at (tests/browser/test_viewer_resolution.py tests that).
     page.evaluate("window.iikViewer.view.frameBudget = Infinity")
     names = page.locator("#clip option").all_inner_texts()
-    assert names == [c["name"] for c in http.get("/viewer/clips").json()["clips"]]
+    assert names == [c["name"] for c in http.get("/viewer/clips", params={"model": "cmu/right_leg"}).json()["clips"]]
     page.select_option("#clip", "131_03")
     frames_before = len(browser_page.sent_frames)
     traffic_before = len(browser_page.frames)
@@ -226,13 +226,33 @@ def test_a_clip_plays(browser_page, http, screenshot, spread):
     browser_page.assert_clean()
 
 
-def test_a_clip_of_another_skeleton_is_refused_in_the_page(browser_page):
+def test_the_clips_offered_are_those_of_the_models_skeleton(browser_page, http, clip_files):
     page = open_viewer(browser_page, "cmu/right_leg")
-    page.select_option("#clip", "walk")
-    page.click("#play")
-    page.wait_for_function("document.getElementById('status').classList.contains('error')")
-    assert "walk cannot drive cmu/right_leg" in page.locator("#status").inner_text()
-    assert page.evaluate("window.iikViewer.state.clip") is None
-    # A refused clip is the server's 422, which the browser reports as a failed resource.
-    browser_page.errors = [e for e in browser_page.errors if "status of 422" not in e]
+    offered = "window.iikViewer.state.clips && window.iikViewer.state.clips.model === '{}'"
+    page.wait_for_function(offered.format("cmu/right_leg"))
+    listed = [c["name"] for c in http.get("/viewer/clips").json()["clips"]]
+    deepmimic = sorted(p.stem for p in clip_files[1].glob("*.bvh"))
+    assert listed == ["131_03", *deepmimic]
+    assert page.locator("#clip option").all_inner_texts() == ["131_03"]
+    assert "1 of the 16 listed fit this model" in page.locator("#clip-info").inner_text()
+    page.select_option("#model", "deepmimic/right_leg")
+    page.wait_for_function(offered.format("deepmimic/right_leg"))
+    assert page.locator("#clip option").all_inner_texts() == deepmimic
+    assert page.locator("#play").is_enabled()
+    browser_page.assert_clean()
+
+
+def test_the_first_target_is_within_reach(browser_page, http):
+    page = open_viewer(browser_page)
+    models = http.get("/v1/models").json()["models"]
+    for model in models:
+        solves = page.evaluate("window.iikViewer.stats.solves")
+        page.select_option("#model", model["id"])
+        page.wait_for_function(f"window.iikViewer.state.model.id === {model['id']!r} "
+                               f"&& window.iikViewer.stats.solves > {solves} && {IDLE}")
+        answer = page.evaluate("window.iikViewer.state.answer")
+        # The first target is the end effector of a neuron: reached exactly, without refinement.
+        assert answer["reachable"] is True and answer["error"] <= 1e-9 * model["limb_length"], (model["id"], answer["error"])
+        same_positions(page.evaluate("window.iikViewer.drawnLimb()")[-1], page.evaluate("window.iikViewer.view.targetPosition()"))
+        assert page.locator("#n-reachable").inner_text() == "yes"
     browser_page.assert_clean()
