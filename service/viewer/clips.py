@@ -191,7 +191,7 @@ def _head(path: Path, name: str, version: tuple[int, int]) -> Motion | None:
         return known[1]
     try:
         head = _read_head(path)
-    except (OSError, BVHError, UnicodeDecodeError, ValueError) as err:
+    except (OSError, ValueError) as err:  # BVHError is a ValueError
         # Logged once per version of the file: the operator's list names a file no model can play.
         problem = str(err).replace(f"{path}: ", "").replace(str(path), name)
         log.warning("%s: clip %s (%s) cannot be read, so it is offered to no model: %s", ENV, name, path, problem)

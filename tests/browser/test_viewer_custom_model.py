@@ -134,7 +134,9 @@ def test_the_clip_list_offers_the_clips_of_the_models_chain(browser_page, http):
     assert page.locator("#play").is_enabled()
     assert f"{len(deepmimic) + 1} of the {len(listed)} listed fit" in page.locator("#clip-info").inner_text()
 
-    # An offered clip plays: the captured arm drawn is the clip route's frame.
+    # An offered clip plays: the captured arm drawn is the clip route's frame. Looped, so that
+    # it is still playing when it is stopped.
+    page.check("#loop")
     page.select_option("#clip", "walk")
     page.click("#play")
     page.wait_for_function("window.iikViewer.state.clip && window.iikViewer.state.clip.shown >= 2")
@@ -149,7 +151,7 @@ def test_the_clip_list_offers_the_clips_of_the_models_chain(browser_page, http):
     assert page.locator("#play").is_disabled() and page.locator("#clip").is_disabled()
     assert clip_names(page) == [""]
     assert "No listed clip fits own/arm" in info.inner_text()
-    assert f"none of the {len(listed)} clips has its chain own_right_shoulder → own_right_elbow" in info.inner_text()
+    assert f"none of the {len(listed)} listed clips has its chain own_right_shoulder → own_right_elbow" in info.inner_text()
     assert "warn" in info.get_attribute("class")
 
     # Back on a model the clips fit: offered again.

@@ -20,15 +20,17 @@ from test_viewer import open_viewer, same_positions, wait_answer
 
 MODEL = "cmu/right_leg"
 DRAG_SECONDS = 1.0
+MIN_MOVES = 15  # on a loaded machine a second holds only a few of Playwright's mouse moves
 
 
 def drag_in_circles(page, seconds: float) -> int:
-    """Hold the target and move the mouse round a small loop for ``seconds``; the moves made."""
+    """Hold the target and move the mouse round a small loop for ``seconds``, and at least
+    ``MIN_MOVES`` times; the moves made."""
     handle = page.evaluate("window.iikViewer.targetScreen()")
     page.mouse.move(handle["x"], handle["y"])
     page.mouse.down()
     moves, started = 0, time.monotonic()
-    while time.monotonic() - started < seconds:
+    while time.monotonic() - started < seconds or moves < MIN_MOVES:
         angle = 0.25 * moves
         page.mouse.move(handle["x"] + 50 * math.sin(angle), handle["y"] + 35 * math.sin(1.3 * angle))
         moves += 1

@@ -404,8 +404,9 @@ async function loadClips(detail) {
   } else if (leftOut) {
     select.replaceChildren(new Option("no clip fits this model", ""));
     const chain = [...detail.joints, detail.end_effector_joint].join(" → ");
-    info.textContent = `No listed clip fits ${detail.id}: none of the ${leftOut} clip${leftOut === 1 ? "" : "s"} ` +
-      `has its chain ${chain} with the same channels and bone lengths. Add clips of its skeleton to IIK_VIEWER_CLIPS.`;
+    const which = leftOut === 1 ? "the one listed clip does not have" : `none of the ${leftOut} listed clips has`;
+    info.textContent = `No listed clip fits ${detail.id}: ${which} its chain ${chain} with the same channels ` +
+      "and bone lengths. Add clips of its skeleton to IIK_VIEWER_CLIPS.";
   } else {
     select.replaceChildren(new Option("no clip", ""));
     info.textContent = "No clip is configured (IIK_VIEWER_CLIPS).";
