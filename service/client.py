@@ -23,13 +23,36 @@ are then in the caller's units).
 
 Answers are the contract's JSON as plain dicts. A refused request raises :class:`ServiceError`
 with the HTTP status (``None`` on the WebSocket), the server's error code and its message.
+
+Both clients stay connected through a replica's restart or crash, unless told not to:
+
+- an HTTP request (every one is idempotent) is sent once more after a connection error, or after
+  a 503 such as a draining replica or a load balancer without a free replica answers (after its
+  ``Retry-After`` when that is at most :data:`RETRY_AFTER_MAX` seconds; a longer one, and a
+  503 ``deadline_exceeded``, are raised at once). ``retry=False`` switches it off.
+- a stream whose connection is lost (the server closed it, with 1012 when it restarts, or the
+  connection dropped) reconnects with capped exponential backoff and jitter (:class:`Backoff`),
+  sends again every request that had no answer, in order and with their ids, and sends each
+  track's next frame with ``reset: true``: the track starts afresh on the new connection.
+  ``on_reconnect`` is called with a :class:`Reconnected` once it is back. ``reconnect=False``:
+  the lost connection raises :class:`ServiceError` ``connection_lost`` instead.
+
+``api_key`` is sent as ``Authorization: Bearer <key>`` with every HTTP request and with the
+stream's upgrade request (each reconnect's too).
 """
 from __future__ import annotations
 
+import asyncio
+import email.utils
+import inspect
 import itertools
-import math
+import random
 import re
-from collections.abc import Iterable, Sequence
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from typing import Any
 from urllib.parse import quote
 
@@ -40,14 +63,21 @@ from websockets.sync.client import connect as ws_connect
 
 try:
     from websockets.asyncio.client import connect as ws_connect_async
-except ImportError:  # websockets < 13
+    _ASYNC_HEADERS = "additional_headers"
+except ImportError:  # websockets < 13: the legacy client names its extra headers differently
     from websockets.client import connect as ws_connect_async
+    _ASYNC_HEADERS = "extra_headers"
 
 from . import codec
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 TRACK_NAME = re.compile(r"[A-Za-z0-9_.:-]{1,64}")  # as the service checks it
 WS_MAX_SIZE = 64 * 1024 * 1024  # answers to a large array can be many megabytes
+RETRY_AFTER_MAX = 2.0  # seconds: the longest Retry-After a retried request waits for
+RETRY_PAUSE = 0.05  # seconds before the retry when the server named no wait (or the connection failed)
+# Close codes that say the message itself was refused (a protocol error, a frame too large...):
+# sending it again to another replica would be refused the same way, so these are not reconnected.
+FINAL_CLOSE_CODES = frozenset({1002, 1003, 1007, 1008, 1009, 1010})
 
 
 class ServiceError(Exception):
@@ -212,13 +242,200 @@ def _op(op: str, model: str, fields: dict) -> dict:
     return {"op": op, "model": model, **fields}
 
 
+def _auth_headers(api_key: str | None) -> dict[str, str]:
+    """``Authorization: Bearer <key>``, or nothing without a key. The key is never put in an error."""
+    if api_key is None:
+        return {}
+    if not isinstance(api_key, str) or not api_key or not api_key.isascii() or not api_key.isprintable() \
+            or api_key != api_key.strip():
+        raise ValueError("api_key must be a non-empty string of printable ASCII without surrounding spaces")
+    return {"authorization": f"Bearer {api_key}"}
+
+
+# --- staying connected: retries, reconnects --------------------------------------------------------
+
+@dataclass(frozen=True)
+class Backoff:
+    """How a stream reconnects after losing its connection.
+
+    Attempt ``n`` (from 0) waits a random time between half and all of
+    ``min(max_delay, first_delay * 2**n)`` seconds: the waits grow, and rigs dropped together by
+    one replica do not come back in step. After ``give_up_after`` seconds without a connection
+    the stream gives up with ``connection_lost`` (``None``: it never does).
+    """
+
+    first_delay: float = 0.05
+    max_delay: float = 2.0
+    give_up_after: float | None = 30.0
+
+    def __post_init__(self) -> None:
+        if not (0 < self.first_delay <= self.max_delay):
+            raise ValueError(f"Backoff needs 0 < first_delay <= max_delay, got {self.first_delay} and {self.max_delay}")
+        if self.give_up_after is not None and not self.give_up_after > 0:
+            raise ValueError(f"Backoff.give_up_after must be a positive number of seconds or None, got {self.give_up_after}")
+
+    def delay(self, attempt: int) -> float:
+        ceiling = min(self.max_delay, self.first_delay * 2.0 ** min(attempt, 60))
+        return ceiling / 2 + random.uniform(0, ceiling / 2)
+
+
+@dataclass(frozen=True)
+class Reconnected:
+    """What ``on_reconnect`` is given once a stream is connected again."""
+
+    url: str
+    attempts: int  # connection attempts it took (1: the first one succeeded)
+    code: int | None  # the lost connection's close code (1012: the server restarted), None when it just dropped
+    reason: str  # what ended the lost connection
+    resent: tuple  # ids of the requests sent again (they had no answer when the connection was lost)
+
+
+def _reconnect_policy(reconnect: "bool | Backoff") -> Backoff | None:
+    if isinstance(reconnect, Backoff):
+        return reconnect
+    if reconnect is True:
+        return Backoff()
+    if reconnect is False or reconnect is None:
+        return None
+    raise ValueError(f"reconnect must be True, False or a Backoff, got {type(reconnect).__name__}")
+
+
+def _retryable_transport(err: httpx.TransportError) -> bool:
+    """A connection that failed or was dropped; a timeout is not retried (it would double the wait)."""
+    return isinstance(err, (httpx.NetworkError, httpx.RemoteProtocolError))
+
+
+def _retry_wait(response: httpx.Response) -> float | None:
+    """Seconds to wait before sending a request again after this answer, or None not to."""
+    if response.status_code != 503:
+        return None
+    try:
+        if codec.loads(response.content)["error"]["code"] == "deadline_exceeded":
+            return None  # the computation itself is too long: the same request would run out again
+    except (codec.JSONDecodeError, KeyError, TypeError):
+        pass  # a 503 from a load balancer or a draining server, plain text or HTML
+    value = response.headers.get("retry-after")
+    if value is None:
+        return RETRY_PAUSE
+    try:
+        wait = float(value)
+    except ValueError:
+        when = email.utils.parsedate_to_datetime(value) if value.strip() else None
+        if when is None or when.tzinfo is None:
+            return RETRY_PAUSE
+        wait = when.timestamp() - time.time()
+    if wait != wait or wait > RETRY_AFTER_MAX:
+        return None  # longer than a call should block: the 503 is the caller's to handle
+    return max(0.0, wait)
+
+
+def _handshake_failure(url: str, err: BaseException) -> tuple[ServiceError, bool]:
+    """The error for a failed WebSocket opening, and whether trying again may succeed: a refused or
+    dropped connection, a timeout, a 5xx (a replica or load balancer not ready) may; any other
+    refusal (401 unauthorized, 404) will not."""
+    response = getattr(err, "response", None)
+    status = getattr(response, "status_code", None) or getattr(err, "status_code", None)
+    if status is None:
+        return ServiceError(None, "connection_error", f"{url}: {err}"), True
+    code, message = "http_error", f"the server refused the WebSocket upgrade with HTTP {status}"
+    try:
+        error = codec.loads(getattr(response, "body", b"") or b"")["error"]
+        code, message = error["code"], error["message"]
+    except (codec.JSONDecodeError, KeyError, TypeError):
+        pass
+    return ServiceError(status, code, f"{url}: {message}"), status >= 500 or status == 429
+
+
+def _close_of(err: BaseException) -> tuple[int | None, str]:
+    """The close code and a description of what ended a connection."""
+    received = getattr(err, "rcvd", None)
+    if received is not None:
+        reason = f": {received.reason}" if received.reason else ""
+        return received.code, f"the server closed the stream with code {received.code}{reason}"
+    if isinstance(err, ConnectionClosed):
+        return None, "the connection dropped without a close frame"
+    return None, f"the connection failed: {err}"
+
+
+class _Session:
+    """What a stream remembers across its connections (no I/O here).
+
+    The service answers a connection's messages in order, one answer per message, so the messages
+    sent and not answered yet are a queue: each answer takes the oldest. When a connection is lost
+    they are sent again, in order, on the next one; each track named so far gets ``reset: true``
+    on its first frame there, so that its answers start afresh rather than from a posture the new
+    connection never saw.
+    """
+
+    def __init__(self) -> None:
+        self._ids = _Ids()
+        self.unanswered: deque = deque()
+        self._tracks: set = set()  # (model, track) named on this stream
+        self._fresh: set = set()  # tracks whose next frame goes out with reset: true
+
+    def outgoing(self, message: dict | Sequence[dict]) -> str:
+        message = self._ids.message(message)
+        if isinstance(message, dict):
+            message = self._note(message)
+        else:
+            message = [self._note(r) for r in message]
+        self.unanswered.append(message)
+        return codec.dumps(message).decode()
+
+    def _note(self, request: dict) -> dict:
+        track = request.get("track") if isinstance(request, dict) else None
+        if track is None:
+            return request
+        key = (request.get("model"), track)
+        self._tracks.add(key)
+        if key in self._fresh:
+            self._fresh.discard(key)
+            request = {**request, "reset": True}  # a copy: the caller's dict stays as given
+        return request
+
+    def answered(self) -> None:
+        if self.unanswered:
+            self.unanswered.popleft()
+
+    def resend(self) -> list[str]:
+        """The texts to send on a new connection (every unanswered message, in order)."""
+        self._fresh = set(self._tracks)
+        messages = [self._note(m) if isinstance(m, dict) else [self._note(r) for r in m] for m in self.unanswered]
+        self.unanswered = deque(messages)
+        return [codec.dumps(m).decode() for m in messages]
+
+    def unanswered_ids(self) -> tuple:
+        return tuple(r.get("id") for m in self.unanswered for r in (m if isinstance(m, list) else [m])
+                     if isinstance(r, dict))
+
+
+def _lost_error(url: str, reason: str, unanswered: int, why: str) -> ServiceError:
+    return ServiceError(None, "connection_lost", f"{url}: {reason}; {unanswered} request(s) left unanswered ({why})")
+
+
+def _closed_error(url: str) -> ServiceError:
+    return ServiceError(None, "closed", f"{url}: the stream was closed")
+
+
 # --- synchronous ----------------------------------------------------------------------------
 
 class Client:
-    """Blocking client; use as a context manager or call :meth:`close`."""
+    """Blocking client; use as a context manager or call :meth:`close`.
 
-    def __init__(self, base_url: str = DEFAULT_URL, *, timeout: float = 30.0, http: httpx.Client | None = None) -> None:
+    ``api_key``: sent as ``Authorization: Bearer <key>``. ``retry``: send a request once more
+    after a connection error or a retryable 503 (see the module's notes). ``reconnect`` and
+    ``on_reconnect``: the defaults of :meth:`stream`.
+    """
+
+    def __init__(self, base_url: str = DEFAULT_URL, *, timeout: float = 30.0, http: httpx.Client | None = None,
+                 api_key: str | None = None, retry: bool = True, reconnect: "bool | Backoff" = True,
+                 on_reconnect: Callable[[Reconnected], Any] | None = None) -> None:
         self.base_url = _base_url(base_url)
+        self._headers = _auth_headers(api_key)
+        self._api_key = api_key
+        self.retry = bool(retry)
+        self._reconnect = _reconnect_policy(reconnect)
+        self._on_reconnect = on_reconnect
         self._http = http or httpx.Client(base_url=self.base_url, timeout=timeout)
 
     def __enter__(self) -> "Client":
@@ -275,9 +492,13 @@ class Client:
                             hint=hint, hint_weight=hint_weight, limb_length=limb_length)
         return self._post(_model_path(model) + "/refine", body)
 
-    def stream(self) -> "Stream":
-        """A WebSocket session on ``/v1/stream`` (a context manager)."""
-        return Stream(_ws_url(self.base_url))
+    def stream(self, *, reconnect: "bool | Backoff | None" = None,
+               on_reconnect: Callable[[Reconnected], Any] | None = None) -> "Stream":
+        """A WebSocket session on ``/v1/stream`` (a context manager), with this client's key;
+        ``reconnect`` and ``on_reconnect`` default to the client's."""
+        return Stream(_ws_url(self.base_url), api_key=self._api_key,
+                      reconnect=self._reconnect if reconnect is None else reconnect,
+                      on_reconnect=on_reconnect or self._on_reconnect)
 
     def _get(self, path: str):
         return _answer(self._send("GET", path, None))
@@ -286,29 +507,55 @@ class Client:
         return _answer(self._send("POST", path, codec.dumps(body)))
 
     def _send(self, method: str, path: str, content: bytes | None) -> httpx.Response:
-        headers = {"content-type": "application/json"} if content is not None else None
-        try:
-            return self._http.request(method, path, content=content, headers=headers)
-        except httpx.TransportError as err:
-            raise ServiceError(None, "connection_error", f"{self.base_url}{path}: {err}") from err
+        headers = {**self._headers, "content-type": "application/json"} if content is not None else self._headers
+        for last in (not self.retry, True):
+            try:
+                response = self._http.request(method, path, content=content, headers=headers)
+            except httpx.TransportError as err:
+                if last or not _retryable_transport(err):
+                    raise ServiceError(None, "connection_error", f"{self.base_url}{path}: {err}") from err
+                time.sleep(RETRY_PAUSE)
+                continue
+            wait = None if last else _retry_wait(response)
+            if wait is None:
+                return response
+            time.sleep(wait)
+        raise AssertionError("unreachable")
 
 
 class Stream:
-    """One WebSocket connection. Requests are answered in the order they are sent.
+    """One WebSocket session: requests are answered in the order they are sent.
 
     :meth:`send` / :meth:`receive` let a caller keep several messages in flight; the other
-    methods send one message and wait for its answer.
+    methods send one message and wait for its answer. A lost connection is reconnected (see the
+    module's notes) inside whichever call meets it; meant for one thread at a time.
     """
 
-    def __init__(self, url: str, *, open_timeout: float = 10.0) -> None:
+    def __init__(self, url: str, *, open_timeout: float = 10.0, api_key: str | None = None,
+                 reconnect: "bool | Backoff" = True, on_reconnect: Callable[[Reconnected], Any] | None = None) -> None:
         self.url = url
-        self._ids = _Ids()
-        # Entered as a context manager: the form every websockets version supports without warnings.
-        self._connecting = ws_connect(url, max_size=WS_MAX_SIZE, compression=None, open_timeout=open_timeout)
+        self.open_timeout = open_timeout
+        self.backoff = _reconnect_policy(reconnect)
+        self.on_reconnect = on_reconnect
+        self._headers = _auth_headers(api_key)
+        self._session = _Session()
+        self._failure: ServiceError | None = None
+        self._lock = threading.RLock()
+        self._ws, error = self._open()
+        if self._ws is None:
+            raise error  # the first connection is not retried: a wrong URL or key is said at once
+
+    def _open(self):
+        """(connection, None), or (None, the error) with the error's ``retryable`` attribute set."""
         try:
-            self._ws = self._connecting.__enter__()
+            # Entered as a context manager: the form every websockets version supports without warnings.
+            connection = ws_connect(self.url, max_size=WS_MAX_SIZE, compression=None, open_timeout=self.open_timeout,
+                                    additional_headers=self._headers or None)
+            return connection.__enter__(), None
         except (OSError, TimeoutError, WebSocketException) as err:
-            raise ServiceError(None, "connection_error", f"{url}: {err}") from err
+            error, retryable = _handshake_failure(self.url, err)
+            error.retryable = retryable
+            return None, error
 
     def __enter__(self) -> "Stream":
         return self
@@ -317,23 +564,102 @@ class Stream:
         self.close()
 
     def close(self) -> None:
-        self._connecting.__exit__(None, None, None)
+        with self._lock:
+            if self._failure is None:
+                self._failure = _closed_error(self.url)
+            if self._ws is not None:
+                self._ws.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._failure is not None
 
     def send(self, message: dict | Sequence[dict]) -> None:
         """Send one request or an array of them (ids are filled in where missing)."""
-        self._ws.send(codec.dumps(self._ids.message(message)).decode())
+        event = None
+        with self._lock:
+            if self._failure is not None:
+                raise self._failure
+            text = self._session.outgoing(message)  # kept until answered: sent again if the connection is lost
+            try:
+                self._ws.send(text)
+            except ConnectionClosed as err:
+                event = self._recover(err)  # sends it again, with every other unanswered message
+        self._report(event)
 
     def receive(self, timeout: float | None = None) -> dict | list[dict]:
         """The next answer as sent by the server (``{"id", "result"}`` / ``{"id", "error"}``, or a list)."""
-        return codec.loads(self._ws.recv(timeout))
+        while True:
+            with self._lock:
+                if self._failure is not None:
+                    raise self._failure
+                ws = self._ws
+            try:
+                text = ws.recv(timeout)
+            except ConnectionClosed as err:
+                event = None
+                with self._lock:
+                    if ws is self._ws:  # else another thread has already reconnected
+                        event = self._recover(err)
+                self._report(event)
+                continue
+            with self._lock:
+                # An answer read from a connection already replaced is dropped: its request was
+                # sent again on the new connection, which answers it.
+                if ws is self._ws:
+                    self._session.answered()
+                    return codec.loads(text)
 
     def __iter__(self):
-        """Answers as they arrive, until the connection closes."""
-        try:
-            while True:
+        """Answers as they arrive, until the stream is closed (or its connection is lost for good)."""
+        while True:
+            try:
                 yield self.receive()
-        except ConnectionClosed:
-            return
+            except ServiceError as err:
+                if err.code == "closed":
+                    return
+                raise
+
+    def _recover(self, err: BaseException) -> Reconnected:
+        """Connected again with every unanswered message sent again, or raises ``connection_lost``."""
+        code, reason = _close_of(err)
+        if self._failure is not None:  # closed by the caller meanwhile
+            raise self._failure
+        left = len(self._session.unanswered)
+        if self.backoff is None:
+            self._fail(_lost_error(self.url, reason, left, "reconnect is off"))
+        if code in FINAL_CLOSE_CODES:
+            self._fail(_lost_error(self.url, reason, left, "not reconnected: the server refused a message"))
+        started, attempt, last = time.monotonic(), 0, reason
+        give_up = self.backoff.give_up_after
+        while True:
+            wait = self.backoff.delay(attempt)
+            attempt += 1
+            if give_up is not None and time.monotonic() + wait - started > give_up:
+                self._fail(_lost_error(self.url, reason, left, f"no connection again within {give_up:g} s, "
+                                                               f"{attempt - 1} attempt(s): {last}"))
+            time.sleep(wait)
+            ws, last = self._open()
+            if ws is None:
+                if not last.retryable:
+                    self._fail(last)
+                continue
+            try:
+                for text in self._session.resend():
+                    ws.send(text)
+            except ConnectionClosed:
+                continue  # lost again at once: keep trying
+            self._ws = ws
+            return Reconnected(self.url, attempt, code, reason, self._session.unanswered_ids())
+
+    def _report(self, event: Reconnected | None) -> None:
+        # Outside the lock: the callback may use the stream, from this thread or another.
+        if event is not None and self.on_reconnect is not None:
+            self.on_reconnect(event)
+
+    def _fail(self, error: ServiceError):
+        self._failure = error
+        raise error
 
     def request(self, op: str, model: str, **fields) -> dict:
         self.send(_op(op, model, _fields(**fields)))
@@ -372,8 +698,8 @@ class Stream:
         return self.request("refine", model, **body)
 
     def track(self, model: str, name: str) -> "Track":
-        """Track ``name`` of ``model`` on this connection: each :meth:`Track.solve` is answered
-        from the track's last answer, so consecutive postures move smoothly."""
+        """Track ``name`` of ``model`` on this stream: each :meth:`Track.solve` is answered from
+        the track's last answer, so consecutive postures move smoothly."""
         _model_path(model)
         return Track(self, model, _track_name(name))
 
@@ -415,11 +741,18 @@ def _track_fields(track: str | None, reset: bool) -> dict:
 # --- asynchronous ---------------------------------------------------------------------------
 
 class AsyncClient:
-    """asyncio client; ``async with AsyncClient(url) as client: ...``."""
+    """asyncio client; ``async with AsyncClient(url) as client: ...``. The keywords are
+    :class:`Client`'s; ``on_reconnect`` may be a coroutine function."""
 
     def __init__(self, base_url: str = DEFAULT_URL, *, timeout: float = 30.0,
-                 http: httpx.AsyncClient | None = None) -> None:
+                 http: httpx.AsyncClient | None = None, api_key: str | None = None, retry: bool = True,
+                 reconnect: "bool | Backoff" = True, on_reconnect: Callable[[Reconnected], Any] | None = None) -> None:
         self.base_url = _base_url(base_url)
+        self._headers = _auth_headers(api_key)
+        self._api_key = api_key
+        self.retry = bool(retry)
+        self._reconnect = _reconnect_policy(reconnect)
+        self._on_reconnect = on_reconnect
         self._http = http or httpx.AsyncClient(base_url=self.base_url, timeout=timeout)
 
     async def __aenter__(self) -> "AsyncClient":
@@ -474,9 +807,12 @@ class AsyncClient:
                             hint=hint, hint_weight=hint_weight, limb_length=limb_length)
         return await self._post(_model_path(model) + "/refine", body)
 
-    def stream(self) -> "AsyncStream":
+    def stream(self, *, reconnect: "bool | Backoff | None" = None,
+               on_reconnect: Callable[[Reconnected], Any] | None = None) -> "AsyncStream":
         """``async with client.stream() as stream:`` — a WebSocket session on ``/v1/stream``."""
-        return AsyncStream(_ws_url(self.base_url))
+        return AsyncStream(_ws_url(self.base_url), api_key=self._api_key,
+                           reconnect=self._reconnect if reconnect is None else reconnect,
+                           on_reconnect=on_reconnect or self._on_reconnect)
 
     async def _get(self, path: str):
         return _answer(await self._send("GET", path, None))
@@ -485,21 +821,45 @@ class AsyncClient:
         return _answer(await self._send("POST", path, codec.dumps(body)))
 
     async def _send(self, method: str, path: str, content: bytes | None) -> httpx.Response:
-        headers = {"content-type": "application/json"} if content is not None else None
-        try:
-            return await self._http.request(method, path, content=content, headers=headers)
-        except httpx.TransportError as err:
-            raise ServiceError(None, "connection_error", f"{self.base_url}{path}: {err}") from err
+        headers = {**self._headers, "content-type": "application/json"} if content is not None else self._headers
+        for last in (not self.retry, True):
+            try:
+                response = await self._http.request(method, path, content=content, headers=headers)
+            except httpx.TransportError as err:
+                if last or not _retryable_transport(err):
+                    raise ServiceError(None, "connection_error", f"{self.base_url}{path}: {err}") from err
+                await asyncio.sleep(RETRY_PAUSE)
+                continue
+            wait = None if last else _retry_wait(response)
+            if wait is None:
+                return response
+            await asyncio.sleep(wait)
+        raise AssertionError("unreachable")
 
 
 class AsyncStream:
-    """One WebSocket connection (asyncio). ``async for answer in stream`` yields answers in order."""
+    """One WebSocket session (asyncio). ``async for answer in stream`` yields answers in order.
 
-    def __init__(self, url: str, *, open_timeout: float = 10.0) -> None:
+    One task may send while another receives (as ``async for`` does); a lost connection is
+    reconnected by whichever meets it first, the other waits for it.
+    """
+
+    def __init__(self, url: str, *, open_timeout: float = 10.0, api_key: str | None = None,
+                 reconnect: "bool | Backoff" = True, on_reconnect: Callable[[Reconnected], Any] | None = None) -> None:
         self.url = url
         self.open_timeout = open_timeout
-        self._ids = _Ids()
+        self.backoff = _reconnect_policy(reconnect)
+        self.on_reconnect = on_reconnect
+        self._headers = _auth_headers(api_key)
+        self._session = _Session()
+        self._failure: ServiceError | None = None
         self._ws = None
+        # Held while a message is registered and written, and through a reconnect: a message is
+        # then either written before the connection is replaced (and sent again if unanswered)
+        # or after, on the new one; never twice on the same one.
+        self._lock = asyncio.Lock()
+        self._generation = 0  # bumped when a connection is given up for lost
+        self._reconnecting = False
 
     async def __aenter__(self) -> "AsyncStream":
         await self.open()
@@ -509,21 +869,70 @@ class AsyncStream:
         await self.close()
 
     async def open(self) -> None:
+        """Connect (once: the first connection is not retried, so a wrong URL or key is said at once)."""
+        ws, error = await self._open()
+        if ws is None:
+            raise error
+        self._ws = ws
+
+    async def _open(self):
         try:
-            self._ws = await ws_connect_async(self.url, max_size=WS_MAX_SIZE, compression=None,
-                                              open_timeout=self.open_timeout)
-        except (OSError, TimeoutError, WebSocketException) as err:
-            raise ServiceError(None, "connection_error", f"{self.url}: {err}") from err
+            ws = await ws_connect_async(self.url, max_size=WS_MAX_SIZE, compression=None,
+                                        open_timeout=self.open_timeout, **{_ASYNC_HEADERS: self._headers or None})
+            return ws, None
+        except (OSError, TimeoutError, asyncio.TimeoutError, WebSocketException) as err:
+            error, retryable = _handshake_failure(self.url, err)
+            error.retryable = retryable
+            return None, error
 
     async def close(self) -> None:
+        if self._failure is None:
+            self._failure = _closed_error(self.url)
         if self._ws is not None:
             await self._ws.close()
 
+    @property
+    def closed(self) -> bool:
+        return self._failure is not None
+
+    async def _connection(self):
+        """The current connection and its generation; waits while a reconnect is under way."""
+        while True:
+            if self._failure is not None:
+                raise self._failure
+            if self._ws is not None:
+                return self._ws, self._generation
+            if not self._reconnecting:
+                raise ServiceError(None, "not_open", f"{self.url}: open the stream first "
+                                                     "(async with client.stream() as stream)")
+            async with self._lock:
+                pass
+
     async def send(self, message: dict | Sequence[dict]) -> None:
-        await self._ws.send(codec.dumps(self._ids.message(message)).decode())
+        """Send one request or an array of them (ids are filled in where missing)."""
+        async with self._lock:
+            ws, generation = await self._connection()
+            text = self._session.outgoing(message)  # kept until answered: sent again if the connection is lost
+            try:
+                await ws.send(text)
+                return
+            except ConnectionClosed as err:
+                lost = err
+        await self._recover(generation, lost)  # sends it again, with every other unanswered message
 
     async def receive(self) -> dict | list[dict]:
-        return codec.loads(await self._ws.recv())
+        while True:
+            ws, generation = await self._connection()
+            try:
+                text = await ws.recv()
+            except ConnectionClosed as err:
+                await self._recover(generation, err)
+                continue
+            # An answer read from a connection already given up for lost is dropped: its request
+            # was sent again on the new connection, which answers it.
+            if generation == self._generation:
+                self._session.answered()
+                return codec.loads(text)
 
     def __aiter__(self):
         return self
@@ -531,8 +940,63 @@ class AsyncStream:
     async def __anext__(self) -> dict | list[dict]:
         try:
             return await self.receive()
-        except ConnectionClosed:
-            raise StopAsyncIteration from None
+        except ServiceError as err:
+            if err.code == "closed":
+                raise StopAsyncIteration from None
+            raise
+
+    async def _recover(self, generation: int, err: BaseException) -> None:
+        async with self._lock:
+            if self._failure is not None:
+                raise self._failure
+            if generation != self._generation:
+                return  # another task has reconnected already
+            self._generation += 1
+            self._ws, self._reconnecting = None, True
+            try:
+                event = await self._reconnect(err)
+            finally:
+                self._reconnecting = False
+        # Outside the lock: the callback may send.
+        if self.on_reconnect is not None:
+            result = self.on_reconnect(event)
+            if inspect.isawaitable(result):
+                await result
+
+    async def _reconnect(self, err: BaseException) -> Reconnected:
+        code, reason = _close_of(err)
+        left = len(self._session.unanswered)
+        if self.backoff is None:
+            self._fail(_lost_error(self.url, reason, left, "reconnect is off"))
+        if code in FINAL_CLOSE_CODES:
+            self._fail(_lost_error(self.url, reason, left, "not reconnected: the server refused a message"))
+        started, attempt, last = time.monotonic(), 0, reason
+        give_up = self.backoff.give_up_after
+        while True:
+            wait = self.backoff.delay(attempt)
+            attempt += 1
+            if give_up is not None and time.monotonic() + wait - started > give_up:
+                self._fail(_lost_error(self.url, reason, left, f"no connection again within {give_up:g} s, "
+                                                               f"{attempt - 1} attempt(s): {last}"))
+            await asyncio.sleep(wait)
+            if self._failure is not None:  # closed meanwhile
+                raise self._failure
+            ws, last = await self._open()
+            if ws is None:
+                if not last.retryable:
+                    self._fail(last)
+                continue
+            try:
+                for text in self._session.resend():
+                    await ws.send(text)
+            except ConnectionClosed:
+                continue  # lost again at once: keep trying
+            self._ws = ws
+            return Reconnected(self.url, attempt, code, reason, self._session.unanswered_ids())
+
+    def _fail(self, error: ServiceError):
+        self._failure = error
+        raise error
 
     async def request(self, op: str, model: str, **fields) -> dict:
         await self.send(_op(op, model, _fields(**fields)))

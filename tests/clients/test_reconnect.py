@@ -1,0 +1,174 @@
+"""Streams that come back: each client (Python sync and async, Godot, C#) against a real
+``iik serve`` killed (SIGKILL) or restarted (SIGTERM, then started again on the same port)
+mid-stream, through a relay that records the wire (faults.py, rigs.py say what is checked).
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+import rigs
+from faults import Relay, Replica, http_503, unauthorized_401
+from support import HERE, PROJECT, heldout_frames, require_tool
+from service.client import AsyncClient, Backoff, Client, ServiceError
+
+KINDS = ["kill", "restart"]
+
+
+@pytest.fixture(scope="module")
+def replica(tmp_path_factory, request):
+    started = Replica(tmp_path_factory.mktemp("replica"))
+    started.start()
+    yield started
+    started.stop()
+    if request.session.testsfailed:
+        sys.stderr.write(f"\n----- iik serve log ({started.log_path}) -----\n{started.log()[-20000:]}\n")
+
+
+@pytest.fixture(scope="module")
+def path():
+    toes, _ = heldout_frames(step=3, count=rigs.FRAMES)
+    return toes.tolist()
+
+
+@pytest.fixture
+def relay(replica):
+    if not replica.running():  # a failed test may have left it down
+        replica.start()
+    with Relay(replica.port) as started:
+        yield started
+    started.wait_action()
+
+
+def disrupt(replica, kind: str):
+    """The relay's action: the replica goes away mid-stream, and comes back on the same port."""
+    def action():
+        if kind == "kill":
+            replica.kill()
+        else:
+            replica.terminate()
+            assert replica.exit_codes[-1] == 0, f"iik serve exited with {replica.exit_codes[-1]} on SIGTERM"
+        replica.start()
+    return action
+
+
+# --- Python -------------------------------------------------------------------------------------
+
+def _answer_line(answer: dict, tracks: dict) -> dict:
+    if "error" in answer:
+        return {"id": answer.get("id"), "error": answer["error"]}
+    return {"id": answer["id"], "track": tracks[answer["id"]], "tracked": answer["result"].get("tracked", False)}
+
+
+def _event_line(event) -> dict:
+    return {"attempts": event.attempts, "code": event.code, "resent": list(event.resent)}
+
+
+def sync_rig(url: str, path: list, reconnect) -> tuple[list, list, dict | None]:
+    answers, events, tracks = [], [], {}
+    with Client(url, api_key=rigs.KEY, reconnect=reconnect, on_reconnect=events.append) as client, \
+            client.stream() as stream:
+        try:
+            next_id = 0
+            for target in rigs.targets(path):
+                for name in rigs.TRACKS:
+                    next_id += 1
+                    tracks[next_id] = name
+                    stream.send({"id": next_id, "op": "solve", "model": rigs.MODEL, "target": target, "track": name})
+                for _ in rigs.TRACKS:
+                    answers.append(_answer_line(stream.receive(), tracks))
+        except ServiceError as err:
+            return answers, [_event_line(e) for e in events], {"code": err.code, "message": err.message}
+    return answers, [_event_line(e) for e in events], None
+
+
+def async_rig(url: str, path: list, reconnect) -> tuple[list, list, dict | None]:
+    """One task sends, another reads with ``async for``, as the asyncio client's docs show."""
+    answers, events, tracks = [], [], {}
+
+    async def report(event):  # a coroutine callback is awaited
+        events.append(event)
+
+    async def run():
+        async with AsyncClient(url, api_key=rigs.KEY, reconnect=reconnect, on_reconnect=report) as client, \
+                client.stream() as stream:
+            arrived = asyncio.Event()
+
+            async def read():
+                async for answer in stream:
+                    answers.append(_answer_line(answer, tracks))
+                    arrived.set()
+                    if len(answers) == rigs.FRAMES * len(rigs.TRACKS):
+                        return
+
+            reader = asyncio.create_task(read())
+            next_id = 0
+            try:
+                for frame, target in enumerate(rigs.targets(path)):
+                    for name in rigs.TRACKS:
+                        next_id += 1
+                        tracks[next_id] = name
+                        await stream.send({"id": next_id, "op": "solve", "model": rigs.MODEL, "target": target,
+                                           "track": name})
+                    while len(answers) < len(rigs.TRACKS) * (frame + 1) and not reader.done():
+                        arrived.clear()
+                        waiter = asyncio.ensure_future(arrived.wait())
+                        await asyncio.wait([reader, waiter], return_when=asyncio.FIRST_COMPLETED)
+                        waiter.cancel()
+                    if reader.done():
+                        break
+                await reader
+            except ServiceError as err:
+                reader.cancel()
+                return {"code": err.code, "message": err.message}
+            return None
+
+    failure = asyncio.run(run())
+    return answers, [_event_line(e) for e in events], failure
+
+
+PYTHON_RIGS = {"sync": sync_rig, "async": async_rig}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("flavour", sorted(PYTHON_RIGS))
+def test_python_stream_comes_back(flavour, kind, replica, relay, path):
+    # The sync rig runs with the defaults (reconnect on, Backoff()); the other with a give-up
+    # beyond any restart's length, so that a slow machine cannot fail it.
+    reconnect = True if flavour == "sync" else Backoff(give_up_after=rigs.GIVE_UP_AFTER)
+    relay.hold_at(rigs.HOLD_AT, disrupt(replica, kind))
+    answers, reconnects, failure = PYTHON_RIGS[flavour](relay.url, path, reconnect)
+    relay.wait_action()
+    assert failure is None, failure
+    rigs.check_came_back(relay, answers, reconnects, restarted=kind == "restart")
+
+
+@pytest.mark.parametrize("flavour", sorted(PYTHON_RIGS))
+def test_python_stream_with_reconnect_off_reports_the_loss(flavour, replica, relay, path):
+    relay.hold_at(rigs.HOLD_AT, disrupt(replica, "kill"))
+    answers, reconnects, failure = PYTHON_RIGS[flavour](relay.url, path, False)
+    relay.wait_action()
+    rigs.check_failed(relay, answers, reconnects, failure)
+    assert "reconnect is off" in failure["message"]
+
+
+def test_python_stream_retries_a_503_upgrade_but_not_a_401(replica, relay, path):
+    """A reconnect refused with a 5xx (a load balancer with no replica ready) is tried again; one
+    refused with a 4xx (a key no longer valid) is final, and said at once."""
+    def action():
+        relay.answer_next(http_503(), unauthorized_401(), upgrades=True)
+        disrupt(replica, "restart")()
+
+    relay.hold_at(rigs.HOLD_AT, action)
+    answers, reconnects, failure = sync_rig(relay.url, path, Backoff(give_up_after=rigs.GIVE_UP_AFTER))
+    relay.wait_action()
+    assert failure == {"code": "unauthorized", "message": failure["message"]} and "API key" in failure["message"]
+    upgrades = [r for c in relay.connections for r in c.requests]
+    assert [r["relay_answered"] for r in upgrades[-2:]] == ["HTTP/1.1 503 Service Unavailable", "HTTP/1.1 401 Unauthorized"]
+    assert not reconnects
