@@ -21,10 +21,11 @@ KEY = "rig-key-7Hq2"  # an API key, checked on every upgrade and HTTP request th
 GIVE_UP_AFTER = 300.0  # seconds: longer than any restart on a busy machine (the tests count frames, never seconds)
 
 
-def plan(url: str, path: list, *, reconnect: bool, give_up_after: float | None = GIVE_UP_AFTER) -> dict:
-    """What the engine clients' rig programs read (Godot, C#)."""
+def plan(url: str, path: list, *, reconnect: bool, give_up_after: float | None = GIVE_UP_AFTER,
+         answer_timeout: float | None = None) -> dict:
+    """What the engine clients' rig programs read (Godot, C#); ``answer_timeout`` None keeps the client's default."""
     return {"url": url, "model": MODEL, "tracks": list(TRACKS), "frames": FRAMES, "path": path,
-            "api_key": KEY, "reconnect": reconnect, "give_up_after": give_up_after}
+            "api_key": KEY, "reconnect": reconnect, "give_up_after": give_up_after, "answer_timeout": answer_timeout}
 
 
 def targets(path: list) -> list:
@@ -50,10 +51,12 @@ def check_keys(relay) -> None:
                                                                             request["headers"])
 
 
-def check_came_back(relay, answers: list[dict], reconnects: list[dict], *, restarted: bool) -> None:
+def check_came_back(relay, answers: list[dict], reconnects: list[dict], *, close_code: int | None) -> None:
     """The stream came back: each frame answered exactly once, counted by id; the frames with no
     answer were sent again, first on the new connection, each track's first frame there with
-    ``reset: true`` (and no other); its tracks then tracked again; the reconnect reported once."""
+    ``reset: true`` (and no other); its tracks then tracked again; the reconnect reported once,
+    with ``close_code`` (1012, "service restart", when the server closed the stream on SIGTERM;
+    None when the connection just ended)."""
     sockets = [c for c in relay.websocket_connections() if c.messages]
     assert len(sockets) == 2, f"expected the first connection and one reconnect, got {len(sockets)} with messages"
     first, second = sockets
@@ -68,7 +71,7 @@ def check_came_back(relay, answers: list[dict], reconnects: list[dict], *, resta
 
     [event] = reconnects
     assert event["attempts"] >= 1
-    assert event["code"] == (1012 if restarted else None), event  # 1012: "service restart", sent on SIGTERM
+    assert event["code"] == close_code, event
     resent = list(event["resent"])
     held = [r["id"] for i in range(first.held_from, len(first.messages)) for r in first.requests_of(i)]
     assert set(held) <= set(resent), (held, resent)  # what the relay held was surely unanswered

@@ -8,7 +8,9 @@ server's own HTTP answer for the same request (``checks.py``).
 from __future__ import annotations
 
 import importlib.util
+import os
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -45,6 +47,32 @@ def require_tool(name: str) -> str:
     if path is None:
         pytest.fail(f"{name} is not installed: run `bash tests/clients/ci-deps.sh` (as root) first", pytrace=False)
     return path
+
+
+GODOT_ADDON = PROJECT / "clients" / "godot" / "addons" / "iik"
+
+
+def godot_project(root: Path, *scripts: Path) -> Path:
+    """A throw-away Godot project holding the addon and the given scripts (at res://NAME)."""
+    root.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(GODOT_ADDON, root / "addons" / "iik")
+    for script in scripts:
+        shutil.copy(script, root / script.name)
+    (root / "project.godot").write_text("config_version=4\n")
+    return root
+
+
+def run_godot(project: Path, script: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+    """``godot3-server --no-window`` running ``script`` (a res:// path) of ``project``; fails the
+    test when it exits non-zero or a script did not compile (Godot still exits 0 then)."""
+    godot = require_tool("godot3-server")
+    env = {**os.environ, "HOME": str(project), **(env or {})}  # Godot writes its settings under HOME
+    run = subprocess.run([godot, "--no-window", "--path", str(project), "-s", script],
+                         capture_output=True, text=True, timeout=timeout, env=env)
+    script_errors = [line for line in run.stderr.splitlines() if "SCRIPT ERROR" in line or "Parse Error" in line
+                     or line.startswith(("ClientCheck", "ReconnectCheck", "KeyCheck"))]
+    assert run.returncode == 0 and not script_errors, run.stdout[-3000:] + run.stderr[-3000:]
+    return run
 
 
 def wxyz_of(matrices) -> np.ndarray:

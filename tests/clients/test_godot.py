@@ -7,33 +7,19 @@ conversion is checked to 1e-4 units (answers themselves stay 64-bit: JSON number
 """
 from __future__ import annotations
 
-import os
-import shutil
-import subprocess
-
 import numpy as np
 import pytest
 
 import checks
-from support import HERE, PROJECT, require_tool
+from support import HERE, godot_project, run_godot
 
-ADDON = PROJECT / "clients" / "godot" / "addons" / "iik"
 SCRIPT = HERE / "godot" / "client_check.gd"
 
 
 @pytest.fixture(scope="module")
 def lines(plan_file, tmp_path_factory):
-    godot = require_tool("godot3-server")
-    project = tmp_path_factory.mktemp("godot")
-    shutil.copytree(ADDON, project / "addons" / "iik")
-    shutil.copy(SCRIPT, project / "client_check.gd")
-    (project / "project.godot").write_text("config_version=4\n")
-    env = {**os.environ, "HOME": str(project), "IIK_PLAN": str(plan_file)}  # Godot writes its settings under HOME
-    run = subprocess.run([godot, "--no-window", "--path", str(project), "-s", "res://client_check.gd"],
-                         capture_output=True, text=True, timeout=300, env=env)
-    # Godot exits 0 even when a script does not compile: the script errors are on stderr.
-    script_errors = [line for line in run.stderr.splitlines() if "SCRIPT ERROR" in line or line.startswith("ClientCheck")]
-    assert run.returncode == 0 and not script_errors, run.stdout[-3000:] + run.stderr[-3000:]
+    project = godot_project(tmp_path_factory.mktemp("godot"), SCRIPT)
+    run = run_godot(project, "res://client_check.gd", {"IIK_PLAN": str(plan_file)}, timeout=300)
     parsed = checks.parse_lines(run.stdout)
     assert parsed["aim"], "the script did not run to its end:\n" + run.stdout[-3000:] + run.stderr[-3000:]
     return parsed

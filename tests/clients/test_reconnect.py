@@ -6,16 +6,13 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import shutil
-import subprocess
 import sys
 
 import pytest
 
 import rigs
 from faults import Relay, Replica, http_503, unauthorized_401
-from support import HERE, PROJECT, heldout_frames, require_tool
+from support import HERE, godot_project, heldout_frames, run_godot
 from service.client import AsyncClient, Backoff, Client, ServiceError
 
 KINDS = ["kill", "restart"]
@@ -146,7 +143,7 @@ def test_python_stream_comes_back(flavour, kind, replica, relay, path):
     answers, reconnects, failure = PYTHON_RIGS[flavour](relay.url, path, reconnect)
     relay.wait_action()
     assert failure is None, failure
-    rigs.check_came_back(relay, answers, reconnects, restarted=kind == "restart")
+    rigs.check_came_back(relay, answers, reconnects, close_code=1012 if kind == "restart" else None)
 
 
 @pytest.mark.parametrize("flavour", sorted(PYTHON_RIGS))
@@ -172,3 +169,54 @@ def test_python_stream_retries_a_503_upgrade_but_not_a_401(replica, relay, path)
     upgrades = [r for c in relay.connections for r in c.requests]
     assert [r["relay_answered"] for r in upgrades[-2:]] == ["HTTP/1.1 503 Service Unavailable", "HTTP/1.1 401 Unauthorized"]
     assert not reconnects
+
+
+# --- Godot and C#: the rig programs print what they saw ----------------------------------------
+
+def _program_report(stdout: str) -> tuple[list, list, dict | None]:
+    lines = [json.loads(line) for line in stdout.splitlines() if line.startswith("{")]
+    answers = [{k: v for k, v in d.items() if k != "kind"} for d in lines if d["kind"] == "answer"]
+    reconnects = [d for d in lines if d["kind"] == "reconnected"]
+    failures = [d for d in lines if d["kind"] == "failed"]
+    assert any(d["kind"] == "done" for d in lines), "the rig did not run to its end:\n" + stdout[-3000:]
+    return answers, reconnects, failures[0] if failures else None
+
+
+@pytest.fixture(scope="module")
+def godot_rig(tmp_path_factory):
+    project = godot_project(tmp_path_factory.mktemp("godot-rig"), HERE / "godot" / "reconnect_check.gd")
+
+    def run(plan: dict) -> tuple[list, list, dict | None]:
+        plan_file = project / "plan.json"
+        plan_file.write_text(json.dumps(plan))
+        return _program_report(run_godot(project, "res://reconnect_check.gd", {"IIK_PLAN": str(plan_file)}).stdout)
+
+    return run
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_godot_stream_comes_back(kind, godot_rig, replica, relay, path):
+    relay.hold_at(rigs.HOLD_AT, disrupt(replica, kind))
+    answers, reconnects, failure = godot_rig(rigs.plan(relay.url, path, reconnect=True))
+    relay.wait_action()
+    assert failure is None, failure
+    # Godot 3's WebSocketClient gives no close code when the close frame and the end of the
+    # connection arrive together, as the server sends them on SIGTERM.
+    rigs.check_came_back(relay, answers, reconnects, close_code=None)
+
+
+def test_godot_stream_comes_back_from_a_connection_gone_silent(godot_rig, relay, path):
+    """A connection that stays open but answers nothing more (a close handshake Godot 3 does not
+    report, a cut cable): after ``answer_timeout`` the stream reconnects and sends it all again."""
+    relay.hold_at(rigs.HOLD_AT, lambda: None)  # the relay holds the frames and keeps the connection open
+    answers, reconnects, failure = godot_rig(rigs.plan(relay.url, path, reconnect=True, answer_timeout=1.0))
+    assert failure is None, failure
+    rigs.check_came_back(relay, answers, reconnects, close_code=None)
+
+
+def test_godot_stream_with_reconnect_off_reports_the_loss(godot_rig, replica, relay, path):
+    relay.hold_at(rigs.HOLD_AT, disrupt(replica, "kill"))
+    answers, reconnects, failure = godot_rig(rigs.plan(relay.url, path, reconnect=False))
+    relay.wait_action()
+    rigs.check_failed(relay, answers, reconnects, failure)
+    assert "reconnect is off" in failure["message"]

@@ -12,6 +12,11 @@ extends Node
 #
 # Targets may be Vector3 (32-bit floats in Godot 3) or [x, y, z] arrays (64-bit). Each request
 # uses its own HTTPRequest child, so requests run concurrently and answer in any order: match by id.
+#
+# api_key is sent as "Authorization: Bearer <key>". Every request is idempotent, so one that
+# meets a connection error, or a 503 (a draining server, a load balancer without a ready one),
+# is sent once more (after its Retry-After when that is at most RETRY_AFTER_MAX seconds; a longer
+# one, and a 503 deadline_exceeded, are answered as errors at once); retry = false switches it off.
 # Godot 4: request(url, headers, method, body) lost the ssl argument; the signal is the same.
 
 signal answered(id, result, error)
@@ -20,6 +25,14 @@ const Json = preload("res://addons/iik/iik_json.gd")
 
 var base_url := "http://127.0.0.1:8000"
 var timeout_seconds := 30.0
+var api_key := ""
+var retry := true
+
+const RETRY_AFTER_MAX = 2.0  # seconds
+const RETRY_PAUSE = 0.05  # seconds before the retry when the server named no wait
+# HTTPRequest results that mean the connection failed or dropped (a timeout is not retried: it would double the wait).
+const RETRYABLE_RESULTS = [HTTPRequest.RESULT_CANT_CONNECT, HTTPRequest.RESULT_CONNECTION_ERROR, HTTPRequest.RESULT_NO_RESPONSE]
+
 var _next_id := 0
 
 
@@ -92,16 +105,27 @@ func _send(path: String, method: int, body: String) -> int:
 		call_deferred("_answer", id, null, {"status": null, "code": "invalid_url",
 			"message": "base_url must start with http:// or https:// (e.g. http://127.0.0.1:8000), got '%s'" % base_url})
 		return id
+	if api_key != "" and (api_key.strip_edges() != api_key or api_key.find("\n") != -1 or api_key.find("\r") != -1):
+		call_deferred("_answer", id, null, {"status": null, "code": "invalid_request",
+			"message": "api_key must not hold line breaks or surrounding spaces"})
+		return id
+	_issue(id, path, method, body, not retry)
+	return id
+
+
+# last: no retry is left for this request.
+func _issue(id: int, path: String, method: int, body: String, last: bool) -> void:
 	var request = HTTPRequest.new()
 	request.timeout = timeout_seconds
 	add_child(request)
-	request.connect("request_completed", self, "_completed", [id, request])
+	request.connect("request_completed", self, "_completed", [id, request, [path, method, body, last]])
 	var headers = ["Content-Type: application/json"] if body != "" else []
+	if api_key != "":
+		headers.append("Authorization: Bearer " + api_key)
 	var err = request.request(base_url.rstrip("/") + path, PoolStringArray(headers), true, method, body)
 	if err != OK:
 		request.queue_free()
 		call_deferred("_answer", id, null, {"status": null, "code": "connection_error", "message": "cannot send to %s (error %d)" % [base_url, err]})
-	return id
 
 
 func _refuse(message: String) -> int:
@@ -110,12 +134,21 @@ func _refuse(message: String) -> int:
 	return _next_id
 
 
-func _completed(result: int, status: int, _headers, body: PoolByteArray, id: int, request: HTTPRequest) -> void:
+func _completed(result: int, status: int, headers: PoolStringArray, body: PoolByteArray, id: int, request: HTTPRequest, sent: Array) -> void:
 	request.queue_free()
+	var last = sent[3]
 	if result != HTTPRequest.RESULT_SUCCESS:
+		if not last and result in RETRYABLE_RESULTS:
+			_retry_later(id, sent, RETRY_PAUSE)
+			return
 		_answer(id, null, {"status": null, "code": "connection_error", "message": "cannot reach %s (HTTPRequest result %d)" % [base_url, result]})
 		return
 	var parsed = Json.parse(body.get_string_from_utf8())
+	if not last and status == 503:
+		var wait = _retry_wait(headers, parsed)
+		if wait >= 0.0:
+			_retry_later(id, sent, wait)
+			return
 	if not parsed["ok"]:
 		_answer(id, null, {"status": status, "code": "invalid_answer", "message": parsed["message"]})
 	elif status >= 400:
@@ -127,3 +160,24 @@ func _completed(result: int, status: int, _headers, body: PoolByteArray, id: int
 
 func _answer(id: int, result, error) -> void:
 	emit_signal("answered", id, result, error)
+
+
+# Seconds to wait before sending the request again after a 503, or -1 not to.
+static func _retry_wait(headers: PoolStringArray, parsed: Dictionary) -> float:
+	if parsed["ok"] and typeof(parsed["value"]) == TYPE_DICTIONARY:
+		var error = parsed["value"].get("error")
+		if typeof(error) == TYPE_DICTIONARY and error.get("code") == "deadline_exceeded":
+			return -1.0  # the computation itself is too long: the same request would run out again
+	for header in headers:
+		if header.to_lower().begins_with("retry-after:"):
+			var value = header.substr(len("retry-after:")).strip_edges()
+			if not value.is_valid_float():
+				return RETRY_PAUSE  # an HTTP date: not worth parsing for a wait of at most two seconds
+			var wait = float(value)
+			return -1.0 if wait > RETRY_AFTER_MAX else max(0.0, wait)
+	return RETRY_PAUSE
+
+
+func _retry_later(id: int, sent: Array, wait: float) -> void:
+	var timer = get_tree().create_timer(wait)
+	timer.connect("timeout", self, "_issue", [id, sent[0], sent[1], sent[2], true])
