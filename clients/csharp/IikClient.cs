@@ -1,15 +1,21 @@
 // HTTP client for the iik pose service (System.Net.Http only, as Unity ships it).
 //
-//   using (var client = new IikClient("http://127.0.0.1:8000"))
+//   using (var client = new IikClient("http://127.0.0.1:8000", apiKey: key))   // the key is optional
 //   {
 //       Solution s = await client.SolveAsync("cmu/right_leg", new Vec3(1.5, -14.0, 2.0), new SolveOptions { Refine = true });
 //   }
 //
 // Every target and position is in the model's limb space; LimbSpace converts from world space.
+//
+// Every request is idempotent, so one that meets a connection error, or a 503 (a draining server,
+// a load balancer without a ready one), is sent once more: after its Retry-After when that is at
+// most RetryAfterMax, else at once; a longer Retry-After, and a 503 deadline_exceeded, are thrown
+// at once. Retry = false switches it off. The API key goes as "Authorization: Bearer <key>".
 using System;
 using System.Collections.Generic;
 using System.Globalization;
 using System.Net.Http;
+using System.Net.Http.Headers;
 using System.Text;
 using System.Threading;
 using System.Threading.Tasks;
@@ -161,14 +167,34 @@ namespace Iik
 
     public sealed class IikClient : IDisposable
     {
+        /// <summary>The longest Retry-After a retried request waits for.</summary>
+        public static readonly TimeSpan RetryAfterMax = TimeSpan.FromSeconds(2);
+        /// <summary>The wait before the retry when the server named none (or the connection failed).</summary>
+        public static readonly TimeSpan RetryPause = TimeSpan.FromMilliseconds(50);
+
         readonly HttpClient http;
+        readonly string apiKey;
         public readonly string BaseUrl;
+        /// <summary>Send a request once more after a connection error or a retryable 503 (default true).</summary>
+        public bool Retry = true;
 
         /// <param name="baseUrl">e.g. "http://127.0.0.1:8000" (scheme required).</param>
-        public IikClient(string baseUrl, TimeSpan? timeout = null)
+        /// <param name="apiKey">Sent as "Authorization: Bearer &lt;key&gt;" with every request; null: none.</param>
+        public IikClient(string baseUrl, TimeSpan? timeout = null, string apiKey = null)
         {
             BaseUrl = CheckUrl(baseUrl);
+            this.apiKey = CheckKey(apiKey);
             http = new HttpClient { Timeout = timeout ?? TimeSpan.FromSeconds(30) };
+        }
+
+        /// <summary>The key as given, or an ArgumentException that does not repeat it.</summary>
+        internal static string CheckKey(string key)
+        {
+            if (key == null) return null;
+            bool printable = key.Length > 0 && key.Trim() == key;
+            foreach (char c in key) printable &= c >= ' ' && c <= '~';
+            if (!printable) throw new ArgumentException("the API key must be printable ASCII without surrounding spaces");
+            return key;
         }
 
         internal static string CheckUrl(string baseUrl)
@@ -268,24 +294,58 @@ namespace Iik
 
         async Task<object> SendAsync(HttpMethod method, string path, Dictionary<string, object> body, CancellationToken cancel)
         {
-            var request = new HttpRequestMessage(method, BaseUrl + path);
-            if (body != null) request.Content = new StringContent(IikJson.Write(body), Encoding.UTF8, "application/json");
-            HttpResponseMessage response;
-            try
+            string json = body != null ? IikJson.Write(body) : null;
+            for (bool last = !Retry; ; last = true)
             {
-                response = await http.SendAsync(request, cancel).ConfigureAwait(false);
+                // A message is sent once: each attempt needs its own.
+                var request = new HttpRequestMessage(method, BaseUrl + path);
+                if (json != null) request.Content = new StringContent(json, Encoding.UTF8, "application/json");
+                if (apiKey != null) request.Headers.TryAddWithoutValidation("Authorization", "Bearer " + apiKey);
+                HttpResponseMessage response;
+                try
+                {
+                    response = await http.SendAsync(request, cancel).ConfigureAwait(false);
+                }
+                catch (HttpRequestException err)
+                {
+                    if (!last)
+                    {
+                        await Task.Delay(RetryPause, cancel).ConfigureAwait(false);
+                        continue;
+                    }
+                    throw new IikException(null, "connection_error", "cannot reach " + BaseUrl + ": " + err.Message);
+                }
+                using (response)
+                {
+                    string text = await response.Content.ReadAsStringAsync().ConfigureAwait(false);
+                    object parsed = null;
+                    try { parsed = IikJson.Parse(text); } catch (IikJsonException) { }
+                    int status = (int)response.StatusCode;
+                    TimeSpan? wait = last ? null : RetryWait(status, response.Headers.RetryAfter, parsed);
+                    if (wait.HasValue)
+                    {
+                        await Task.Delay(wait.Value, cancel).ConfigureAwait(false);
+                        continue;
+                    }
+                    if (status >= 400) throw IikException.FromError(status, parsed, "HTTP " + status.ToString(CultureInfo.InvariantCulture));
+                    if (parsed == null) throw new IikException(status, "invalid_answer", "the server's answer is not JSON");
+                    return parsed;
+                }
             }
-            catch (HttpRequestException err)
-            {
-                throw new IikException(null, "connection_error", "cannot reach " + BaseUrl + ": " + err.Message);
-            }
-            string text = await response.Content.ReadAsStringAsync().ConfigureAwait(false);
-            object parsed = null;
-            try { parsed = IikJson.Parse(text); } catch (IikJsonException) { }
-            int status = (int)response.StatusCode;
-            if (status >= 400) throw IikException.FromError(status, parsed, "HTTP " + status.ToString(CultureInfo.InvariantCulture));
-            if (parsed == null) throw new IikException(status, "invalid_answer", "the server's answer is not JSON");
-            return parsed;
+        }
+
+        /// <summary>How long to wait before sending a request again after this answer; null: not again.</summary>
+        static TimeSpan? RetryWait(int status, RetryConditionHeaderValue retryAfter, object parsed)
+        {
+            if (status != 503) return null;
+            var body = parsed as Dictionary<string, object>;
+            var error = body != null && body.ContainsKey("error") ? body["error"] as Dictionary<string, object> : null;
+            if (error != null && error.ContainsKey("code") && Convert.ToString(error["code"]) == "deadline_exceeded")
+                return null;  // the computation itself is too long: the same request would run out again
+            if (retryAfter == null) return RetryPause;
+            TimeSpan wait = retryAfter.Delta ?? (retryAfter.Date.HasValue ? retryAfter.Date.Value - DateTimeOffset.UtcNow : RetryPause);
+            if (wait > RetryAfterMax) return null;  // longer than a call should block: the 503 is the caller's to handle
+            return wait < TimeSpan.Zero ? TimeSpan.Zero : wait;
         }
 
         public void Dispose() { http.Dispose(); }

@@ -42,6 +42,19 @@ def _ids_and_tracks(relay) -> dict:
     return out
 
 
+def with_ids(relay, answers: list[dict]) -> list[dict]:
+    """Answers reported by frame, track and target (the C# client keeps request ids to itself),
+    given the id the client sent that frame with, as the relay saw it."""
+    ids = {}
+    for connection in relay.websocket_connections():
+        for index in range(len(connection.messages)):
+            for request in connection.requests_of(index):
+                key = (request.get("track"), tuple(request["target"]))
+                assert ids.setdefault(key, request["id"]) == request["id"], f"{key} sent with two ids"
+    return [{"id": ids[(a["track"], tuple(a["target"]))], **{k: v for k, v in a.items() if k not in ("frame", "target")}}
+            for a in answers]
+
+
 def check_keys(relay) -> None:
     """Every request the relay saw (each WebSocket upgrade, reconnects included) carried the key."""
     seen = [r for c in relay.connections for r in c.requests]

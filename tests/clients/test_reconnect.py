@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import subprocess
 import sys
 
 import pytest
 
 import rigs
 from faults import Relay, Replica, http_503, unauthorized_401
-from support import HERE, godot_project, heldout_frames, run_godot
+from support import HERE, PROJECT, godot_project, heldout_frames, require_tool, run_godot
 from service.client import AsyncClient, Backoff, Client, ServiceError
 
 KINDS = ["kill", "restart"]
@@ -217,6 +218,45 @@ def test_godot_stream_comes_back_from_a_connection_gone_silent(godot_rig, relay,
 def test_godot_stream_with_reconnect_off_reports_the_loss(godot_rig, replica, relay, path):
     relay.hold_at(rigs.HOLD_AT, disrupt(replica, "kill"))
     answers, reconnects, failure = godot_rig(rigs.plan(relay.url, path, reconnect=False))
+    relay.wait_action()
+    rigs.check_failed(relay, answers, reconnects, failure)
+    assert "reconnect is off" in failure["message"]
+
+
+@pytest.fixture(scope="module")
+def csharp_rig(tmp_path_factory):
+    mcs, mono = require_tool("mcs"), require_tool("mono")
+    exe = tmp_path_factory.mktemp("csharp-rig") / "ReconnectCheck.exe"
+    sources = sorted((PROJECT / "clients" / "csharp").glob("*.cs"))
+    build = subprocess.run([mcs, "-warnaserror+", "-out:" + str(exe), "-r:System.Net.Http.dll", *map(str, sources),
+                            str(HERE / "csharp" / "ReconnectCheck.cs")], capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stdout + build.stderr
+
+    def run(plan: dict, relay) -> tuple[list, list, dict | None]:
+        plan_file = exe.with_name("plan.json")
+        plan_file.write_text(json.dumps(plan))
+        done = subprocess.run([mono, str(exe), str(plan_file)], capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+        answers, reconnects, failure = _program_report(done.stdout)
+        return rigs.with_ids(relay, answers), reconnects, failure
+
+    return run
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_csharp_stream_comes_back(kind, csharp_rig, replica, relay, path):
+    relay.hold_at(rigs.HOLD_AT, disrupt(replica, kind))
+    answers, reconnects, failure = csharp_rig(rigs.plan(relay.url, path, reconnect=True), relay)
+    relay.wait_action()
+    assert failure is None, failure
+    # Mono's ClientWebSocket throws "closed without completing the close handshake" on the
+    # server's close frame instead of returning it, so its close status is not known here.
+    rigs.check_came_back(relay, answers, reconnects, close_code=None)
+
+
+def test_csharp_stream_with_reconnect_off_reports_the_loss(csharp_rig, replica, relay, path):
+    relay.hold_at(rigs.HOLD_AT, disrupt(replica, "kill"))
+    answers, reconnects, failure = csharp_rig(rigs.plan(relay.url, path, reconnect=False), relay)
     relay.wait_action()
     rigs.check_failed(relay, answers, reconnects, failure)
     assert "reconnect is off" in failure["message"]
