@@ -33,6 +33,7 @@ from pathlib import Path
 from support import service_helpers
 
 UPSTREAM_LOST = (ConnectionResetError, BrokenPipeError, asyncio.IncompleteReadError)
+PASS = b"pass"  # in answer_next: this request goes on to the replica
 
 
 class Replica:
@@ -177,7 +178,7 @@ class Relay:
     def answer_next(self, *answers, upgrades: bool = False) -> None:
         """The next HTTP requests (with ``upgrades``, the next WebSocket upgrades) get these
         instead of the replica's answer: bytes are sent as the response (then the connection is
-        closed), None drops the connection."""
+        closed), None drops the connection, PASS lets that one through."""
         (self._upgrade_answers if upgrades else self._answers).extend(answers)
 
     def websocket_connections(self) -> list[Connection]:
@@ -235,17 +236,20 @@ class Relay:
             request = _head(raw)
             record.requests.append(request)
             upgrade = request["headers"].get("upgrade", "").lower() == "websocket"
-            if upgrade and self._upgrade_answers:
+            if upgrade and self._upgrade_answers and self._upgrade_answers[0] is not PASS:
                 await self._answer(self._upgrade_answers.pop(0), request, writer)
                 return
+            if upgrade and self._upgrade_answers:
+                self._upgrade_answers.pop(0)
             if upgrade:
                 up_writer.write(raw)
                 await up_writer.drain()
                 await self._frames(reader, up_writer, record)
                 return
             body = await reader.readexactly(int(request["headers"].get("content-length", "0") or 0))
-            if self._answers:
-                await self._answer(self._answers.pop(0), request, writer)
+            answer = self._answers.pop(0) if self._answers else PASS
+            if answer is not PASS:
+                await self._answer(answer, request, writer)
                 return
             up_writer.write(raw + body)
             await up_writer.drain()

@@ -149,11 +149,14 @@ func _completed(result: int, status: int, headers: PoolStringArray, body: PoolBy
 		if wait >= 0.0:
 			_retry_later(id, sent, wait)
 			return
-	if not parsed["ok"]:
-		_answer(id, null, {"status": status, "code": "invalid_answer", "message": parsed["message"]})
-	elif status >= 400:
-		var error = parsed["value"].get("error", {}) if typeof(parsed["value"]) == TYPE_DICTIONARY else {}
+	if status >= 400:
+		# A refusal from something other than the service (a load balancer) may not be JSON.
+		var error = {}
+		if parsed["ok"] and typeof(parsed["value"]) == TYPE_DICTIONARY and typeof(parsed["value"].get("error")) == TYPE_DICTIONARY:
+			error = parsed["value"]["error"]
 		_answer(id, null, {"status": status, "code": error.get("code", "http_error"), "message": error.get("message", "HTTP %d" % status)})
+	elif not parsed["ok"]:
+		_answer(id, null, {"status": status, "code": "invalid_answer", "message": parsed["message"]})
 	else:
 		_answer(id, parsed["value"], null)
 
