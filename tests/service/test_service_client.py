@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from iik_core.serialize import batch_to_dicts, solution_to_dict
-from service.client import AsyncClient, Client, ServiceError
+from service.client import AsyncClient, Backoff, Client, ServiceError
 
 LEG, ARM = "cmu/right_leg", "cmu/left_arm"
 TARGET = [1.5, -14.0, 2.0]
@@ -108,3 +108,41 @@ def test_async_client_and_stream(server, solvers, assert_same):
                 assert seen == [0, 1, 2]
 
     asyncio.run(scenario())
+
+
+# --- staying connected: the policy's own rules (the reconnects themselves: tests/clients/test_reconnect.py) ---
+
+def test_backoff_grows_to_its_cap_with_jitter():
+    policy = Backoff(first_delay=0.05, max_delay=2.0)
+    for attempt in range(12):
+        ceiling = min(2.0, 0.05 * 2 ** attempt)
+        delays = [policy.delay(attempt) for _ in range(200)]
+        assert all(ceiling / 2 <= d <= ceiling for d in delays), (attempt, min(delays), max(delays))
+        assert len(set(delays)) > 1  # jittered: rigs dropped together do not come back in step
+    assert policy.delay(10_000) <= 2.0
+
+
+@pytest.mark.parametrize("fields", [{"first_delay": 0}, {"first_delay": 3.0, "max_delay": 2.0}, {"give_up_after": 0}])
+def test_backoff_refuses_settings_that_cannot_work(fields):
+    with pytest.raises(ValueError, match="Backoff"):
+        Backoff(**fields)
+
+
+def test_staying_connected_is_on_by_default(server):
+    with Client(server.url) as client, client.stream() as stream:
+        assert client.retry is True and stream.backoff == Backoff()
+    with Client(server.url, retry=False, reconnect=False) as client, client.stream() as stream:
+        assert client.retry is False and stream.backoff is None
+        assert stream.closed is False
+    assert stream.closed is True
+    with pytest.raises(ValueError, match="reconnect must be"):
+        Client(server.url, reconnect="yes")
+
+
+def test_a_closed_stream_says_so(client):
+    stream = client.stream()
+    stream.close()
+    with pytest.raises(ServiceError) as raised:
+        stream.solve(LEG, TARGET)
+    assert raised.value.code == "closed"
+    assert list(stream) == []  # iterating a closed stream ends at once
