@@ -320,8 +320,11 @@ def _retry_wait(response: httpx.Response) -> float | None:
     try:
         wait = float(value)
     except ValueError:
-        when = email.utils.parsedate_to_datetime(value) if value.strip() else None
-        if when is None or when.tzinfo is None:
+        try:  # an HTTP date
+            when = email.utils.parsedate_to_datetime(value)
+        except (TypeError, ValueError, IndexError):
+            return RETRY_PAUSE  # unreadable: as if none was given
+        if when.tzinfo is None:
             return RETRY_PAUSE
         wait = when.timestamp() - time.time()
     if wait != wait or wait > RETRY_AFTER_MAX:
