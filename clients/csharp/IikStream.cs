@@ -531,6 +531,11 @@ namespace Iik
         /// <summary>The next frame's answer starts afresh.</summary>
         public void Reset() { resetNext = true; }
 
+        /// <summary>
+        /// This frame's answer, started from the track's last one (<see cref="Solution.Tracked"/> from the
+        /// second frame on). Keep one frame in flight per track. After a reconnect the stream sends the
+        /// track's next frame with reset, so it starts afresh on the new connection.
+        /// </summary>
         public Task<Solution> SolveAsync(Vec3 target, SolveOptions options = null)
         {
             bool reset = resetNext;
