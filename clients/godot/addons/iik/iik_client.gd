@@ -109,12 +109,12 @@ func _send(path: String, method: int, body: String) -> int:
 		call_deferred("_answer", id, null, {"status": null, "code": "invalid_request",
 			"message": "api_key must not hold line breaks or surrounding spaces"})
 		return id
-	_issue(id, path, method, body, not retry)
+	_attempt(id, path, method, body, not retry)
 	return id
 
 
 # last: no retry is left for this request.
-func _issue(id: int, path: String, method: int, body: String, last: bool) -> void:
+func _attempt(id: int, path: String, method: int, body: String, last: bool) -> void:
 	var request = HTTPRequest.new()
 	request.timeout = timeout_seconds
 	add_child(request)
@@ -183,4 +183,4 @@ static func _retry_wait(headers: PoolStringArray, parsed: Dictionary) -> float:
 
 func _retry_later(id: int, sent: Array, wait: float) -> void:
 	var timer = get_tree().create_timer(wait)
-	timer.connect("timeout", self, "_issue", [id, sent[0], sent[1], sent[2], true])
+	timer.connect("timeout", self, "_attempt", [id, sent[0], sent[1], sent[2], true])
