@@ -1,15 +1,15 @@
 """The FastAPI application: ``create_app(settings)`` and the factory ``app_from_env`` for workers.
 
 No middleware is installed by default: the body limit is enforced where bodies are read, and
-CORS is added only when origins are configured. What the hot path runs is the route itself,
-behind one cheap check of :class:`WarmUpGate` (is the warm-up over?) when models are served.
+CORS is added only when origins are configured. What the hot path runs is the route itself.
+Requests that arrive during the start-up's background warm-up are read and validated as ever,
+then wait for it if they need its kernels (service/warmup.py). Outside it all are the
+plain-solve lane (service/lane.py) and the edge (service/edge.py: API keys, shutdown).
 """
 from __future__ import annotations
 
-import asyncio
 import gc
 import logging
-import re
 import sys
 
 from fastapi import FastAPI
@@ -20,11 +20,11 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
 
-from . import __version__, codec, connections, metrics, openapi, process, work
-from .bodies import declared_length
+from . import __version__, connections, edge, metrics, openapi, process, work
 from .errors import ApiError, field_path
+from .keys import KeyFileError, Keys
 from .lane import with_lane
-from .registry import ModelRegistry, Warming
+from .registry import ModelRegistry
 from .routes import docs, health, models, solve, stream, viewer
 from .settings import Settings
 
@@ -55,8 +55,6 @@ def create_app(settings: Settings, registry: ModelRegistry | None = None) -> Fas
         app.include_router(router)
     _install_error_handlers(app)
     openapi.install(app, registry)
-    if not registry.warming.done:
-        app.add_middleware(WarmUpGate, warming=registry.warming)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=list(settings.cors_origins), allow_methods=["GET", "POST"],
@@ -103,7 +101,13 @@ def app_from_env():
     """
     process.die_with_parent()
     settings = Settings.from_env()
-    return with_lane(create_app(settings, ModelRegistry.load(settings.models_dir, settings.max_model_bytes)))
+    try:
+        keys = Keys.from_settings(settings)
+    except KeyFileError as err:  # the parent read the same file moments ago: changed or removed since
+        log.error("%s", err)
+        raise SystemExit(3) from None
+    app = create_app(settings, ModelRegistry.load(settings.models_dir, settings.max_model_bytes))
+    return edge.wrap(with_lane(app), keys)
 
 
 def _install_error_handlers(app: FastAPI) -> None:
@@ -169,151 +173,3 @@ async def _unexpected_error(request: Request, exc: Exception) -> Response:
         return _json_error(422, "invalid_request", "the request is not valid")
     log.exception("internal error answering %s %s", request.method, request.url.path[:200])
     return _json_error(500, "internal_error", "the service failed to answer; the error has been logged")
-
-
-# --- the warm-up gate ----------------------------------------------------------------------------
-
-# The compute routes, and the part of a path that names the operation.
-_COMPUTE_PATH = re.compile(r"^/v1/models/[^/]+/[^/]+/(solve|solve/batch|candidates|refine)$")
-# Bodies and messages up to this size are read to tell a plain solve; larger ones simply wait.
-PEEK_BYTES = 64 * 1024
-# Fields that take a request off the plain path (the map lookup warmed before serving).
-_OFF_PLAIN = {
-    "solve": ("previous", "orientation", "hint"),
-    "solve/batch": ("previous", "orientations", "hints", "sequence"),
-    "stream": ("previous", "orientation", "hint", "track"),
-}
-
-
-class WarmUpGate:
-    """Holds the requests that need kernels still compiling until the background warm-up ends.
-
-    Only plain solves and plain batches (target(s), optionally ``limb_length``; no refine,
-    previous, orientation, hint, sequence or track) are compiled before the service accepts
-    traffic (see service/registry.py). Any other compute request, sent during the warm-up,
-    waits here (asynchronously: the event loop goes on answering) rather than calling a kernel
-    that is not compiled yet, which would hold the event loop, or a heavy-work thread past its
-    deadline, for the seconds the compiler takes. Its answer is the same as after the warm-up.
-
-    A WebSocket connection's messages are looked at one by one: a plain one passes, the first
-    one that is not waits (and the ones after it, since a connection answers in order). A body
-    or message that is not valid JSON passes: the route answers its error without computing.
-    Once the warm-up is over, every request passes with one attribute check.
-    """
-
-    def __init__(self, app, warming: Warming) -> None:
-        self.app = app
-        self.warming = warming
-        self._opened: asyncio.Event | None = None
-
-    async def __call__(self, scope, receive, send) -> None:
-        if not self.warming.done:
-            if scope["type"] == "http" and scope["method"] == "POST":
-                found = _COMPUTE_PATH.match(scope["path"])
-                if found:
-                    receive = await self._held_request(found[1], scope, receive)
-            elif scope["type"] == "websocket":
-                receive = self._held_messages(receive)
-        await self.app(scope, receive, send)
-
-    async def wait(self) -> None:
-        if self.warming.done:
-            return
-        if self._opened is None:
-            self._opened = asyncio.Event()
-            self.warming.when_done(_setter(asyncio.get_running_loop(), self._opened))
-        await self._opened.wait()
-
-    async def _held_request(self, operation: str, scope, receive):
-        """The ``receive`` the route gets, after waiting when the request needs the warm-up."""
-        length = declared_length(scope)
-        if operation in ("solve", "solve/batch") and length is not None and length <= PEEK_BYTES:
-            messages, body = await _read_body(receive)
-            receive = _replay(messages, receive)
-            if body is not None and _plain(operation, _parsed(body)):
-                return receive
-        await self.wait()
-        return receive
-
-    def _held_messages(self, receive):
-        async def held():
-            message = await receive()
-            if not self.warming.done and message["type"] == "websocket.receive" and not _plain_message(message):
-                await self.wait()
-            return message
-
-        return held
-
-
-def _setter(loop: asyncio.AbstractEventLoop, event: asyncio.Event):
-    def open_gate() -> None:
-        try:
-            loop.call_soon_threadsafe(event.set)
-        except RuntimeError:  # the loop has closed: the server stopped during the warm-up
-            pass
-
-    return open_gate
-
-
-async def _read_body(receive) -> tuple[list[dict], bytes | None]:
-    """The request's messages up to its last body part or a disconnect (then the body is empty),
-    and the body; None past PEEK_BYTES, where reading stops."""
-    messages, size = [], 0
-    while True:
-        message = await receive()
-        messages.append(message)
-        if message["type"] != "http.request":
-            return messages, b""
-        size += len(message.get("body", b""))
-        if size > PEEK_BYTES:
-            return messages, None
-        if not message.get("more_body", False):
-            return messages, b"".join(m.get("body", b"") for m in messages)
-
-
-def _replay(messages: list[dict], receive):
-    pending = list(messages)
-
-    async def replayed():
-        if pending:
-            return pending.pop(0)
-        return await receive()
-
-    return replayed
-
-
-def _parsed(raw):
-    try:
-        return codec.loads(raw) if raw else None
-    except (codec.JSONDecodeError, ValueError):
-        return None
-
-
-def _plain(operation: str, data) -> bool:
-    """Whether a request runs only what was compiled before serving. Not a JSON object: the
-    route refuses it without computing."""
-    if type(data) is not dict:
-        return True
-    if data.get("refine"):
-        return False
-    return all(data.get(name) is None or data.get(name) is False for name in _OFF_PLAIN[operation])
-
-
-def _plain_message(message: dict) -> bool:
-    text = message.get("text")
-    if text is None:
-        text = message.get("bytes") or b""
-    if len(text) > PEEK_BYTES:
-        return False
-    data = _parsed(text)
-    items = data if type(data) is list else [data]
-    return all(_plain_stream(item) for item in items)
-
-
-def _plain_stream(item) -> bool:
-    if type(item) is not dict:
-        return True
-    op = item.get("op")
-    if op in ("candidates", "refine"):
-        return False
-    return op != "solve" or _plain("stream", item)

@@ -1,7 +1,8 @@
 """``iik serve``: run the service with uvicorn (joins ``iik`` through the ``iik.commands`` entry point).
 
 Start-up order, so that every failure is one line before anything is served:
-settings (options over ``IIK_*``) → the models directory exists → the listening socket is bound
+settings (options over ``IIK_*``) → the models directory exists → the API key files, if set, are
+read (service/keys.py) → the listening socket is bound
 (port in use fails here) → the models are loaded and warmed up for plain solves, logged one
 line each → uvicorn serves on the already-bound socket while the other entry points warm up in
 the background (see service/registry.py).
@@ -31,6 +32,7 @@ from uvicorn.supervisors import Multiprocess
 
 from . import process, stack
 from .connections import raise_fd_limit
+from .keys import KeyFileError, Keys
 from .logs import log_config
 from .settings import Settings, SettingsError
 
@@ -58,19 +60,21 @@ def serve(args: argparse.Namespace) -> int:
     settings = _settings_of(args)
     if not settings.models_dir.is_dir():
         raise _usage_error(f"models directory {settings.models_dir} does not exist (set --models-dir or IIK_MODELS_DIR)")
+    keys = keys_of(settings)
     logging.config.dictConfig(log_config(settings))
     raise_fd_limit()  # the workers inherit it
     sock = bind(settings.host, settings.port)
     settings = settings.model_copy(update={"port": sock.getsockname()[1]})
     if settings.workers == 1:
+        from . import edge
         from .app import create_app  # imported late: `iik --help` need not load the web stack
         from .lane import with_lane
         from .registry import ModelRegistry
 
         registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
-        _log_listening(settings)
-        return _run_single(settings, with_lane(create_app(settings, registry)), sock)
-    _log_listening(settings)
+        _log_listening(settings, keys)
+        return _run_single(settings, edge.wrap(with_lane(create_app(settings, registry)), keys), sock)
+    _log_listening(settings, keys)
     _check_model_files(settings.models_dir)
     # The workers are new interpreters: they rebuild these settings from the environment.
     os.environ.update(settings.to_env())
@@ -90,10 +94,29 @@ def supervise() -> int:
     return _run_workers(settings, process.inherited_socket())
 
 
-def _log_listening(settings: Settings) -> None:
-    log.info("iik serve: listening on http://%s:%d (%d worker%s); OpenAPI at /docs; stack: %s",
+def _log_listening(settings: Settings, keys: Keys | None = None) -> None:
+    log.info("iik serve: listening on http://%s:%d (%d worker%s); OpenAPI at /docs; stack: %s%s",
              _host_text(settings.host), settings.port, settings.workers, "" if settings.workers == 1 else "s",
-             stack.choose().describe())
+             stack.choose().describe(), _keys_text(keys))
+
+
+def _keys_text(keys: Keys | None) -> str:
+    if keys is None:
+        return "; API keys off"
+    parts = []
+    if keys.api is not None:
+        parts.append(f"{len(keys.api)} API key(s)")
+    if keys.metrics is not None:
+        parts.append(f"{len(keys.metrics)} metrics key(s)")
+    return "; " + ", ".join(parts)
+
+
+def keys_of(settings: Settings) -> Keys | None:
+    """The API keys of ``settings`` (None when off); a bad key file is ``iik``'s one-line error."""
+    try:
+        return Keys.from_settings(settings)
+    except KeyFileError as err:
+        raise _usage_error(str(err)) from None
 
 
 def _check_model_files(models_dir: Path) -> None:
@@ -150,9 +173,10 @@ def uvicorn_config(settings: Settings, app) -> uvicorn.Config:
         log_config=log_config(settings),
         log_level=settings.log_level,
         access_log=settings.access_log,
-        # The `websockets` package's implementation, named explicitly: without the dependency
-        # the server should fail at start, not silently serve no WebSocket.
-        ws=parts.ws,
+        # The `websockets` package's implementation, named explicitly (guarded: see
+        # service/websocket.py): without the dependency the server should fail at start, not
+        # silently serve no WebSocket.
+        ws=parts.ws_protocol,
         ws_max_size=settings.ws_hard_limit_bytes,
         # Answers are ~1.5 kB; compressing each one costs more latency than it saves on a LAN.
         ws_per_message_deflate=False,
@@ -165,6 +189,8 @@ def uvicorn_config(settings: Settings, app) -> uvicorn.Config:
         timeout_keep_alive=settings.idle_timeout,
         limit_concurrency=settings.max_connections,
         timeout_graceful_shutdown=settings.shutdown_timeout,
+        # The h11 fallback's own header-block limit (httptools: service/connections.py).
+        h11_max_incomplete_event_size=settings.max_header_bytes,
     )
 
 
@@ -178,13 +204,32 @@ def _run_single(settings: Settings, app, sock: socket.socket) -> int:
     return status
 
 
+class Supervisor(Multiprocess):
+    """uvicorn's supervisor of the workers, closing its own copy of the listening socket as soon
+    as it is told to stop: while it holds it the kernel goes on accepting connections that no
+    worker will answer (reset when it exits). The port refuses once the workers, stopping,
+    have closed theirs."""
+
+    def handle_term(self) -> None:
+        self._stop_listening()
+        super().handle_term()
+
+    def handle_int(self) -> None:
+        self._stop_listening()
+        super().handle_int()
+
+    def _stop_listening(self) -> None:
+        for sock in self.sockets:
+            sock.close()
+
+
 def _run_workers(settings: Settings, sock: socket.socket) -> int:
     process.mark_master()
     config = uvicorn_config(settings, APP_FACTORY)
     if "target" in inspect.signature(Multiprocess).parameters:  # older uvicorn releases
-        Multiprocess(config, target=uvicorn.Server(config).run, sockets=[sock]).run()
+        Supervisor(config, target=uvicorn.Server(config).run, sockets=[sock]).run()
     else:
-        Multiprocess(config, sockets=[sock]).run()
+        Supervisor(config, sockets=[sock]).run()
     return 0
 
 

@@ -16,12 +16,29 @@ one per connection and phase:
 When ``max_connections`` are open, a new connection closes the connection that has waited
 longest without a request; if none is idle, uvicorn's ``limit_concurrency`` (the same number)
 answers 503. :func:`raise_fd_limit` lifts the descriptor soft limit to the hard one at start.
+
+A request's header block (request line and headers) is limited to ``max_header_bytes``: the C
+parser would otherwise keep accumulating a header value for as long as the client sends it (a
+64 MB header was read whole and answered). :class:`GuardedHttpToolsProtocol` feeds the parser
+no more than the limit's worth of bytes while a header block is open, so a longer one is
+refused with 431 after at most that much has been stored. On the h11 fallback h11's own limit
+(set to the same number) refuses it with 400.
+
+uvicorn answers a request it cannot parse (including raw non-ASCII bytes in the path) with a
+plain-text 400 and logs a line each time; here the answer is the service's JSON error and the
+log line is rate-limited (see service/logs.py).
+
+:func:`draining` tells whether this process has begun its graceful shutdown (uvicorn asks every
+connection to shut down, see service/websocket.py for the WebSocket side): ``/readyz`` then
+answers 503 on any connection still open.
 """
 from __future__ import annotations
 
 import logging
 import resource
 import time
+
+from . import codec
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
@@ -33,6 +50,26 @@ except ImportError:  # pragma: no cover - depends on the installation
 log = logging.getLogger("iik.service")
 
 _HEADERS, _BODY, _WORKING, _WEBSOCKET = "headers", "body", "working", "websocket"
+# Set once this process has begun its graceful shutdown (or uvicorn's lame-duck period).
+_DRAINING = False
+
+
+def draining() -> bool:
+    """Whether this server process is shutting down: it answers what is in flight, takes nothing new."""
+    return _DRAINING
+
+
+def mark_draining() -> None:
+    global _DRAINING
+    _DRAINING = True
+
+
+def json_error_response(status: int, reason: bytes, code: str, message: str) -> bytes:
+    """A complete HTTP/1.1 answer with the service's JSON error body, closing the connection:
+    for the few answers given before any request reaches the application."""
+    body = codec.dumps({"error": {"code": code, "message": message}})
+    return (b"HTTP/1.1 %d %s\r\ncontent-type: application/json\r\ncontent-length: %d\r\nconnection: close\r\n\r\n"
+            % (status, reason, len(body)) + body)
 # Connections waiting for a request, oldest first (a dict keeps insertion order): the ones
 # closed first when the server is full. One server per process, so one table.
 _IDLE: dict = {}
@@ -49,6 +86,7 @@ class Guard:
     header_timeout = 10.0
     body_timeout = 30.0
     max_connections: int | None = None
+    max_header_bytes = 16 * 1024
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -77,6 +115,28 @@ class Guard:
         if self._phase != _WEBSOCKET:
             self._enter(None)
         super().connection_lost(exc)
+
+    # --- shutdown ----------------------------------------------------------------------------
+    def shutdown(self) -> None:
+        mark_draining()  # a request still arriving on this connection learns it from /readyz
+        super().shutdown()
+
+    def retire(self, within: float) -> None:  # uvicorn's lame-duck period (releases that have one)
+        mark_draining()
+        getattr(super(), "retire", lambda within: None)(within)
+
+    # --- requests that cannot be parsed --------------------------------------------------------
+    def send_400_response(self, msg: str) -> None:
+        """The JSON error instead of uvicorn's plain text, naming what is wrong where it can tell."""
+        if self.transport.is_closing():  # answered already (e.g. 431)
+            return
+        if not getattr(self, "_request_line", b"").isascii():
+            message = ("the request's path holds bytes that are not ASCII: percent-encode them "
+                       "(e.g. %C3%A9 for \u00e9)")
+        else:
+            message = "the request is not valid HTTP/1.1 and could not be read"
+        self.transport.write(json_error_response(400, b"Bad Request", "invalid_http", message))
+        self.transport.close()
 
     # --- phases ------------------------------------------------------------------------------
     def _watch(self) -> None:
@@ -129,12 +189,82 @@ class Guard:
 
 
 class GuardedH11Protocol(Guard, H11Protocol):
-    """uvicorn's h11 protocol (pure Python), guarded."""
+    """uvicorn's h11 protocol (pure Python), guarded; h11 limits the header block itself
+    (``h11_max_incomplete_event_size``, set to ``max_header_bytes`` in service/cli.py)."""
 
 
 if HttpToolsProtocol is not None:
     class GuardedHttpToolsProtocol(Guard, HttpToolsProtocol):
-        """uvicorn's httptools protocol (C parser), guarded."""
+        """uvicorn's httptools protocol (C parser), guarded, with the header-block limit.
+
+        ``_head_open`` is true from the end of one request (or the connection's start) to the end
+        of the next one's headers; meanwhile the parser is fed at most ``max_header_bytes`` + 1
+        bytes of that block (counted in ``_head_bytes``), so a longer block is refused after
+        that much, however much the client sends. At the end of the headers their parsed size
+        is checked too: it catches a block that began inside a chunk the counting could not split.
+        """
+
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            self._head_open = True
+            self._head_bytes = 0
+            self._refused = False
+            self._request_line = b""  # the start of the header block being read, for send_400_response
+
+        def data_received(self, data: bytes) -> None:
+            limit = self.max_header_bytes
+            if self._head_open and self._head_bytes == 0:
+                self._request_line = data[:1024].split(b"\r\n", 1)[0]
+            while self._head_open and not self._refused and self._phase != _WEBSOCKET:
+                room = limit + 1 - self._head_bytes
+                if len(data) <= room:
+                    break
+                part, data = data[:room], data[room:]
+                self._head_bytes += len(part)
+                super().data_received(part)
+                if self.transport.is_closing():
+                    return
+                if self._head_open and self._head_bytes > limit:
+                    self._refuse_headers()
+                    return
+            if self._refused or self.transport.is_closing():
+                return
+            if self._head_open:
+                self._head_bytes += len(data)
+            super().data_received(data)
+
+        def on_headers_complete(self) -> None:
+            self._head_open = False
+            self._head_bytes = 0
+            size = len(self.url) + sum(len(name) + len(value) + 4 for name, value in self.headers)
+            if size > self.max_header_bytes:
+                self._refuse_headers()
+                return
+            super().on_headers_complete()
+
+        def handle_websocket_upgrade(self) -> None:
+            if not self._refused:  # a refused handshake's headers were answered with 431
+                super().handle_websocket_upgrade()
+
+        def on_body(self, body: bytes) -> None:
+            if not self._refused:
+                super().on_body(body)
+
+        def on_message_complete(self) -> None:
+            if self._refused:
+                return
+            super().on_message_complete()
+            self._head_open = True
+            self._head_bytes = 0
+
+        def _refuse_headers(self) -> None:
+            self._refused = True
+            self._head_open = False
+            if not self.transport.is_closing():
+                self.transport.write(json_error_response(
+                    431, b"Request Header Fields Too Large", "headers_too_large",
+                    f"the request's header block exceeds {self.max_header_bytes} bytes"))
+                self.transport.close()
 else:  # pragma: no cover - depends on the installation
     GuardedHttpToolsProtocol = None
 
@@ -144,6 +274,7 @@ def configure(settings) -> None:
     Guard.header_timeout = settings.header_timeout
     Guard.body_timeout = settings.body_timeout
     Guard.max_connections = settings.max_connections
+    Guard.max_header_bytes = settings.max_header_bytes
 
 
 def raise_fd_limit() -> tuple[int, int]:

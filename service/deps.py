@@ -18,6 +18,7 @@ from .errors import unknown_model
 from .registry import ModelEntry, ModelRegistry
 from .schemas import BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
 from .settings import Settings
+from .warmup import after_warm_up, needs_kernels
 from .work import Ticket, offload, too_much_work
 
 Body = TypeVar("Body", bound=BaseModel)
@@ -69,7 +70,8 @@ OFFLOAD_BYTES = 64 * 1024
 
 def compute_call(schema: type[BaseModel]):
     """One dependency per compute route: the model (404 first), then the body read and validated,
-    then its work against the budget (413 ``too_much_work`` before any is done).
+    then its work against the budget (413 ``too_much_work`` before any is done), then, during
+    the start-up's background warm-up, the wait for its kernels (see service/warmup.py).
 
     A single dependency rather than two: on the hot path each one FastAPI resolves costs
     ~25 µs, about what solving a target costs.
@@ -94,6 +96,9 @@ def compute_call(schema: type[BaseModel]):
         work = work_of(req)
         if work > settings.work_budget:
             raise too_much_work(work, settings.work_budget)
+        warming = request.app.state.registry.warming
+        if not warming.done and needs_kernels(req):
+            await after_warm_up(warming, settings.request_timeout)
         return Call(entry, req, work, request)
 
     resolve.__name__ = f"resolve_{schema.__name__}"

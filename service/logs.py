@@ -6,7 +6,10 @@ Two filters keep the log useful under load:
   the access log is off (with many rigs reconnecting they are access logging by another name);
 - :class:`OncePerInterval` lets through one record per kind of repeated failure every
   ``ACCEPT_LOG_INTERVAL`` seconds and drops its traceback: at the open-files limit asyncio
-  logs every failed ``accept()`` with a traceback, 180,000 of them in 40 s.
+  logs every failed ``accept()`` with a traceback, 180,000 of them in 40 s; a client sending
+  requests that are not HTTP gets uvicorn's "Invalid HTTP request received." once per request
+  (5,000 of them wrote 205 KB of log in 3 s); the WebSocket's refusals (see
+  service/websocket.py) would repeat once per frame or connection of a misbehaving client.
 """
 from __future__ import annotations
 
@@ -19,8 +22,13 @@ import time
 from uvicorn.config import LOGGING_CONFIG
 
 ACCEPT_LOG_INTERVAL = 10.0
-# Records (their message's first line) that repeat once per connection attempt.
-_REPEATING = ("socket.accept() out of system resource", "Exceeded concurrency limit.")
+# Records (the start of their message) that repeat once per connection attempt or request.
+INVALID_HTTP = "Invalid HTTP request received."
+WS_FLOOD = "closed a WebSocket connection that sends control frames faster than"
+WS_BAD_UTF8 = "closed a WebSocket connection whose text frame is not UTF-8"
+WS_FRAGMENTS = "closed a WebSocket connection whose message has more than"
+_REPEATING = ("socket.accept() out of system resource", "Exceeded concurrency limit.", INVALID_HTTP,
+              WS_FLOOD, WS_BAD_UTF8, WS_FRAGMENTS)
 
 
 def log_config(settings) -> dict:
@@ -75,7 +83,10 @@ class OncePerInterval(logging.Filter):
             self._last[kind] = now
             dropped = self._dropped.pop(kind, 0)
         reason = record.exc_info[1] if record.exc_info else None
-        record.msg = kind + (f": {reason}" if reason else "") + (
+        # The first line of the formatted message: the record's own words and arguments, without
+        # the context asyncio appends on the next lines.
+        text = record.getMessage().split("\n", 1)[0]
+        record.msg = text + (f": {reason}" if reason else "") + (
             f" ({dropped} more like it in the last {self.interval:g} s)" if dropped else "")
         record.args = None
         record.exc_info = record.exc_text = None

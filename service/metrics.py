@@ -6,7 +6,8 @@ per pod, as in deploy/kubernetes.yaml, is what a scrape sees whole):
 - HTTP compute requests and their latency per route and model, errors per route and status;
 - WebSocket connections (open now, and opened), messages, requests per operation and model,
   error answers per code, live tracks;
-- work refused (too much work, deadline passed, client gone), model files that failed to load;
+- work refused (too much work, deadline passed, client gone), model files that failed to load
+  (and folders that could not be read), requests refused for their API key;
 - the process's own CPU, memory and open files (the client's process collector).
 
 The frame-rate path pays a dictionary look-up and two increments: the labelled children are
@@ -128,7 +129,9 @@ WS_SECONDS = StreamHistogram("iik_websocket_message_seconds",
                              "WebSocket messages: seconds from parsed to answer encoded", _BUCKETS)
 TRACKS = Gauge("iik_websocket_tracks", "tracks held by open WebSocket connections")
 REFUSED = Counter("iik_refused_work", "requests refused or stopped for their work", ("reason",))
-MODEL_LOAD_FAILURES = Counter("iik_model_load_failures", "model files skipped at start-up")
+MODEL_LOAD_FAILURES = Counter("iik_model_load_failures", "model files skipped at start-up, and folders of the models "
+                                                           "directory that could not be read (one each)")
+UNAUTHORIZED = Counter("iik_unauthorized", "requests refused for their API key", ("reason",))
 MODELS_LOADED = Gauge("iik_models_loaded", "models this process serves")
 
 _ok: dict[tuple[str, str], tuple] = {}
@@ -161,6 +164,11 @@ def ws_error(code: str) -> None:
 
 def failed(route: str, model: str, status: int) -> None:
     REQUESTS.labels(route, model, str(status)).inc()
+
+
+def unauthorized(reason: str) -> None:
+    """A request refused at the door: ``missing`` or ``wrong`` key, or ``too_many_attempts``."""
+    UNAUTHORIZED.labels(reason).inc()
 
 
 def refused(reason: str) -> None:

@@ -11,15 +11,16 @@ lookup takes about a second. So the warm-up is in two parts:
 * at load, before the service accepts traffic: the plain solve and the plain batch (the map
   lookup), which also checks that each model answers a test target;
 * then, on a background thread while the service already answers (:meth:`ModelRegistry.warm_up_in_background`),
-  every other entry point in each of its forms, named by :data:`WARM_UP_STEPS`. The
-  application holds any request that needs them until this is done (see
-  ``service.app.WarmUpGate``), so a request waits for the compiler rather than failing or
-  holding the event loop; ``/readyz`` lists the steps still running.
+  every other entry point in each of its forms, named by :data:`WARM_UP_STEPS`. A request
+  that needs them waits until this is done, within its deadline, else is refused with 503
+  ``warming`` (see service/warmup.py), so it never holds the event loop while the compiler
+  runs; ``/readyz`` lists the steps still running.
 
 :meth:`ModelRegistry.warm_up` does the second part at once (the image build fills its cache so).
 """
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import os
@@ -94,6 +95,37 @@ class Warming:
         self.done = not steps
         self.started = False
         self.seconds: dict[str, float] = {}
+        self.step_started: float | None = None  # time.monotonic() when the running step began
+        self._opened: asyncio.Event | None = None  # set on the event loop when the warm-up ends
+
+    def estimate(self) -> float:
+        """Seconds the warm-up should still take: the reference durations of the steps still to
+        run (:data:`WARM_UP_REFERENCE_SECONDS`), scaled by how this machine did on the steps
+        done so far, less the time the running step has taken; 0 once it is over."""
+        with self._lock:
+            if self.done:
+                return 0.0
+            pending, done, step_started = list(self._pending), dict(self.seconds), self.step_started
+        reference_done = sum(WARM_UP_REFERENCE_SECONDS.get(name, 5.0) for name in done)
+        pace = sum(done.values()) / reference_done if reference_done else 1.0
+        left = pace * sum(WARM_UP_REFERENCE_SECONDS.get(name, 5.0) for name in pending)
+        if step_started is not None:
+            left -= time.monotonic() - step_started
+        return max(left, 1.0)
+
+    async def wait(self, timeout: float) -> bool:
+        """Wait (without holding the event loop) until the warm-up ends or ``timeout`` seconds
+        pass; whether it has ended. Called on the event loop only."""
+        if self.done:
+            return True
+        if self._opened is None:
+            self._opened = asyncio.Event()
+            self.when_done(_setter(asyncio.get_running_loop(), self._opened))
+        try:
+            await asyncio.wait_for(self._opened.wait(), timeout)
+        except (asyncio.TimeoutError, TimeoutError):
+            return self.done
+        return True
 
     @property
     def pending(self) -> list[str]:
@@ -156,6 +188,7 @@ class ModelRegistry:
         try:
             for name, calls in WARM_UP_STEPS.items():
                 step_started = time.perf_counter()
+                warming.step_started = time.monotonic()
                 for entry in self.entries.values():
                     _warm_step(entry, name, calls)
                 seconds = time.perf_counter() - step_started
@@ -241,6 +274,8 @@ def _model_files(models_dir: Path) -> list[Path]:
 
     def unreadable(err: OSError) -> None:
         where = err.filename or models_dir
+        # Counted once: how many model files the folder holds cannot be known without reading it.
+        metrics.MODEL_LOAD_FAILURES.inc()
         log.warning("cannot read the folder %s: %s; the models in it are not served", where, err.strerror or err)
 
     found = []
@@ -333,6 +368,9 @@ def _warm_candidates(s: Solver, p: _Probe) -> None:
 # candidates 1 s; the first model compiles, the others reuse its kernels (milliseconds each).
 WARM_UP_STEPS = {"refine": _warm_refine, "6-DOF": _warm_six_dof, "tracking": _warm_tracking,
                  "candidates": _warm_candidates}
+# The same steps' durations measured with an empty cache on 2 cores (above): what a request
+# that arrives during the warm-up is told to expect (scaled by this machine's pace so far).
+WARM_UP_REFERENCE_SECONDS = {"refine": 17.0, "6-DOF": 9.0, "tracking": 9.0, "candidates": 1.0}
 WARM_UP_NICE = 10  # as the heavy-work threads: the event loop gets the cores first
 _WARM_UP_LOCK = threading.Lock()
 
@@ -346,6 +384,17 @@ def _warm_step(entry: ModelEntry, name: str, calls) -> None:
         log.warning("warm-up: model %s does not answer its %s test target (%s)", entry.id, name, err)
     except Exception:  # a bug: logged with its traceback, the other steps still run
         log.exception("warm-up: model %s failed its %s step", entry.id, name)
+
+
+def _setter(loop: asyncio.AbstractEventLoop, event: asyncio.Event):
+    """A callback for the warm-up's thread that sets ``event`` on its event loop."""
+    def open_gate() -> None:
+        try:
+            loop.call_soon_threadsafe(event.set)
+        except RuntimeError:  # the loop has closed: the server stopped during the warm-up
+            pass
+
+    return open_gate
 
 
 def _still(pending: list[str]) -> str:

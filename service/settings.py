@@ -71,6 +71,11 @@ class Settings(BaseModel):
     header_timeout: Seconds = Field(10.0, description="seconds a connection may take to send a request's headers")
     body_timeout: Seconds = Field(30.0, description="seconds a request may take to send its whole body")
     shutdown_timeout: Seconds = Field(10.0, description="seconds a graceful shutdown waits for requests in flight")
+    max_header_bytes: Annotated[int, Field(ge=1024, le=1024 * 1024)] = Field(
+        16 * 1024, description="largest request header block (request line and headers); over it, 431")
+    # API keys (see service/keys.py): off unless a file is named.
+    api_keys_file: Path | None = Field(None, description="file of SHA-256 hashes of the API keys (one per line)")
+    metrics_keys_file: Path | None = Field(None, description="file of SHA-256 hashes of the keys that open /metrics")
     # Models (see service/registry.py).
     max_model_bytes: Annotated[int, Field(ge=1024)] = Field(256 * MIB, description="largest model file loaded")
 
@@ -117,6 +122,8 @@ class Settings(BaseModel):
         out = {}
         for name in type(self).model_fields:
             value = getattr(self, name)
+            if value is None:
+                continue  # unset: the other process's default is the same
             if isinstance(value, tuple):
                 value = ",".join(value)
             elif isinstance(value, bool):

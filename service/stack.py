@@ -11,6 +11,10 @@
 httptools and uvloop are dependencies of the package, but either can be missing (a platform
 without wheels, an install with ``--no-deps``): the service then serves on the pure-Python
 part, and the start-up line says which parts it runs on.
+
+The sans-I/O WebSocket protocol is served through :class:`service.websocket.GuardedWebSocketProtocol`
+(control-frame budget, draining with 1012); a uvicorn without it serves the classic
+``websockets`` protocol as it is.
 """
 from __future__ import annotations
 
@@ -24,11 +28,22 @@ from .connections import GuardedH11Protocol, GuardedHttpToolsProtocol
 WS_PROTOCOL = "websockets-sansio" if "websockets-sansio" in WS_PROTOCOLS else "websockets"
 
 
+def _ws_protocol():
+    """What uvicorn is given for WebSockets: our guarded class where uvicorn has the sans-I/O
+    protocol, else uvicorn's name of the classic one."""
+    if WS_PROTOCOL != "websockets-sansio":
+        return WS_PROTOCOL
+    from .websocket import GuardedWebSocketProtocol
+
+    return GuardedWebSocketProtocol
+
+
 @dataclass(frozen=True)
 class Stack:
     http: type
     loop: str  # uvicorn's name for the event loop: "uvloop" or "asyncio"
     ws: str
+    ws_protocol: object = None  # a protocol class, or uvicorn's name of one
 
     def describe(self) -> str:
         """For the start-up line, e.g. ``httptools, uvloop, websockets-sansio``."""
@@ -39,7 +54,8 @@ class Stack:
 
 def choose() -> Stack:
     http = GuardedHttpToolsProtocol if GuardedHttpToolsProtocol is not None else GuardedH11Protocol
-    return Stack(http=http, loop="uvloop" if _importable("uvloop") else "asyncio", ws=WS_PROTOCOL)
+    return Stack(http=http, loop="uvloop" if _importable("uvloop") else "asyncio", ws=WS_PROTOCOL,
+                 ws_protocol=_ws_protocol())
 
 
 def _importable(name: str) -> bool:

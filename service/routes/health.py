@@ -10,6 +10,10 @@ may still be compiling: plain solves are answered at full speed, any other reque
 too, once the compiler is done (it waits, it does not fail). While that lasts the answer lists
 the steps still warming, ``{"status": "ready", "warming": ["refine", ...]}``, for a client or
 orchestrator that would rather wait for them; afterwards it is ``{"status": "ready"}``.
+
+Once the process has begun its graceful shutdown (SIGTERM) it is no longer ready: ``/readyz``
+answers 503 ``draining`` on any connection still open, while the work in flight is answered
+(see service/connections.py and service/websocket.py); new connections are refused.
 """
 from __future__ import annotations
 
@@ -18,7 +22,7 @@ from fastapi.responses import Response
 from pydantic import BaseModel, Field
 from starlette.requests import Request
 
-from .. import codec, metrics
+from .. import codec, connections, metrics
 from ..schemas import ErrorBody, Health
 
 router = APIRouter(tags=["health"])
@@ -36,6 +40,8 @@ _OK = b'{"status":"ok"}'
 _READY = b'{"status":"ready"}'
 _NOT_READY = (b'{"error":{"code":"not_ready","message":"no model is loaded: the models directory holds none '
               b'that could be read (see the start-up log)"}}')
+_DRAINING = (b'{"error":{"code":"draining","message":"the server is shutting down: it answers the work in flight '
+             b'and takes no more"}}')
 
 
 @router.get("/healthz", response_model=Health, summary="Liveness: the process answers")
@@ -44,9 +50,11 @@ async def healthz() -> Response:
 
 
 @router.get("/readyz", response_model=Readiness, summary="Readiness: at least one model is loaded",
-            responses={503: {"model": ErrorBody, "description": "no model is loaded"}})
+            responses={503: {"model": ErrorBody, "description": "no model is loaded, or the server is shutting down"}})
 async def readyz(request: Request) -> Response:
     registry = request.app.state.registry
+    if connections.draining():
+        return Response(_DRAINING, status_code=503, media_type="application/json", headers={"Connection": "close"})
     if not registry.entries:
         return Response(_NOT_READY, status_code=503, media_type="application/json")
     warming = registry.warming.pending

@@ -8,7 +8,9 @@ not given). See :func:`iik_core.serialize.limb_space`.
 Plus a fallback for every other path under ``/v1/models/``: a model id without its skeleton
 (``POST /v1/models/right_leg/solve``) would otherwise match the detail route's pattern and get
 405; it is an unknown model (404 ``unknown_model``, listing the loaded ones). A loaded model's
-route asked with the wrong method stays 405.
+route asked with the wrong method stays 405. A loaded model's route with a trailing slash
+(``.../solve/``) is 404 ``not_found`` naming the path without it: its 405 would have said
+"POST is not allowed … use POST".
 """
 from __future__ import annotations
 
@@ -58,6 +60,10 @@ async def other_model_paths(rest: str, request: Request) -> Response:
     parts = [p for p in rest.split("/") if p]
     model_id, operation = "/".join(parts[:2]), "/".join(parts[2:])
     if registry.get(model_id) is not None:
+        if rest.endswith("/") and operation in OPERATIONS:
+            right = request.url.path.rstrip("/")
+            raise ApiError(404, "not_found", f"no route {request.method} {request.url.path[:200]}: the path has a "
+                           f"trailing slash; use {OPERATIONS[operation]} {right[:200]}")
         if operation in OPERATIONS:
             raise ApiError(405, "method_not_allowed", f"{request.method} is not allowed on {request.url.path[:200]}; "
                            f"use {OPERATIONS[operation]}", headers={"Allow": OPERATIONS[operation]})

@@ -12,7 +12,13 @@ A ``solve`` request may name a ``"track"`` (see :mod:`..tracks`): the connection
 track's last answer and answers its next frame as tracked from it.
 
 A bad message, or a bad request inside an array, gets an error answer (``id`` null when no id
-could be read or echoed) and the connection stays open. Messages larger than the configured
+could be read or echoed) and the connection stays open. During the start-up's background
+warm-up a request that needs its kernels waits for them within its deadline, else gets a
+``warming`` error answer (service/warmup.py); the messages after it wait their turn.
+
+When the server shuts down, the connection answers the messages it has read and closes with
+1012 (service/websocket.py). If the shutdown's grace ends first, the message being computed is
+answered with ``shutting_down`` errors (one per request, with their ids) before the close. Messages larger than the configured
 limit (in UTF-8 bytes) are answered with a ``message_too_large`` error without being parsed;
 frames above the transport's hard limit (4× that) close the connection with code 1009.
 """
@@ -32,6 +38,7 @@ from ..errors import ApiError, describe, unknown_model
 from ..registry import ModelRegistry
 from ..settings import Settings
 from ..tracks import TrackTable, parse_track, valid_track_name
+from ..warmup import after_warm_up, needs_kernels
 from ..work import ClientGone, Ticket, submit, too_much_work
 
 router = APIRouter(tags=["stream"])
@@ -91,6 +98,7 @@ class Session:
         self.pool = pool
         self.websocket = websocket
         self.incoming: asyncio.Future | None = None
+        self.current: Job | list[Job] | None = None  # the message being answered, once parsed
 
     async def receive(self) -> dict:
         if self.incoming is not None:
@@ -105,17 +113,45 @@ class Session:
         if size > limit:
             return _error(None, ApiError(
                 413, "message_too_large", f"the message has {size} bytes or more; the limit is {limit}"))
+        self.current = None
         if size > OFFLOAD_BYTES and self.pool is not None:
             parsed = await self._offload(lambda ticket: self.parse(text))
         else:
             parsed = self.parse(text)
         if isinstance(parsed, bytes):  # an error answer already
             return parsed
+        self.current = parsed
+        if not self.registry.warming.done:
+            await self._after_warm_up(parsed)
         if type(parsed) is list:
             return await self._answer_all(parsed)
         if parsed.work <= compute.INLINE_WORK:  # the common case: answer right here
             return codec.dumps(parsed.answer())
         return await self._offload(lambda ticket: codec.dumps(parsed.answer()))
+
+    async def _after_warm_up(self, parsed: Job | list[Job]) -> None:
+        """Wait for the background warm-up if a request of the message needs it; those requests
+        get ``warming`` error answers if it does not end within the deadline."""
+        jobs = parsed if type(parsed) is list else [parsed]
+        needing = [job for job in jobs if job.error is None and (job.operation is not SOLVE or needs_kernels(job.req))]
+        if not needing:
+            return
+        try:
+            await after_warm_up(self.registry.warming, self.settings.request_timeout)
+        except ApiError as err:
+            for job in needing:
+                job.error = err
+
+    def interrupted(self) -> bytes:
+        """The answer to the message being computed when the server's shutdown grace ran out:
+        ``shutting_down`` for each of its requests, with their ids."""
+        err = ApiError(503, "shutting_down", "the server stopped before this request was answered; send it again")
+        current = self.current
+        if current is None:
+            return _error(None, err)
+        if type(current) is list:
+            return codec.dumps([{"id": job.id, "error": err.detail()} for job in current])
+        return codec.dumps({"id": current.id, "error": err.detail()})
 
     def parse(self, text: str) -> Job | list[Job] | bytes:
         """The message's jobs, or the encoded error answer of a message that has none."""
@@ -276,7 +312,10 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
                 # Inline rather than in a helper coroutine: one frame less on every message.
                 try:
                     reply = await session.reply(text)
-                except (ClientGone, asyncio.CancelledError):
+                except asyncio.CancelledError:  # the shutdown's grace ran out (see the module's notes)
+                    await _answer_and_close(websocket, session.interrupted())
+                    return
+                except ClientGone:
                     raise
                 except Exception:  # a bug answers an internal error and keeps the connection
                     log.exception("internal error answering a stream message")
@@ -295,6 +334,14 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
         metrics.TRACKS.dec(tracks)
         if session.incoming is not None:
             session.incoming.cancel()
+
+
+async def _answer_and_close(websocket: WebSocket, reply: bytes) -> None:
+    try:
+        await websocket.send({"type": "websocket.send", "text": reply.decode()})
+        await websocket.send({"type": "websocket.close", "code": 1012, "reason": "service restart"})
+    except (WebSocketDisconnect, OSError, RuntimeError, asyncio.CancelledError):
+        pass  # the client has gone, or the connection closed meanwhile: nobody to tell
 
 
 def _text_of(message: dict) -> str | None:

@@ -1,0 +1,180 @@
+"""API keys: optional, off unless ``IIK_API_KEYS_FILE`` (or ``IIK_METRICS_KEYS_FILE``) names a file.
+
+A key file holds one SHA-256 hash per line, 64 hex digits (upper or lower case), the hash of
+the key's UTF-8 bytes; blank lines and anything after a ``#`` are ignored, so a line may name
+its key's owner. Plain keys are not accepted: the file then holds nothing a reader could use
+(make a hash with ``printf %s "$KEY" | sha256sum``). A file that cannot be read, holds a line
+that is not such a hash, or holds no hash at all is refused at start, with one line naming the
+setting, the file and the line (never the line's text: it may be a key).
+
+A client sends its key as ``Authorization: Bearer <key>``; a WebSocket client may send it at
+the upgrade in that header or, for a browser (which cannot set headers on a WebSocket), as
+``?key=<key>``. The key's SHA-256 is compared with every stored hash by
+:func:`hmac.compare_digest` (no early exit, so the time taken does not depend on which hash
+or how much of it matched). The key itself is never logged or echoed: a ``key`` parameter is
+removed from the request's query string before anything (uvicorn's access log included) sees it.
+
+Which key opens what (see :meth:`Keys.wanted`): ``/healthz`` and ``/readyz`` (probes) and the
+static pages (the viewer's page and files, the API documentation pages and their files) need
+none; ``/metrics`` needs a metrics key when ``IIK_METRICS_KEYS_FILE`` is set, else an API key
+when those are on; every other path, the plain-solve lane and the WebSocket included, needs an
+API key when those are on.
+
+Repeated failures from one address are slowed down (:class:`Failures`): each address has
+``FREE_FAILURES`` failed attempts (missing or wrong key), given back at one per
+``REFILL_SECONDS``; past them each further failure is answered only after ``FAILURE_DELAY``
+seconds, and while ``MAX_DELAYED`` such answers are pending for that address its further
+requests carrying a key are answered 429 ``too_many_attempts`` at once, without being checked.
+A right key from an address that has failures left is served as ever.
+"""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import re
+import time
+from pathlib import Path
+from urllib.parse import parse_qsl, urlencode
+
+HASH_LINE = re.compile(r"[0-9a-fA-F]{64}")
+MAKE_A_HASH = 'printf %s "$KEY" | sha256sum'
+
+# Paths that never need a key: the probes, and pages and files that are the same on every server.
+OPEN_PATHS = frozenset(("/healthz", "/readyz", "/viewer", "/viewer/", "/docs", "/redoc", "/docs/oauth2-redirect"))
+OPEN_PREFIXES = ("/viewer/static/", "/docs/assets/")
+
+FREE_FAILURES = 10
+REFILL_SECONDS = 6.0  # so 10 failures a minute are answered at once
+FAILURE_DELAY = 1.0
+MAX_DELAYED = 4
+MAX_ADDRESSES = 4096  # addresses remembered (the oldest forgotten first)
+
+
+class KeyFileError(ValueError):
+    """A key file the service cannot use; the message is the one-line start-up error."""
+
+
+def read_key_file(path: Path, setting: str) -> tuple[bytes, ...]:
+    """The SHA-256 digests a key file holds (see the module's notes), in file order, once each."""
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except OSError as err:
+        raise KeyFileError(f"{setting}: cannot read {path}: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise KeyFileError(f"{setting}: {path} is not UTF-8 text: it must hold one SHA-256 hash (64 hex digits) "
+                           f"per line") from None
+    digests = []
+    for number, line in enumerate(text.splitlines(), 1):
+        entry = line.split("#", 1)[0].strip()
+        if not entry:
+            continue
+        if not HASH_LINE.fullmatch(entry):
+            raise KeyFileError(f"{setting}: {path} line {number} is not a SHA-256 hash (64 hex digits): store each "
+                               f"key's hash, not the key ({MAKE_A_HASH})")
+        digests.append(bytes.fromhex(entry))
+    if not digests:
+        raise KeyFileError(f"{setting}: {path} holds no key hash, so every request would be refused; add one "
+                           f"({MAKE_A_HASH}) or unset {setting}")
+    return tuple(dict.fromkeys(digests))
+
+
+def digest_of(key: bytes) -> bytes:
+    return hashlib.sha256(key).digest()
+
+
+def matches(digests: tuple[bytes, ...], key: bytes) -> bool:
+    """Whether ``key``'s hash is one of ``digests``, compared with each in constant time."""
+    found = False
+    offered = digest_of(key)
+    for digest in digests:
+        found |= hmac.compare_digest(digest, offered)
+    return found
+
+
+class Keys:
+    """The keys this server was started with: API keys, metrics keys, or both."""
+
+    def __init__(self, api: tuple[bytes, ...] | None, metrics: tuple[bytes, ...] | None) -> None:
+        self.api = api
+        self.metrics = metrics
+        self.failures = Failures()
+
+    @classmethod
+    def from_settings(cls, settings) -> "Keys | None":
+        """None when no key file is set (keys are off); raises KeyFileError for a bad file."""
+        api = read_key_file(settings.api_keys_file, "IIK_API_KEYS_FILE") if settings.api_keys_file else None
+        metrics = (read_key_file(settings.metrics_keys_file, "IIK_METRICS_KEYS_FILE")
+                   if settings.metrics_keys_file else None)
+        return None if api is None and metrics is None else cls(api, metrics)
+
+    def wanted(self, path: str) -> tuple[bytes, ...] | None:
+        """The digests that open ``path``, or None when it needs no key."""
+        if path in OPEN_PATHS or path.startswith(OPEN_PREFIXES):
+            return None
+        if path == "/metrics" and self.metrics is not None:
+            return self.metrics
+        return self.api
+
+
+def bearer(headers) -> bytes | None:
+    """The key of an ``Authorization: Bearer`` header; None without the header, b"" for
+    another scheme or an empty token (which then fails as a wrong key)."""
+    for name, value in headers:
+        if name == b"authorization":
+            scheme, _, token = value.strip().partition(b" ")
+            return token.strip() if scheme.lower() == b"bearer" else b""
+    return None
+
+
+def take_query_key(scope) -> bytes | None:
+    """The ``key`` parameter of the query string, removed from the scope (in place, so that
+    no log line shows it); None when there is none."""
+    query = scope.get("query_string") or b""
+    if b"key" not in query:
+        return None
+    pairs = parse_qsl(query.decode("latin-1"), keep_blank_values=True)
+    found = None
+    kept = []
+    for name, value in pairs:
+        if name == "key":
+            found = value
+        else:
+            kept.append((name, value))
+    if found is None:
+        return None
+    scope["query_string"] = urlencode(kept).encode("latin-1")
+    return found.encode("latin-1")
+
+
+class Failures:
+    """Failed attempts per client address (see the module's notes): ``[allowance, when, pending]``."""
+
+    def __init__(self) -> None:
+        self.table: dict[str, list] = {}
+
+    def _state(self, address: str, now: float) -> list:
+        state = self.table.get(address)
+        if state is None:
+            if len(self.table) >= MAX_ADDRESSES:
+                self.table.pop(next(iter(self.table)))
+            state = self.table[address] = [float(FREE_FAILURES), now, 0]
+        else:
+            state[0] = min(float(FREE_FAILURES), state[0] + (now - state[1]) / REFILL_SECONDS)
+            state[1] = now
+        return state
+
+    def saturated(self, address: str) -> bool:
+        """Whether the address has MAX_DELAYED slowed answers pending: refuse without checking."""
+        state = self.table.get(address)
+        return state is not None and state[2] >= MAX_DELAYED
+
+    def failed(self, address: str) -> float:
+        """Count one failure; the seconds its answer waits (0 while the address has failures left)."""
+        state = self._state(address, time.monotonic())
+        state[0] -= 1.0
+        return 0.0 if state[0] >= 0 else FAILURE_DELAY
+
+    def delayed(self, address: str, change: int) -> None:
+        state = self.table.get(address)
+        if state is not None:
+            state[2] += change
