@@ -260,6 +260,20 @@ if HttpToolsProtocol is not None:
         def _refuse_headers(self) -> None:
             self._refused = True
             self._head_open = False
+            cycle = self.cycle
+            if cycle is not None and not cycle.response_complete:
+                # A request before it (pipelined) is still being answered: answers go in order,
+                # so the 431 follows that answer (nothing more is read meanwhile).
+                self.flow.pause_reading()
+                return
+            self._send_431()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            if self._refused:
+                self._send_431()
+
+        def _send_431(self) -> None:
             if not self.transport.is_closing():
                 self.transport.write(json_error_response(
                     431, b"Request Header Fields Too Large", "headers_too_large",

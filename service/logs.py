@@ -22,7 +22,8 @@ import time
 from uvicorn.config import LOGGING_CONFIG
 
 ACCEPT_LOG_INTERVAL = 10.0
-# Records (the start of their message) that repeat once per connection attempt or request.
+# Records (the start of their message, before any argument) that repeat once per connection
+# attempt or request.
 INVALID_HTTP = "Invalid HTTP request received."
 WS_FLOOD = "closed a WebSocket connection that sends control frames faster than"
 WS_BAD_UTF8 = "closed a WebSocket connection whose text frame is not UTF-8"
@@ -37,6 +38,9 @@ def log_config(settings) -> dict:
     config["loggers"]["iik"] = {"handlers": ["default"], "level": settings.log_level.upper(), "propagate": False}
     filters = config.setdefault("filters", {})
     filters["once_per_interval"] = {"()": OncePerInterval}
+    # A logger's filters see only the records logged on it, not those of its children: the
+    # service's own repeating warnings are logged on iik.service.
+    config["loggers"]["iik.service"] = {"level": settings.log_level.upper(), "filters": ["once_per_interval"]}
     config["loggers"]["asyncio"] = {"handlers": ["default"], "level": "WARNING", "propagate": False,
                                     "filters": ["once_per_interval"]}
     error_filters = ["once_per_interval"]

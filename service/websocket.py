@@ -93,7 +93,7 @@ class GuardedWebSocketProtocol(WebSocketsSansIOProtocol):
             self._fragments += 1
             if self._fragments > MAX_FRAGMENTS:
                 self._abort(1008, "too many fragments")
-                log.warning("%s %d frames (from %s)", WS_FRAGMENTS, MAX_FRAGMENTS, _peer(self))
+                log.warning(WS_FRAGMENTS + " %d frames (from %s)", MAX_FRAGMENTS, _peer(self))
                 return
             self.handle_cont(event)
         elif opcode is Opcode.CLOSE:
@@ -113,7 +113,7 @@ class GuardedWebSocketProtocol(WebSocketsSansIOProtocol):
         if self._control_tokens >= 0 and not unread:
             return True
         self._abort(1008, "too many control frames")
-        log.warning("%s %d a second (a burst of %d%s; from %s)", WS_FLOOD, CONTROL_RATE, CONTROL_BURST,
+        log.warning(WS_FLOOD + " %d a second (a burst of %d%s; from %s)", CONTROL_RATE, CONTROL_BURST,
                     ", pongs unread" if unread else "", _peer(self))
         return False
 
@@ -133,7 +133,7 @@ class GuardedWebSocketProtocol(WebSocketsSansIOProtocol):
             try:
                 message = {"type": "websocket.receive", "text": data.decode()}
             except UnicodeDecodeError:
-                log.warning("%s (close code 1007; from %s)", WS_BAD_UTF8, _peer(self))
+                log.warning(WS_BAD_UTF8 + " (close code 1007; from %s)", _peer(self))
                 self.conn.send_close(1007, "invalid UTF-8 in a text frame")
                 self.handle_parser_exception()
                 return
