@@ -3,7 +3,8 @@
 - With an empty numba cache (``NUMBA_CACHE_DIR`` a fresh directory) the server answers plain
   solves as soon as it serves, while refinement, 6-DOF, tracking and candidates compile in the
   background; ``/readyz`` is 200 and lists what is still warming. Requests that need those
-  kernels, sent right after start, wait and get exactly the answers the warm server gives.
+  kernels, sent right after start, wait (their deadline allowing) and get exactly the answers
+  the warm server gives, a body of over 200 KB included.
 - With ``--workers 2``, both workers answer (each connection's owner is read from /proc), the
   parent has imported neither numpy nor numba (its memory maps hold none of their shared
   objects) and is far smaller than a worker, and killing it stops the workers.
@@ -49,6 +50,8 @@ def requests_needing_the_warm_up(path: np.ndarray) -> list[tuple[str, dict]]:
         ("refine", {"target": nxt, "dofs": [0.0] * 9}),
         ("candidates", {"target": target, "max_candidates": 4}),
         ("solve/batch", {"targets": path.tolist(), "sequence": True}),
+        # Over 200 KB: read whole before it waits (a body left unread would meet the body timeout).
+        ("solve/batch", {"targets": np.tile(path, (400, 1)).tolist(), "refine": True}),
     ]
 
 
@@ -139,7 +142,10 @@ def solve_on_new_connection(port: int) -> tuple[bytes, socket.socket]:
 def test_requests_sent_during_the_warm_up_wait_and_get_the_warm_answers(test_models_dir, launch, tmp_path,
                                                                         solvers, mocap_file):
     # An empty cache: the kernels beyond the plain lookup compile for seconds (about 30 s on 2 cores).
-    server = launch(test_models_dir, env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}, warm=False)
+    # A deadline longer than that, so the requests wait rather than get 503 warming
+    # (test_warm_up_bodies.py), and a body timeout shorter.
+    server = launch(test_models_dir, env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache"), "IIK_REQUEST_TIMEOUT": "600",
+                                          "IIK_BODY_TIMEOUT": "2"}, warm=False)
     path = leg_path(solvers, mocap_file)
     during = readyz(server)
     assert during.status_code == 200 and during.json()["status"] == "ready"
