@@ -180,10 +180,17 @@ class GuardedWebSocketProtocol(WebSocketsSansIOProtocol):
             self._close_for_restart()
 
     def _close_for_restart(self) -> None:
+        """The closing handshake with 1012: the close frame, then reading again (what the client
+        still sends is dropped) until its close frame comes back or ``close_timeout`` passes.
+        Closing the socket at once, with unread bytes from the client in it, would reset the
+        connection instead: the client would see an error, not the restart."""
         if self.close_sent or self.transport.is_closing():
             return
         self.queue.put_nowait({"type": "websocket.disconnect", "code": RESTART})
         self.conn.send_close(RESTART, "service restart")
         self.transport.write(b"".join(self.conn.data_to_send()))
         self.close_sent = True
-        self.transport.close()
+        if self.read_paused:
+            self.read_paused = False
+            self.transport.resume_reading()
+        self.close_timer = self.loop.call_later(self.close_timeout, self.transport.close)
