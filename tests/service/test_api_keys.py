@@ -18,6 +18,8 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
+import wire
+
 from service.keys import FREE_FAILURES, MAX_DELAYED
 
 LEG = "cmu/right_leg"
@@ -45,17 +47,16 @@ def write_keys(path, *lines: str):
 def keyed(tmp_path_factory):
     """A server with two API keys (one written in upper case, with a comment) and a metrics key,
     and the access log on (so that it would show a key if one were logged)."""
-    import conftest
-
+    helpers = wire.service_helpers()
     root = tmp_path_factory.mktemp("keys")
     api = write_keys(root / "api-keys", "# rigs", sha256(API_KEY) + "  # stage rig 1", "", sha256(OTHER_API_KEY).upper())
     metrics = write_keys(root / "metrics-keys", sha256(METRICS_KEY))
-    server = conftest.start_server(conftest.make_models_dir(root), root / "server.log", env={
+    server = helpers.start_server(helpers.make_models_dir(root), root / "server.log", env={
         "IIK_API_KEYS_FILE": str(api), "IIK_METRICS_KEYS_FILE": str(metrics), "IIK_ACCESS_LOG": "true"})
     try:
         yield server
     finally:
-        conftest.stop_server(server)
+        helpers.stop_server(server)
 
 
 def solve(server, headers=None, body=None) -> httpx.Response:

@@ -17,6 +17,8 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
+import wire
+
 LEG = "cmu/right_leg"
 SETTINGS = {"IIK_REQUEST_TIMEOUT": "1", "IIK_BODY_TIMEOUT": "2"}
 
@@ -29,15 +31,14 @@ def targets(count: int) -> list[list[float]]:
 @pytest.fixture(scope="module")
 def cold(tmp_path_factory):
     """One server with an empty numba cache, for the whole module (its warm-up takes tens of seconds)."""
-    import conftest  # tests/service/conftest.py: the folder is on the path, as for wire.py
-
+    helpers = wire.service_helpers()
     root = tmp_path_factory.mktemp("cold")
-    server = conftest.start_server(conftest.make_models_dir(root), root / "server.log",
+    server = helpers.start_server(helpers.make_models_dir(root), root / "server.log",
                                    env={**SETTINGS, "NUMBA_CACHE_DIR": str(root / "numba-cache")}, warm=False)
     try:
         yield server
     finally:
-        conftest.stop_server(server)
+        helpers.stop_server(server)
 
 
 def still_warming(server) -> bool:

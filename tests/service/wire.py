@@ -8,13 +8,33 @@ path, as for tests/clients/support.py.
 from __future__ import annotations
 
 import base64
+import importlib.util
 import os
 import socket
 import struct
+import sys
 from pathlib import Path
 from urllib.parse import urlsplit
 
 TEXT, BINARY, CONT, CLOSE, PING, PONG = 1, 2, 0, 8, 9, 10
+SERVICE_CONFTEST = Path(__file__).with_name("conftest.py")
+
+
+def service_helpers():
+    """This folder's conftest.py as a module (``start_server``, ``make_models_dir``, ...), for a
+    fixture of wider scope than ``launch``. Loaded by path under the name tests/browser uses:
+    ``import conftest`` could find another folder's."""
+    module = sys.modules.get("iik_service_helpers")
+    if module is None:
+        spec = importlib.util.spec_from_file_location("iik_service_helpers", SERVICE_CONFTEST)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["iik_service_helpers"] = module
+        try:
+            spec.loader.exec_module(module)
+        except BaseException:
+            del sys.modules["iik_service_helpers"]
+            raise
+    return module
 
 
 def rss_bytes(pid: int) -> int:

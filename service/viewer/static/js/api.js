@@ -17,13 +17,30 @@ async function readJson(response, what) {
   return body;
 }
 
+// The API key, for a server started with IIK_API_KEYS_FILE: sent as `Authorization: Bearer`
+// on HTTP and as `?key=` on the WebSocket (a browser cannot set headers on one). Kept for the
+// tab's life only (sessionStorage), never in the page's address or its log.
+const KEY_ITEM = "iik.apiKey";
+let apiKey = sessionStorage.getItem(KEY_ITEM) || "";
+
+export function setApiKey(key) {
+  apiKey = key;
+  if (key) sessionStorage.setItem(KEY_ITEM, key); else sessionStorage.removeItem(KEY_ITEM);
+}
+
+export function hasApiKey() { return apiKey !== ""; }
+
+function headers(extra = {}) {
+  return apiKey ? { ...extra, Authorization: `Bearer ${apiKey}` } : extra;
+}
+
 export async function getJson(path) {
-  return readJson(await fetch(new URL(path, document.baseURI)), `GET ${path}`);
+  return readJson(await fetch(new URL(path, document.baseURI), { headers: headers() }), `GET ${path}`);
 }
 
 export async function postJson(path, body) {
   const response = await fetch(new URL(path, document.baseURI), {
-    method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+    method: "POST", headers: headers({ "Content-Type": "application/json" }), body: JSON.stringify(body) });
   return readJson(response, `POST ${path}`);
 }
 
@@ -42,13 +59,22 @@ export class Stream {
     this.opened = this._open();
   }
 
+  // A new connection (e.g. with another API key); requests waiting on the old one fail.
+  reconnect() {
+    if (this.socket.readyState <= WebSocket.OPEN) this.socket.close();
+    this.opened = this._open();
+  }
+
   _open() {
     const url = new URL("v1/stream", document.baseURI);
     url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
+    if (apiKey) url.searchParams.set("key", apiKey);
     this.socket = new WebSocket(url);
-    return new Promise((resolve, reject) => {
+    const shown = new URL(url); shown.search = "";  // an error message never shows the key
+    const opened = new Promise((resolve, reject) => {
       this.socket.onopen = () => { this.onStatus("connected"); resolve(); };
-      this.socket.onerror = () => reject(new ApiError("ws_error", `cannot open ${url}`));
+      this.socket.onerror = () => reject(new ApiError("ws_error", `cannot open ${shown}` +
+        (apiKey ? "" : " (does the server need an API key?)")));
       this.socket.onclose = () => {
         this.onStatus("disconnected");
         for (const { reject: fail } of this.waiting.values()) fail(new ApiError("ws_closed", "the connection closed"));
@@ -56,6 +82,8 @@ export class Stream {
       };
       this.socket.onmessage = (event) => this._receive(event.data);
     });
+    opened.catch(() => {});  // reported to the send() that awaits it, not as an unhandled rejection
+    return opened;
   }
 
   async send(request) {

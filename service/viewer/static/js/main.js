@@ -1,7 +1,7 @@
 // The viewer: choose a model, drag the target, see the natural posture, pick among candidates,
 // play a clip. Every posture comes from the service's public API; `window.iikViewer` exposes
 // what is drawn and the measured times, for the browser tests and for the curious.
-import { getJson, postJson, resultOf, Stream } from "./api.js";
+import { getJson, hasApiKey, postJson, resultOf, setApiKey, Stream } from "./api.js";
 import { afterFrame, msToNextFrame } from "./frames.js";
 import { formatNumber, LimbScene, THREE } from "./scene.js";
 import { ChangePlot, largestRotationChange } from "./plot.js";
@@ -59,7 +59,10 @@ function setStatus(text, kind = "info") {
 
 function setConnection(s) { $("connection").textContent = s; $("connection").className = `pill ${s}`; }
 
-function showError(err) { setStatus(err.message || String(err), "error"); }
+function showError(err) {
+  const hint = err.code === "unauthorized" ? ": enter the key under the title and press Use key" : "";
+  setStatus((err.message || String(err)) + hint, "error");
+}
 
 function keep(list, value) { list.push(value); if (list.length > KEPT_TIMES) list.shift(); }
 
@@ -516,6 +519,22 @@ function installControls() {
   $("refine-here").addEventListener("click", () => refineFromHere().catch(showError));
   $("play").addEventListener("click", () => playClip().catch((err) => { showError(err); stopClip(); }));
   $("stop").addEventListener("click", stopClip);
+  $("key-form").addEventListener("submit", (event) => {
+    event.preventDefault();
+    useKey($("api-key").value.trim()).catch(showError);
+  });
+}
+
+// Another API key: a new WebSocket with it, and the models and clips read again.
+async function useKey(key) {
+  setApiKey(key);
+  $("api-key").value = "";
+  $("api-key").placeholder = hasApiKey() ? "a key is in use (enter another to change it)" : "API key, if the server needs one";
+  stream.reconnect();
+  await loadModels();
+  await loadClips();
+  setStatus(hasApiKey() ? "the key is accepted" : "no key in use");
+  window.iikViewer.ready = true;
 }
 
 async function start() {
