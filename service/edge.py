@@ -18,9 +18,11 @@ With keys off the cost is one ``try`` around the application call.
 from __future__ import annotations
 
 import asyncio
+from hashlib import sha256
+from hmac import compare_digest
 
 from . import codec, metrics
-from .keys import FAILURE_DELAY, Keys, bearer, matches, take_query_key
+from .keys import FAILURE_DELAY, Keys, take_query_key
 
 _JSON = (b"content-type", b"application/json")
 _CHALLENGE = (b"www-authenticate", b'Bearer realm="iik"')
@@ -35,6 +37,7 @@ _MISSING = _error("unauthorized", "this server needs an API key: send it as Auth
 _WRONG = _error("unauthorized", "the API key is not valid for this server")
 _TOO_MANY = _error("too_many_attempts", "too many requests with a missing or wrong key from this address; "
                                         "wait and send a valid key")
+_VALID_REMEMBERED = 256  # valid keys whose hash is remembered (all forgotten past this many)
 _SHUTTING_DOWN = _error("shutting_down", "the server stopped before this request was answered; send it again")
 
 
@@ -49,14 +52,18 @@ class Edge:
         self.keys = keys
         self.cors = bool(getattr(getattr(app, "state", None), "settings", None)
                          and app.state.settings.cors_origins)
+        self._valid: dict[bytes, bytes] = {}  # a valid key's bytes -> its SHA-256
 
     def __getattr__(self, name: str):
         return getattr(self.app, name)
 
     async def __call__(self, scope, receive, send) -> None:
         keys = self.keys
-        if keys is not None and scope["type"] != "lifespan" and not await self._admitted(keys, scope, send):
-            return
+        if keys is not None and scope["type"] != "lifespan":
+            refusal = self._refusal(keys, scope)
+            if refusal is not None:
+                await self._refuse_after(keys, scope, send, *refusal)
+                return
         try:
             await self.app(scope, receive, send)
         except asyncio.CancelledError:
@@ -64,28 +71,59 @@ class Edge:
                 await _cut_off(send)
             # A cancelled WebSocket answered its message already (or had none in flight).
 
-    async def _admitted(self, keys: Keys, scope, send) -> bool:
-        """Whether the request may go on; if not, it has been answered."""
+    def _refusal(self, keys: Keys, scope) -> tuple | None:
+        """None when the request may go on, else (its reason, the client's address).
+
+        Plain code rather than calls into service/keys.py: this runs before every request,
+        and each call costs about what the check itself does. The key's SHA-256 is compared
+        with every stored digest by compare_digest, with no early exit.
+        """
+        path = scope["path"]
         query_key = take_query_key(scope) if scope.get("query_string") else None
-        digests = keys.wanted(scope["path"])
+        if path.startswith("/v1/"):  # every API path (none is open): the hot path
+            digests = keys.api
+        else:
+            digests = keys.wanted(path)
         if digests is None:
-            return True
-        if self.cors and scope["type"] == "http" and scope["method"] == "OPTIONS":
-            return True  # a CORS preflight carries no key; the request it announces will
-        key = bearer(scope["headers"])
+            return None
+        key = None
+        for name, value in scope["headers"]:
+            if name == b"authorization":  # "Bearer <key>" (the scheme in any case); else a wrong key
+                key = value[7:].strip() if value[:7].lower() == b"bearer " else b""
+                break
         if key is None and scope["type"] == "websocket":
             key = query_key
         client = scope.get("client")
         address = client[0] if client else ""
         failures = keys.failures
-        if key is not None and failures.saturated(address):
-            metrics.unauthorized("too_many_attempts")
-            await _refuse(scope, send, 429, _TOO_MANY, [(b"retry-after", b"%d" % round(1 + FAILURE_DELAY))])
-            return False
-        if key and matches(digests, key):
-            return True
-        reason = "missing" if key is None else "wrong"
+        if key is not None and failures.table and failures.saturated(address):
+            return "too_many_attempts", address
+        if key:
+            # The SHA-256 of a key that was valid before is remembered (it is the same on every
+            # request of a rig); any other key is hashed. The comparison is the same either way.
+            known = self._valid
+            offered = known.get(key)
+            if offered is None:
+                offered = sha256(key).digest()
+            found = False
+            for digest in digests:
+                found |= compare_digest(digest, offered)
+            if found:
+                if len(known) >= _VALID_REMEMBERED:
+                    known.clear()
+                known[key] = offered
+                return None
+        if self.cors and scope["type"] == "http" and scope["method"] == "OPTIONS":
+            return None  # a CORS preflight carries no key; the request it announces will
+        return ("missing" if key is None else "wrong"), address
+
+    async def _refuse_after(self, keys: Keys, scope, send, reason: str, address: str) -> None:
+        """Answer a refused request: at once, or after the delay of a slowed address."""
         metrics.unauthorized(reason)
+        if reason == "too_many_attempts":
+            await _refuse(scope, send, 429, _TOO_MANY, [(b"retry-after", b"%d" % round(1 + FAILURE_DELAY))])
+            return
+        failures = keys.failures
         delay = failures.failed(address)
         if delay:
             failures.delayed(address, +1)
@@ -93,8 +131,7 @@ class Edge:
                 await asyncio.sleep(delay)
             finally:
                 failures.delayed(address, -1)
-        await _refuse(scope, send, 401, _MISSING if key is None else _WRONG, [_CHALLENGE])
-        return False
+        await _refuse(scope, send, 401, _MISSING if reason == "missing" else _WRONG, [_CHALLENGE])
 
 
 async def _refuse(scope, send, status: int, body: bytes, headers: list) -> None:

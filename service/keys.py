@@ -11,7 +11,7 @@ A client sends its key as ``Authorization: Bearer <key>``; a WebSocket client ma
 the upgrade in that header or, for a browser (which cannot set headers on a WebSocket), as
 ``?key=<key>``. The key's SHA-256 is compared with every stored hash by
 :func:`hmac.compare_digest` (no early exit, so the time taken does not depend on which hash
-or how much of it matched). The key itself is never logged or echoed: a ``key`` parameter is
+or how much of it matched): see service/edge.py, which checks every request. The key itself is never logged or echoed: a ``key`` parameter is
 removed from the request's query string before anything (uvicorn's access log included) sees it.
 
 Which key opens what (see :meth:`Keys.wanted`): ``/healthz`` and ``/readyz`` (probes) and the
@@ -29,8 +29,6 @@ A right key from an address that has failures left is served as ever.
 """
 from __future__ import annotations
 
-import hashlib
-import hmac
 import re
 import time
 from pathlib import Path
@@ -78,19 +76,6 @@ def read_key_file(path: Path, setting: str) -> tuple[bytes, ...]:
     return tuple(dict.fromkeys(digests))
 
 
-def digest_of(key: bytes) -> bytes:
-    return hashlib.sha256(key).digest()
-
-
-def matches(digests: tuple[bytes, ...], key: bytes) -> bool:
-    """Whether ``key``'s hash is one of ``digests``, compared with each in constant time."""
-    found = False
-    offered = digest_of(key)
-    for digest in digests:
-        found |= hmac.compare_digest(digest, offered)
-    return found
-
-
 class Keys:
     """The keys this server was started with: API keys, metrics keys, or both."""
 
@@ -114,16 +99,6 @@ class Keys:
         if path == "/metrics" and self.metrics is not None:
             return self.metrics
         return self.api
-
-
-def bearer(headers) -> bytes | None:
-    """The key of an ``Authorization: Bearer`` header; None without the header, b"" for
-    another scheme or an empty token (which then fails as a wrong key)."""
-    for name, value in headers:
-        if name == b"authorization":
-            scheme, _, token = value.strip().partition(b" ")
-            return token.strip() if scheme.lower() == b"bearer" else b""
-    return None
 
 
 def take_query_key(scope) -> bytes | None:
