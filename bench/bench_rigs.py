@@ -12,7 +12,8 @@ port (or ``--url`` of a running one). Then, for ``--seconds`` each (default 15):
     default 100 iterations), halved after each 413 ``too_much_work``; with ``--deep`` instead
     budget / 10,000 hinted targets at 10,000 iterations, tolerance 0;
   - ``flood``: ``--flooders`` (default 4) WebSocket connections that send pings as fast as
-    they can and never read, each opened again whenever the server closes it.
+    they can and never read; with ``--reconnect`` each is opened again whenever the server
+    closes it (a connection flood as well), else it waits for the run's end.
 
 Runs: one without anything beside the rigs, then ``--runs`` (default 3) of each kind, back to
 back. Printed per run: frames, late frames (count and share), round-trip p50 / p99 / max, and
@@ -74,8 +75,8 @@ def _ping_frame() -> bytes:
     return bytes([0x89, 0x80 | len(payload)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
 
 
-def flooder(url: str, seconds: float, out) -> None:
-    """Pings as fast as the socket takes them, never reading; reconnects when closed."""
+def flooder(url: str, seconds: float, reconnect: bool, out) -> None:
+    """Pings as fast as the socket takes them, never reading; reconnects when closed if asked."""
     parts = urlsplit(url)
     frames = _ping_frame() * 256
     closed = 0
@@ -99,6 +100,8 @@ def flooder(url: str, seconds: float, out) -> None:
                     sock.sendall(frames)
             except OSError:
                 closed += 1
+        if not reconnect:
+            break
     out.put(closed)
 
 
@@ -111,7 +114,7 @@ async def run_once(url: str, args, beside: str | None, budget: int) -> dict:
         helpers = [multiprocessing.Process(target=heavy_client, args=(
             url, args.seconds, args.start_targets, args.deep, budget, out))]
     elif beside == "flood":
-        helpers = [multiprocessing.Process(target=flooder, args=(ws_url, args.seconds, out))
+        helpers = [multiprocessing.Process(target=flooder, args=(ws_url, args.seconds, args.reconnect, out))
                    for _ in range(args.flooders)]
     for process in helpers:
         process.start()
@@ -155,6 +158,7 @@ def main() -> int:
     parser.add_argument("--start-targets", type=int, default=20_000)
     parser.add_argument("--deep", action="store_true", help="budget / 10,000 hinted targets at 10,000 iterations")
     parser.add_argument("--flooders", type=int, default=4)
+    parser.add_argument("--reconnect", action="store_true", help="flooders reconnect when closed")
     parser.add_argument("--budget", type=int, default=1_000_000, help="the server's IIK_WORK_BUDGET")
     args = parser.parse_args()
     period = 1.0 / args.hz
