@@ -115,7 +115,7 @@ class Session:
                 413, "message_too_large", f"the message has {size} bytes or more; the limit is {limit}"))
         self.current = None
         if size > OFFLOAD_BYTES and self.pool is not None:
-            parsed = await self._offload(lambda ticket: self.parse(text))
+            parsed = await self._offload(lambda ticket: self._parse_offloaded(text, ticket))
         else:
             parsed = self.parse(text)
         if isinstance(parsed, bytes):  # an error answer already
@@ -128,6 +128,15 @@ class Session:
         if parsed.work <= compute.INLINE_WORK:  # the common case: answer right here
             return codec.dumps(parsed.answer())
         return await self._offload(lambda ticket: codec.dumps(parsed.answer()))
+
+    def _parse_offloaded(self, text: str, ticket: Ticket):
+        """:meth:`parse` on a heavy-work thread. A client that left while its message was parsed
+        (a large one takes a second or more) stopped that work: counted as heavy work is, where
+        it stops."""
+        parsed = self.parse(text)
+        if ticket.cancelled:
+            metrics.refused("client_gone")
+        return parsed
 
     async def _after_warm_up(self, parsed: Job | list[Job]) -> None:
         """Wait for the background warm-up if a request of the message needs it; those requests
