@@ -1,0 +1,155 @@
+"""The outermost layer of the application: API keys, and work cut off by a shutdown.
+
+:class:`Edge` wraps the whole ASGI application, the plain-solve lane included (see
+service/lane.py), so nothing is answered before it has looked at the request:
+
+- with keys configured (service/keys.py), a request that needs a key and has no valid one is
+  refused here: HTTP 401 ``unauthorized`` in the service's JSON error shape (with
+  ``WWW-Authenticate: Bearer``); a WebSocket upgrade is refused with the same HTTP answer, so
+  no connection opens. Slowed and refused-at-once failures are described in service/keys.py.
+- a graceful shutdown whose grace (``IIK_SHUTDOWN_TIMEOUT``) ends before a request's work does
+  cancels that request's task. uvicorn would log the cancellation with a traceback and answer
+  a plain-text 500; here an HTTP request gets 503 ``shutting_down`` with ``Retry-After`` (send
+  it again, to this server once restarted or to another replica), and the cancellation is not
+  logged. (The WebSocket route answers its in-flight message itself: service/routes/stream.py.)
+
+With keys off the cost is one ``try`` around the application call.
+"""
+from __future__ import annotations
+
+import asyncio
+from hashlib import sha256
+from hmac import compare_digest
+
+from . import codec, metrics
+from .keys import FAILURE_DELAY, Keys, take_query_key
+
+_JSON = (b"content-type", b"application/json")
+_CHALLENGE = (b"www-authenticate", b'Bearer realm="iik"')
+
+
+def _error(code: str, message: str) -> bytes:
+    return codec.dumps({"error": {"code": code, "message": message}})
+
+
+_MISSING = _error("unauthorized", "this server needs an API key: send it as Authorization: Bearer <key> "
+                                  "(a WebSocket may send ?key=<key> instead)")
+_WRONG = _error("unauthorized", "the API key is not valid for this server")
+_TOO_MANY = _error("too_many_attempts", "too many requests with a missing or wrong key from this address; "
+                                        "wait and send a valid key")
+_VALID_REMEMBERED = 256  # valid keys whose hash is remembered (all forgotten past this many)
+_SHUTTING_DOWN = _error("shutting_down", "the server stopped before this request was answered; send it again")
+
+
+def wrap(app, keys: Keys | None):
+    """``app`` behind the edge; its attributes (``state``, routes) stay reachable."""
+    return Edge(app, keys)
+
+
+class Edge:
+    def __init__(self, app, keys: Keys | None) -> None:
+        self.app = app
+        self.keys = keys
+        self.cors = bool(getattr(getattr(app, "state", None), "settings", None)
+                         and app.state.settings.cors_origins)
+        self._valid: dict[bytes, bytes] = {}  # a valid key's bytes -> its SHA-256
+
+    def __getattr__(self, name: str):
+        return getattr(self.app, name)
+
+    async def __call__(self, scope, receive, send) -> None:
+        keys = self.keys
+        if keys is not None and scope["type"] != "lifespan":
+            refusal = self._refusal(keys, scope)
+            if refusal is not None:
+                await self._refuse_after(keys, scope, send, *refusal)
+                return
+        try:
+            await self.app(scope, receive, send)
+        except asyncio.CancelledError:
+            if scope["type"] == "http":
+                await _cut_off(send)
+            # A cancelled WebSocket answered its message already (or had none in flight).
+
+    def _refusal(self, keys: Keys, scope) -> tuple | None:
+        """None when the request may go on, else (its reason, the client's address).
+
+        Plain code rather than calls into service/keys.py: this runs before every request,
+        and each call costs about what the check itself does. The key's SHA-256 is compared
+        with every stored digest by compare_digest, with no early exit.
+        """
+        path = scope["path"]
+        query_key = take_query_key(scope) if scope.get("query_string") else None
+        if path.startswith("/v1/"):  # every API path (none is open): the hot path
+            digests = keys.api
+        else:
+            digests = keys.wanted(path)
+        if digests is None:
+            return None
+        key = None
+        for name, value in scope["headers"]:
+            if name == b"authorization":  # "Bearer <key>" (the scheme in any case); else a wrong key
+                key = value[7:].strip() if value[:7].lower() == b"bearer " else b""
+                break
+        if key is None and scope["type"] == "websocket":
+            key = query_key
+        client = scope.get("client")
+        address = client[0] if client else ""
+        failures = keys.failures
+        if key is not None and failures.table and failures.saturated(address):
+            return "too_many_attempts", address
+        if key:
+            # The SHA-256 of a key that was valid before is remembered (it is the same on every
+            # request of a rig); any other key is hashed. The comparison is the same either way.
+            known = self._valid
+            offered = known.get(key)
+            if offered is None:
+                offered = sha256(key).digest()
+            found = False
+            for digest in digests:
+                found |= compare_digest(digest, offered)
+            if found:
+                if len(known) >= _VALID_REMEMBERED:
+                    known.clear()
+                known[key] = offered
+                return None
+        if self.cors and scope["type"] == "http" and scope["method"] == "OPTIONS":
+            return None  # a CORS preflight carries no key; the request it announces will
+        return ("missing" if key is None else "wrong"), address
+
+    async def _refuse_after(self, keys: Keys, scope, send, reason: str, address: str) -> None:
+        """Answer a refused request: at once, or after the delay of a slowed address."""
+        metrics.unauthorized(reason)
+        if reason == "too_many_attempts":
+            await _refuse(scope, send, 429, _TOO_MANY, [(b"retry-after", b"%d" % round(1 + FAILURE_DELAY))])
+            return
+        failures = keys.failures
+        delay = failures.failed(address)
+        if delay:
+            failures.delayed(address, +1)
+            try:
+                await asyncio.sleep(delay)
+            finally:
+                failures.delayed(address, -1)
+        await _refuse(scope, send, 401, _MISSING if reason == "missing" else _WRONG, [_CHALLENGE])
+
+
+async def _refuse(scope, send, status: int, body: bytes, headers: list) -> None:
+    head = [_JSON, (b"content-length", b"%d" % len(body)), *headers]
+    if scope["type"] == "http":
+        await send({"type": "http.response.start", "status": status, "headers": head})
+        await send({"type": "http.response.body", "body": body})
+    elif "websocket.http.response" in (scope.get("extensions") or {}):
+        await send({"type": "websocket.http.response.start", "status": status, "headers": head})
+        await send({"type": "websocket.http.response.body", "body": body})
+    else:  # a server without the denial-response extension: it answers 403 itself
+        await send({"type": "websocket.close", "code": 1008})
+
+
+async def _cut_off(send) -> None:
+    try:
+        await send({"type": "http.response.start", "status": 503, "headers": [
+            _JSON, (b"content-length", b"%d" % len(_SHUTTING_DOWN)), (b"retry-after", b"1"), (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": _SHUTTING_DOWN})
+    except (RuntimeError, OSError):
+        pass  # the answer had begun, or the client has gone: uvicorn closes the connection
