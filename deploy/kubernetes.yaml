@@ -28,14 +28,17 @@ spec:
         runAsNonRoot: true
         runAsUser: 10001
         runAsGroup: 10001
-      # Longer than IIK_SHUTDOWN_TIMEOUT (10 s): in-flight requests finish or are cut off first.
+      # Longer than the preStop pause (5 s) plus IIK_SHUTDOWN_TIMEOUT (10 s): in-flight
+      # requests finish or are cut off first.
       terminationGracePeriodSeconds: 30
       containers:
         - name: iik
           image: iik:0.1.0  # your registry's copy of the image
           imagePullPolicy: IfNotPresent
-          ports:
-            - {name: http, containerPort: 8000}
+          # The server listens on 8000 (IIK_PORT in the image). There is deliberately no `ports:`
+          # list: in Kubernetes it only documents the port (the Service and the probes below
+          # name 8000 themselves), while `podman kube play` publishes every listed containerPort
+          # on the host, where three replicas cannot all bind it.
           env:
             - {name: IIK_LOG_LEVEL, value: info}
             - {name: IIK_LOG_FORMAT, value: json}  # one JSON object per line, for the log collector
@@ -43,23 +46,30 @@ spec:
           resources:
             requests: {cpu: 500m, memory: 384Mi}
             limits: {cpu: "1", memory: 768Mi}
+          # A terminating pod leaves the Service's endpoints while it is already being stopped;
+          # for those few seconds new connections could still be routed to it. Keep serving
+          # through them, then SIGTERM: the server answers what is in flight, closes each
+          # WebSocket with 1012 and exits, and the rigs reconnect to the other replicas.
+          lifecycle:
+            preStop:
+              exec: {command: [sleep, "5"]}
           securityContext:
             allowPrivilegeEscalation: false
             capabilities: {drop: [ALL]}
           # The models are loaded and the kernels warmed up before the port opens; on a node
           # whose CPU differs from the build machine's, numba recompiles once (~30 s).
           startupProbe:
-            httpGet: {path: /healthz, port: http}
+            httpGet: {path: /healthz, port: 8000}
             periodSeconds: 2
             failureThreshold: 60
           # Ready once a model is loaded (503 with none); alive while the process answers.
           readinessProbe:
-            httpGet: {path: /readyz, port: http}
+            httpGet: {path: /readyz, port: 8000}
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:
-            httpGet: {path: /healthz, port: http}
+            httpGet: {path: /healthz, port: 8000}
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3
@@ -74,7 +84,7 @@ spec:
   type: ClusterIP
   selector: {app.kubernetes.io/name: iik-pose}
   ports:
-    - {name: http, port: 80, targetPort: http}
+    - {name: http, port: 80, targetPort: 8000}
 ---
 apiVersion: policy/v1
 kind: PodDisruptionBudget
