@@ -82,6 +82,7 @@ python="$(python_command)"
 # Small probes in Python (the project needs it anyway; no socat or curl required):
 #   free PORT...   exit 1 naming the first port of 127.0.0.1 that cannot be bound
 #   probe PORT...  one word per port: ready, warming, unready (503 or another status), refused
+#                  (nothing listens, or the connection failed), timeout (no answer within 2 s)
 #   servers SOCK   "NAME STATUS" for each server of backend iik, from HAProxy's `show stat`
 #   admin SOCK CMD one runtime API command; fails when HAProxy answers with an error
 # shellcheck disable=SC2016
@@ -118,6 +119,10 @@ elif what == "probe":
             print("warming" if body.get("warming") else "ready")
         except urllib.error.HTTPError:
             print("unready")
+        except TimeoutError:
+            print("timeout")
+        except urllib.error.URLError as err:
+            print("timeout" if isinstance(err.reason, TimeoutError) else "refused")
         except (OSError, ValueError):
             print("refused")
 elif what == "servers":
@@ -250,10 +255,20 @@ wait_ready() {
   done
 }
 
+# Whether process $1 still exists and has not died yet (a zombie has: it only waits for
+# its parent to read its status). Its command line is no test here: an exiting process
+# loses it before it is dead.
+running() {
+  local stat
+  { read -r stat < "/proc/$1/stat"; } 2>/dev/null || return 1
+  stat="${stat##*) }"
+  [[ "${stat%% *}" != [ZX] ]]
+}
+
 # Waits up to $2 seconds for process $1 (not our child) to be gone.
 wait_gone() {
   local pid="$1" deadline=$(( SECONDS + $2 ))
-  while [ -n "$(cmdline "$pid")" ]; do
+  while running "$pid"; do
     [ "$SECONDS" -ge "$deadline" ] && return 1
     sleep 0.05
   done
@@ -357,7 +372,9 @@ cmd_up() {
 state_of() {
   # ready: alive, /readyz 200, in HAProxy's rotation. draining: alive and being stopped
   # (restart's SIGTERM, HAProxy's drain or maintenance state, or a replica that was ready
-  # and now refuses or answers 503). down: no process, or one not (yet) in rotation.
+  # and now refuses connections or answers 503, as a server does once it has been sent
+  # SIGTERM). down: no process, or one that is not in rotation (starting, or not answering
+  # at all: HAProxy's checks take such a replica out).
   local i="$1" probe status
   replica_pid "$i" >/dev/null || { echo down; return; }
   [ -e "$(marker "$i" draining)" ] && { echo draining; return; }
@@ -366,7 +383,7 @@ state_of() {
   probe="$(py probe "$(replica_port "$i")")"
   if [ "$probe" = ready ] || [ "$probe" = warming ]; then
     if [[ "$status" == UP* ]] || { [ -z "$status" ] && ! haproxy_pid >/dev/null; }; then echo ready; else echo down; fi
-  elif [ -e "$(marker "$i" served)" ]; then
+  elif [ "$probe" != timeout ] && [ -e "$(marker "$i" served)" ]; then
     echo draining
   else
     echo down
