@@ -33,6 +33,16 @@ from dataclasses import dataclass, field
 import websockets
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 
+try:  # a dependency of the service; the rig only needs it to spend less time per frame
+    import orjson
+
+    def dumps(value) -> str:
+        return orjson.dumps(value).decode()
+
+    loads = orjson.loads
+except ImportError:  # pragma: no cover
+    dumps, loads = json.dumps, json.loads
+
 MODELS = ("cmu/right_leg", "cmu/left_leg")
 # A point each foot reaches; the targets circle around it (1 unit, one turn every 2 s).
 CENTRES = {"cmu/right_leg": (-3.0, -14.0, 1.0), "cmu/left_leg": (3.0, -14.0, 1.0)}
@@ -54,6 +64,7 @@ class Answer:
     replica: str | None
     tracked: tuple[bool, ...]  # one per limb
     reset: bool  # this answer's message carried a reset (the first frame on a new connection)
+    resent: bool  # the frame was sent again after a reconnect (its first sending got no answer)
     error: str | None = None  # the error code when a limb was answered with an error
 
     @property
@@ -96,6 +107,7 @@ class Rig:
         self.connected = asyncio.Event()
         self._reset_due: set[int] = set()
         self._resets_sent: set[int] = set()  # frames whose last sending carried a reset
+        self.resent: set[int] = set()  # frames sent again on a new connection
 
     # --- what the caller reads -------------------------------------------------------------
     def lost(self) -> list[int]:
@@ -130,7 +142,7 @@ class Rig:
             self._resets_sent.add(frame)
         else:
             self._resets_sent.discard(frame)
-        return json.dumps(requests)
+        return dumps(requests)
 
     async def _connect(self, stop: asyncio.Event, reconnect: Reconnect | None):
         attempt = 0
@@ -174,7 +186,7 @@ class Rig:
     async def _read_all(self, ws, connection: int, replica: str | None) -> None:
         async for raw in ws:
             now = time.monotonic()
-            answers = json.loads(raw)
+            answers = loads(raw)
             frame = int(str(answers[0]["id"]).split(":")[0])
             self.counts[frame] += 1
             self.pending.pop(frame, None)
@@ -182,7 +194,7 @@ class Rig:
             self.answers.append(Answer(
                 frame, self.first_sent.get(frame, now), now, connection, replica,
                 tuple(bool(a.get("result", {}).get("tracked")) for a in answers), frame in self._resets_sent,
-                errors[0] if errors else None))
+                frame in self.resent, errors[0] if errors else None))
 
     async def run(self, stop: asyncio.Event) -> None:
         period = 1.0 / self.rate_hz
@@ -200,6 +212,7 @@ class Rig:
                 if reconnect is not None:
                     self._reset_due = set(range(len(self.models)))
                     for unanswered in list(self.pending):
+                        self.resent.add(unanswered)
                         await ws.send(self._message(unanswered))
                 next_tick = time.monotonic()
                 while True:
