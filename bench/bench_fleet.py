@@ -10,8 +10,8 @@ on free ports, and stopped with ``fleet.sh down`` at the end, whatever happens.
    (tests/fleet/rig.py: each a WebSocket through HAProxy sending a frame of two tracked feet
    90 times a second, reconnecting with capped backoff and jitter, re-sending unanswered
    frames and resetting its tracks on the new connection) and an HTTP client solving 200
-   times a second through HAProxy over one kept-alive connection, retrying once on a
-   connection error or a 503. At one third, replica 1 is killed (``fleet.sh kill 1``); at two
+   times a second through HAProxy (in a process of its own, each request at its time over a
+   pool of kept-alive connections), retrying once on a connection error or a 503. At one third, replica 1 is killed (``fleet.sh kill 1``); at two
    thirds, replicas 2 and 3 are restarted one after the other (``fleet.sh restart``: SIGTERM,
    wait for the exit, start, wait until ready). Reported:
 
@@ -133,7 +133,7 @@ def overhead(fleet: Fleet, rounds: int, per_round: int) -> dict:
     direct_port, lb_port = fleet.replica_port(1), fleet.port
     round_trips(direct_port, 300)
     round_trips(lb_port, 300)
-    direct, through, differences = [], [], []
+    direct, through, differences, quiet = [], [], [], []
     for r in range(rounds):
         order = [(direct_port, direct), (lb_port, through)]
         if r % 2:
@@ -144,7 +144,11 @@ def overhead(fleet: Fleet, rounds: int, per_round: int) -> dict:
             into.extend(times)
             medians[port] = statistics.median(times)
         differences.append(medians[lb_port] - medians[direct_port])
+        quiet.append((medians[direct_port], medians[lb_port]))
+    quietest = min(quiet)  # the round whose direct p50 was lowest: the least disturbed one
     result = {
+        "quietest_round_us": {"direct_p50": quietest[0] * 1e6, "haproxy_p50": quietest[1] * 1e6,
+                              "difference": (quietest[1] - quietest[0]) * 1e6},
         "direct_p50_us": statistics.median(direct) * 1e6, "haproxy_p50_us": statistics.median(through) * 1e6,
         "direct_p99_us": percentile(direct, 99) * 1e6, "haproxy_p99_us": percentile(through, 99) * 1e6,
         "p50_difference_us": (statistics.median(through) - statistics.median(direct)) * 1e6,
@@ -156,23 +160,20 @@ def overhead(fleet: Fleet, rounds: int, per_round: int) -> dict:
 
 # --- 2. chaos -----------------------------------------------------------------------------------------
 
-class HttpSolver:
-    """Plain solves through HAProxy at a fixed rate over one kept-alive connection; one retry
-    (on a new connection) after a connection error or a 503."""
+class Connection:
+    """One kept-alive HTTP/1.1 connection to HAProxy."""
 
-    def __init__(self, port: int, rate: float):
+    def __init__(self, port: int):
         self.port = port
-        self.rate = rate
         self.reader = self.writer = None
-        self.requests: list[tuple[float, float, bool, int, str]] = []  # (sent, latency, ok, attempts, outcome)
 
-    async def _close(self) -> None:
+    def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
         self.reader = self.writer = None
 
-    async def _once(self) -> str:
-        """'200', another status, or 'connection error'."""
+    async def solve(self) -> str:
+        """'200', another status code, or 'connection error'."""
         try:
             if self.writer is None:
                 self.reader, self.writer = await asyncio.wait_for(
@@ -181,7 +182,7 @@ class HttpSolver:
             await self.writer.drain()
             status = await asyncio.wait_for(self.reader.readline(), timeout=5)
             if not status:
-                raise ConnectionError("closed")
+                raise ConnectionError("closed before an answer")
             length, close = 0, False
             while (line := await asyncio.wait_for(self.reader.readline(), timeout=5)) not in (b"\r\n", b""):
                 name, _, value = line.partition(b":")
@@ -192,45 +193,61 @@ class HttpSolver:
                     close = True
             await asyncio.wait_for(self.reader.readexactly(length), timeout=5)
             if close:
-                await self._close()
+                self.close()
             return status.split()[1].decode()
-        except (OSError, ConnectionError, asyncio.IncompleteReadError, TimeoutError):
-            await self._close()
+        except (OSError, ConnectionError, asyncio.IncompleteReadError, TimeoutError, IndexError):
+            self.close()
             return "connection error"
 
-    async def run(self, stop: asyncio.Event) -> None:
-        interval = 1.0 / self.rate
-        next_at = time.monotonic()
-        while not stop.is_set():
-            now = time.monotonic()
-            if now < next_at:
-                await asyncio.sleep(next_at - now)
-                continue
-            next_at += interval
-            if next_at < now:
-                next_at = now + interval
-            started = time.monotonic()
-            outcome = await self._once()
-            attempts = 1
-            if outcome in ("connection error", "503"):
-                await self._close()
-                outcome = await self._once()
-                attempts = 2
-            self.requests.append((started, time.monotonic() - started, outcome == "200", attempts, outcome))
-        await self._close()
+
+async def http_client(port: int, rate: float, duration: float) -> list:
+    """Plain solves through HAProxy at ``rate`` a second for ``duration`` seconds, each at its
+    own time whether or not the ones before are answered (kept-alive connections from a pool),
+    retried once on a new connection after a connection error or a 503. Returns
+    ``(sent, latency, ok, attempts, outcome)`` per request."""
+    idle: list[Connection] = []
+    records = []
+
+    async def one(sent: float) -> None:
+        connection = idle.pop() if idle else Connection(port)
+        outcome, attempts = await connection.solve(), 1
+        if outcome in ("connection error", "503"):
+            connection.close()
+            outcome, attempts = await connection.solve(), 2
+        records.append((sent, time.monotonic() - sent, outcome == "200", attempts, outcome))
+        idle.append(connection)
+
+    start = time.monotonic()
+    tasks = []
+    for k in range(int(duration * rate)):
+        at = start + k / rate
+        delay = at - time.monotonic()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        tasks.append(asyncio.create_task(one(time.monotonic())))
+    await asyncio.gather(*tasks)
+    for connection in idle:
+        connection.close()
+    return records
+
+
+def http_client_process(port: int, rate: float, duration: float) -> subprocess.Popen:
+    """The HTTP client in a process of its own, so that the rigs' event loop does not delay it
+    (and it does not delay them); time.monotonic() is the same clock in both on Linux."""
+    return subprocess.Popen([sys.executable, __file__, "--http-client", str(port), str(rate), str(duration)],
+                            stdout=subprocess.PIPE, text=True)
 
 
 async def chaos(fleet: Fleet, duration: float, rig_count: int, rate_hz: float, http_rate: float) -> dict:
     stop = asyncio.Event()
     url = f"ws://127.0.0.1:{fleet.port}/v1/stream"
     rigs = [Rig(url, f"rig{i:02d}", rate_hz=rate_hz) for i in range(rig_count)]
-    http = HttpSolver(fleet.port, http_rate)
     tasks = [asyncio.create_task(rig.run(stop)) for rig in rigs]
     for rig in rigs:
         await asyncio.wait_for(rig.connected.wait(), timeout=60)
     start = time.monotonic()
-    tasks.append(asyncio.create_task(http.run(stop)))
-    events = {}
+    http = http_client_process(fleet.port, http_rate, duration)
+    events = {"load_at_start": load()}
 
     async def at(offset: float) -> None:
         await asyncio.sleep(max(0.0, start + offset - time.monotonic()))
@@ -251,11 +268,14 @@ async def chaos(fleet: Fleet, duration: float, rig_count: int, rate_hz: float, h
     await at(duration)
     stop.set()
     await asyncio.gather(*tasks)
-    return analyse(rigs, http, start, events, duration, rate_hz)
+    out, _ = await asyncio.to_thread(http.communicate)
+    if http.returncode != 0:
+        raise SystemExit(f"the HTTP client failed ({http.returncode})")
+    return analyse(rigs, [tuple(r) for r in json.loads(out)], start, events, duration, rate_hz)
 
 
-def analyse(rigs: list[Rig], http: HttpSolver, start: float, events: dict, duration: float, rate_hz: float) -> dict:
-    out: dict = {"rigs": len(rigs), "rate_hz": rate_hz, "duration_s": duration}
+def analyse(rigs: list[Rig], http: list, start: float, events: dict, duration: float, rate_hz: float) -> dict:
+    out: dict = {"rigs": len(rigs), "rate_hz": rate_hz, "duration_s": duration, "load_at_start": events["load_at_start"]}
     frames = sum(len(r.first_sent) for r in rigs)
     out["frames_sent"] = frames
     out["frames_lost_total"] = sum(len(r.lost()) for r in rigs)
@@ -267,6 +287,9 @@ def analyse(rigs: list[Rig], http: HttpSolver, start: float, events: dict, durat
     baseline = {r.name: [a.latency for a in r.answers if start + 5 <= a.sent < kill] for r in rigs}
     out["baseline_p50_ms"] = percentile([x for v in baseline.values() for x in v], 50) * 1e3
     out["baseline_p99_ms"] = percentile([x for v in baseline.values() for x in v], 99) * 1e3
+    out["baseline_answers"] = sum(len(v) for v in baseline.values())
+    out["baseline_later_than_100ms"] = sum(1 for v in baseline.values() for x in v if x * 1e3 > LATE_MS)
+    out["ticks_skipped_while_reconnecting"] = sum(r.skipped_ticks() for r in rigs)
 
     # The kill. Its moment: the first close any of its rigs saw (SIGKILL closes the sockets).
     victims = [r for r in rigs if events["placement_before_kill"][r.name] == "iik1"]
@@ -331,16 +354,18 @@ def analyse(rigs: list[Rig], http: HttpSolver, start: float, events: dict, durat
         roll[f"restart_{index}_staying_rigs"] = len(staying)
         roll[f"restart_{index}_staying_p99_before_ms"] = percentile(prior, 99) * 1e3
         roll[f"restart_{index}_staying_p99_during_ms"] = percentile(inside, 99) * 1e3
-    sent_in_roll = [q for q in http.requests if in_roll(q[0])]
+    sent_in_roll = [q for q in http if in_roll(q[0])]
     roll["http_requests"] = len(sent_in_roll)
     roll["http_failed_after_retry"] = sum(1 for q in sent_in_roll if not q[2])
     roll["http_retried"] = sum(1 for q in sent_in_roll if q[3] > 1)
     roll["http_outcomes_failed"] = sorted({q[4] for q in sent_in_roll if not q[2]})
     roll["http_p99_ms"] = percentile([q[1] for q in sent_in_roll], 99) * 1e3
     out["rolling_restart"] = roll
-    out["http_total"] = {"requests": len(http.requests), "failed_after_retry": sum(1 for q in http.requests if not q[2]),
-                         "retried": sum(1 for q in http.requests if q[3] > 1),
-                         "rate_per_s": len(http.requests) / duration if duration else 0}
+    out["http_total"] = {"requests": len(http), "failed_after_retry": sum(1 for q in http if not q[2]),
+                         "retried": sum(1 for q in http if q[3] > 1),
+                         "rate_per_s": len(http) / duration if duration else 0,
+                         "p50_ms": percentile([q[1] for q in http], 50) * 1e3,
+                         "p99_ms": percentile([q[1] for q in http], 99) * 1e3}
     out["final_placement"] = dict(sorted({r.replica: sum(1 for x in rigs if x.replica == r.replica) for r in rigs}.items()))
     out["load"] = load()
     return out
@@ -359,14 +384,19 @@ def report(results: dict) -> None:
         print(f"   p50 difference        {o['p50_difference_us']:7.1f} us (median of per-round differences "
               f"{o['per_round_difference_median_us']:.1f} us): {verdict(o['p50_difference_us'] <= OVERHEAD_P50_US_MAX)} "
               f"(<= {OVERHEAD_P50_US_MAX:.0f} us)")
+        q = o["quietest_round_us"]
+        print(f"   the quietest round    direct p50 {q['direct_p50']:.1f} us, through HAProxy {q['haproxy_p50']:.1f} us: "
+              f"difference {q['difference']:.1f} us")
     if "chaos" not in results:
         return
     c = results["chaos"]
     k, r = c["kill"], c["rolling_restart"]
     print(f"\n== Chaos: {c['rigs']} rigs x 2 tracks at {c['rate_hz']:.0f} Hz and HTTP solves at 200/s through HAProxy, "
-          f"{c['duration_s']:.0f} s ({c['load']} at the end)")
+          f"{c['duration_s']:.0f} s ({c['load_at_start']} at the start, {c['load']} at the end)")
     print(f"   frames sent {c['frames_sent']}, lost {c['frames_lost_total']}, answered twice {c['frames_duplicated_total']}, "
-          f"error answers {c['error_answers_total']}; before the kill p50 {c['baseline_p50_ms']:.2f} ms, p99 {c['baseline_p99_ms']:.2f} ms")
+          f"error answers {c['error_answers_total']}; ticks skipped while reconnecting {c['ticks_skipped_while_reconnecting']}")
+    print(f"   before the kill (from 5 s in): p50 {c['baseline_p50_ms']:.2f} ms, p99 {c['baseline_p99_ms']:.2f} ms, "
+          f"{c['baseline_later_than_100ms']} of {c['baseline_answers']} answers later than 100 ms")
     back = k["answering_again_after_s"]
     print(f"   kill replica 1 ({k['rigs_on_killed_replica']} rigs on it; first close seen {k['fleet_sh_kill_to_first_close_ms']:.0f} ms "
           f"after fleet.sh kill started):")
@@ -387,6 +417,9 @@ def report(results: dict) -> None:
     print(f"     answers later than 100 ms: {r['answers_later_than_100ms']} ({r['late_answers_resent_after_reconnect']} of them "
           f"frames re-sent after a reconnect), latest {r['latest_answer_ms']:.0f} ms: {verdict(r['answers_later_than_100ms'] == 0)} (0)")
     for index in (2, 3):
+        if not r[f"restart_{index}_staying_rigs"]:
+            print(f"     while replica {index} restarts, no rig is on the other replica (all moved there while it restarted)")
+            continue
         print(f"     while replica {index} restarts, the {r[f'restart_{index}_staying_rigs']} rigs on the other: p99 "
               f"{r[f'restart_{index}_staying_p99_before_ms']:.2f} ms before the kill, {r[f'restart_{index}_staying_p99_during_ms']:.2f} ms during")
     print(f"     HTTP: {r['http_requests']} requests, {r['http_retried']} retried, {r['http_failed_after_retry']} failed after the retry"
@@ -394,10 +427,19 @@ def report(results: dict) -> None:
           f"{verdict(r['http_failed_after_retry'] == 0)} (0)")
     h = c["http_total"]
     print(f"   HTTP over the whole run: {h['requests']} requests ({h['rate_per_s']:.0f}/s), {h['retried']} retried, "
-          f"{h['failed_after_retry']} failed; rigs at the end: {c['final_placement']}")
+          f"{h['failed_after_retry']} failed, p50 {h['p50_ms']:.2f} ms, p99 {h['p99_ms']:.1f} ms; rigs at the end: {c['final_placement']}")
 
 
 def main() -> int:
+    try:
+        import uvloop  # the service's own loop: less of the bench's time per frame
+        uvloop.install()
+    except ImportError:
+        pass
+    if sys.argv[1:2] == ["--http-client"]:  # the HTTP client's own process (see http_client_process)
+        port, rate, duration = int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
+        print(json.dumps(asyncio.run(http_client(port, rate, duration))))
+        return 0
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=90.0, help="seconds of the chaos run (events at 1/3 and 2/3)")
     parser.add_argument("--rigs", type=int, default=24)
@@ -411,11 +453,6 @@ def main() -> int:
     if args.duration < 15:
         parser.error("--duration must be at least 15 s (the kill and restarts need time to be seen)")
 
-    try:
-        import uvloop  # the service's own loop: less of the bench's time per frame
-        uvloop.install()
-    except ImportError:
-        pass
     fleet = Fleet(PROJECT / "build" / "bench-fleet")
     print(f"bench_fleet: starting {REPLICAS} replicas behind HAProxy on 127.0.0.1:{fleet.port} ({load()})", flush=True)
     results: dict = {}
