@@ -232,8 +232,8 @@ wait_ready() {
         if [ "$status" = DRAIN ] || [[ "$status" == MAINT* ]]; then
           py admin "$sock" "set server iik/iik$i state ready" || { echo "$prog: error: HAProxy refused to put iik$i back in rotation" >&2; return 1; }
           still+=("$i")
-        elif [ "$status" = UP ]; then
-          touch "$(marker "$i" served)"
+        elif [ "$status" = UP ] || { [ -z "$status" ] && ! haproxy_pid >/dev/null; }; then
+          touch "$(marker "$i" served)"  # in rotation (or no HAProxy to wait for: restart warned)
         else
           still+=("$i")  # HAProxy's checks have not passed twice yet
         fi
