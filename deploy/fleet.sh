@@ -9,7 +9,9 @@
 #   deploy/fleet.sh restart I  SIGTERM replica I, wait for its exit, start it again, wait until ready
 #   deploy/fleet.sh down       stop everything it started (idempotent)
 #
-# Replicas are numbered from 1; replica I listens on IIK_FLEET_BASE_PORT + I - 1.
+# Replicas are numbered from 1; replica I listens on IIK_FLEET_BASE_PORT + I - 1. `restart`
+# first puts the replica in HAProxy's drain state (no new connections), as a Kubernetes Service
+# stops routing to a pod it terminates.
 #
 # Environment:
 #   IIK_FLEET_PORT           HAProxy's port on 127.0.0.1 (default 8080)
@@ -20,7 +22,8 @@
 #                            HAProxy's admin socket haproxy.sock
 #   IIK_FLEET_IIK            the iik command (default .venv/bin/iik in the project, else iik on PATH)
 #   IIK_FLEET_HAPROXY        the haproxy command (default haproxy)
-#   IIK_FLEET_PYTHON         a Python 3 for the probes (default the iik command's, else python3)
+#   IIK_FLEET_PYTHON         a Python 3 for the probes (default .venv/bin/python in the project,
+#                            else python3)
 #   IIK_FLEET_READY_TIMEOUT  seconds a replica may take to become ready (default 300: a first
 #                            start compiles the numerical kernels)
 #   IIK_FLEET_STOP_TIMEOUT   seconds a replica may take to exit after SIGTERM before it is
@@ -45,7 +48,8 @@ die() { echo "$prog: error: $*" >&2; exit 1; }
 say() { echo "$prog: $*"; }
 warn() { echo "$prog: warning: $*" >&2; }
 usage() {
-  sed -n '4,10p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2
+  echo "usage:" >&2
+  sed -n '5,10p' "${BASH_SOURCE[0]}" | sed 's/^#//' >&2
   exit 2
 }
 
