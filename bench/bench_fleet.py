@@ -336,6 +336,7 @@ def analyse(rigs: list[Rig], http: list, start: float, events: dict, duration: f
         "frames_sent": sum(1 for r in rigs for t in r.first_sent.values() if in_roll(t)),
         "lost": sum(1 for r in rigs for f in r.lost() if in_roll(r.first_sent[f])),
         "duplicated": sum(1 for r in rigs for f in r.duplicated() if in_roll(r.first_sent[f])),
+        "resent": sum(1 for r in rigs for f in r.resent if in_roll(r.first_sent[f])),
         "reconnects": sum(1 for r in rigs for rc in r.reconnects if in_roll(rc.closed_at)),
         "close_codes": sorted({str(rc.close_code) for r in rigs for rc in r.reconnects if in_roll(rc.closed_at)}),
         "failed_reconnect_attempts": sum(len(rc.failures) for r in rigs for rc in r.reconnects if in_roll(rc.closed_at)),
@@ -413,7 +414,8 @@ def report(results: dict) -> None:
           f"{r['reconnects']} reconnects, close codes {', '.join(r['close_codes']) or '-'}, "
           f"{r['failed_reconnect_attempts']} failed reconnect attempts):")
     print(f"     frames {r['frames_sent']}: lost {r['lost']}, answered twice {r['duplicated']}: "
-          f"{verdict(r['lost'] == 0 and r['duplicated'] == 0)} (0)")
+          f"{verdict(r['lost'] == 0 and r['duplicated'] == 0)} (0); {r['resent']} sent again after a reconnect "
+          f"(unanswered when their replica closed the connection)")
     print(f"     answers later than 100 ms: {r['answers_later_than_100ms']} ({r['late_answers_resent_after_reconnect']} of them "
           f"frames re-sent after a reconnect), latest {r['latest_answer_ms']:.0f} ms: {verdict(r['answers_later_than_100ms'] == 0)} (0)")
     for index in (2, 3):
