@@ -90,7 +90,7 @@ python="$(python_command)"
 #   servers SOCK   "NAME STATUS" for each server of backend iik, from HAProxy's `show stat`
 #   admin SOCK CMD one runtime API command; fails when HAProxy answers with an error
 # shellcheck disable=SC2016
-helper='
+probes_py='
 import json, socket, sys, urllib.error, urllib.request
 
 def ask(path, command):
@@ -148,7 +148,7 @@ elif what == "admin":
         print(answer, file=sys.stderr)
         sys.exit(1)
 '
-py() { "$python" -c "$helper" "$@"; }
+py() { "$python" -c "$probes_py" "$@"; }
 
 # --- the run directory ----------------------------------------------------------------------------
 fleet_env="$run_dir/fleet.env"

@@ -37,19 +37,19 @@ from websockets.sync.client import connect
 
 PROJECT = Path(__file__).resolve().parents[2]
 MANIFEST = PROJECT / "deploy" / "kubernetes.yaml"
-PODMAN_HELPERS = PROJECT / "tests" / "container" / "iik_podman.py"
+PODMAN_MODULE = PROJECT / "tests" / "container" / "iik_podman.py"
 READY_TIMEOUT = 180.0  # a pod's probes must pass within this (a bound against hanging)
 
 yaml = pytest.importorskip("yaml", reason="PyYAML (installed with the test extra's schemathesis)")
 
 
-def podman_helpers():
+def iik_podman():
     """tests/container/iik_podman.py, loaded by path as the service suite loads it."""
     import sys
 
     module = sys.modules.get("iik_podman")
     if module is None:
-        spec = importlib.util.spec_from_file_location("iik_podman", PODMAN_HELPERS)
+        spec = importlib.util.spec_from_file_location("iik_podman", PODMAN_MODULE)
         module = importlib.util.module_from_spec(spec)
         sys.modules["iik_podman"] = module
         spec.loader.exec_module(module)
@@ -63,7 +63,7 @@ def documents(text: str) -> dict:
 @pytest.fixture(scope="module")
 def image(request) -> str:
     name = request.config.getoption("container")
-    problem = podman_helpers().problem(name)
+    problem = iik_podman().problem(name)
     if problem:
         pytest.fail(f"--container {name}: {problem}", pytrace=False)
     return name
@@ -77,7 +77,7 @@ def manifest() -> dict:
 @pytest.fixture(scope="module")
 def played(image, manifest, tmp_path_factory):
     """The manifest played (image and Deployment name replaced); ``kube down`` at the end."""
-    podman = podman_helpers()
+    podman = iik_podman()
     name = f"iik-pose-test-{uuid.uuid4().hex[:8]}"
     original = MANIFEST.read_text()
     text = re.sub(r"(?m)^(\s+image:) \S+.*$", rf"\1 {image}", original, count=1)
@@ -96,7 +96,7 @@ def played(image, manifest, tmp_path_factory):
 
 def pod_containers(name: str) -> list[dict]:
     """The service container of each pod podman made from the Deployment, by pod name."""
-    podman = podman_helpers()
+    podman = iik_podman()
     pods = json.loads(podman.podman("pod", "ps", "--filter", f"name={name}-pod", "--format", "json").stdout or "[]")
     found = []
     for pod in sorted(pods, key=lambda p: p["Name"]):
@@ -130,7 +130,7 @@ def test_the_manifest_is_consistent_where_podman_does_not_look(manifest, image):
     assert replicas == 3 and budget["spec"]["minAvailable"] < replicas
 
     container = deployment["spec"]["template"]["spec"]["containers"][0]
-    env = dict(line.split("=", 1) for line in podman_helpers().podman(
+    env = dict(line.split("=", 1) for line in iik_podman().podman(
         "image", "inspect", image, "--format", "{{range .Config.Env}}{{println .}}{{end}}").stdout.split())
     port = int(env["IIK_PORT"])
     probes = {kind: container[kind]["httpGet"] for kind in ("startupProbe", "readinessProbe", "livenessProbe")}
@@ -174,7 +174,7 @@ def test_kube_play_brings_every_pod_to_ready_and_they_answer(played, manifest, i
             url = f"http://{host}:{get['port']}{get['path']}"
             while probe(url) != 200:
                 if time.monotonic() > deadline:
-                    logs = podman_helpers().logs(container["Name"])
+                    logs = iik_podman().logs(container["Name"])
                     pytest.fail(f"{container['Name']}: {kind} {url} did not pass within {READY_TIMEOUT:.0f} s:\n{logs}")
                 time.sleep(0.5)
 
@@ -195,14 +195,14 @@ def test_kube_play_brings_every_pod_to_ready_and_they_answer(played, manifest, i
         answers.append((answer["dofs"], [f["result"]["dofs"] for f in frames]))
 
         # IIK_LOG_FORMAT=json from the manifest: one JSON object per log line.
-        lines = [line for line in podman_helpers().logs(container["Name"]).splitlines() if line.startswith("{")]
+        lines = [line for line in iik_podman().logs(container["Name"]).splitlines() if line.startswith("{")]
         assert any("listening on" in json.loads(line)["message"] for line in lines)
     assert all(a == answers[0] for a in answers), "the replicas answer differently"
 
 
 def test_kube_down_removes_the_pods(played):
     name, path = played
-    podman = podman_helpers()
+    podman = iik_podman()
     done = podman.podman("kube", "down", str(path), check=False, timeout=300)
     assert done.returncode == 0, done.stderr
     assert pod_containers(name) == []
