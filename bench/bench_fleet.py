@@ -11,7 +11,7 @@ on free ports, and stopped with ``fleet.sh down`` at the end, whatever happens.
    90 times a second, reconnecting with capped backoff and jitter, re-sending unanswered
    frames and resetting its tracks on the new connection) and an HTTP client solving 200
    times a second through HAProxy (in a process of its own, each request at its time over a
-   pool of kept-alive connections), retrying once on a connection error or a 503. At one third, replica 1 is killed (``fleet.sh kill 1``); at two
+   pool of kept-alive connections), retrying once (after 50-150 ms) on a connection error or a 503. At one third, replica 1 is killed (``fleet.sh kill 1``); at two
    thirds, replicas 2 and 3 are restarted one after the other (``fleet.sh restart``: SIGTERM,
    wait for the exit, start, wait until ready). Reported:
 
@@ -203,7 +203,7 @@ class Connection:
 async def http_client(port: int, rate: float, duration: float) -> list:
     """Plain solves through HAProxy at ``rate`` a second for ``duration`` seconds, each at its
     own time whether or not the ones before are answered (kept-alive connections from a pool),
-    retried once on a new connection after a connection error or a 503. Returns
+    retried once, 50 to 150 ms later on a new connection, after a connection error or a 503. Returns
     ``(sent, latency, ok, attempts, outcome)`` per request."""
     idle: list[Connection] = []
     records = []
@@ -212,7 +212,10 @@ async def http_client(port: int, rate: float, duration: float) -> list:
         connection = idle.pop() if idle else Connection(port)
         outcome, attempts = await connection.solve(), 1
         if outcome in ("connection error", "503"):
+            # A short, jittered pause first: HAProxy has already retried on every replica it
+            # could, so an immediate second try would meet the same moment.
             connection.close()
+            await asyncio.sleep(random.uniform(0.05, 0.15))
             outcome, attempts = await connection.solve(), 2
         records.append((sent, time.monotonic() - sent, outcome == "200", attempts, outcome))
         idle.append(connection)
