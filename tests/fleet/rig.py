@@ -196,9 +196,36 @@ class Rig:
                 tuple(bool(a.get("result", {}).get("tracked")) for a in answers), frame in self._resets_sent,
                 frame in self.resent, errors[0] if errors else None))
 
-    async def run(self, stop: asyncio.Event) -> None:
+    async def _send(self, ws, resend: bool) -> None:
+        """Sends the unanswered frames again (after a reconnect), then a frame every tick, until
+        the connection fails or the task is cancelled (the reader ended, or the rig stops)."""
         period = 1.0 / self.rate_hz
-        frame = 0
+        try:
+            if resend:
+                self._reset_due = set(range(len(self.models)))
+                for unanswered in list(self.pending):
+                    self.resent.add(unanswered)
+                    await ws.send(self._message(unanswered))
+            next_tick = time.monotonic()
+            while True:
+                now = time.monotonic()
+                if now < next_tick:
+                    await asyncio.sleep(next_tick - now)
+                    continue
+                # After a stall (a busy machine) the rig goes on from now rather than sending
+                # the missed frames in a burst.
+                next_tick += period
+                if next_tick < now:
+                    next_tick = now + period
+                self._frame += 1
+                self.first_sent[self._frame] = now
+                self.pending[self._frame] = None
+                await ws.send(self._message(self._frame))
+        except ConnectionClosed:
+            pass
+
+    async def run(self, stop: asyncio.Event) -> None:
+        self._frame = 0
         reconnect: Reconnect | None = None
         while not stop.is_set():
             ws = await self._connect(stop, reconnect)
@@ -206,34 +233,14 @@ class Rig:
                 break
             connection, replica = self.connection, self.replica
             self.connected.set()
+            # The sender sleeps from tick to tick; the connection's end (the reader returns)
+            # or the rig's stop cancels it at once.
+            sender = asyncio.create_task(self._send(ws, reconnect is not None))
             reader = asyncio.create_task(self._read(ws, connection, replica))
             stopper = asyncio.create_task(stop.wait())
-            try:
-                if reconnect is not None:
-                    self._reset_due = set(range(len(self.models)))
-                    for unanswered in list(self.pending):
-                        self.resent.add(unanswered)
-                        await ws.send(self._message(unanswered))
-                next_tick = time.monotonic()
-                while True:
-                    now = time.monotonic()
-                    if now < next_tick:
-                        await asyncio.wait([reader, stopper], timeout=next_tick - now,
-                                           return_when=asyncio.FIRST_COMPLETED)
-                        if reader.done() or stopper.done():
-                            break
-                        continue
-                    # After a stall (a busy machine) the rig goes on from now rather than
-                    # sending the missed frames in a burst.
-                    next_tick += period
-                    if next_tick < now:
-                        next_tick = now + period
-                    frame += 1
-                    self.first_sent[frame] = now
-                    self.pending[frame] = None
-                    await ws.send(self._message(frame))
-            except ConnectionClosed:
-                pass
+            for task in (reader, stopper):
+                task.add_done_callback(lambda _: sender.cancel())
+            await asyncio.wait([sender])
             stopper.cancel()
             if stop.is_set() and not reader.done():
                 # Answers to the last frames may still be on their way: wait for them (up to a
