@@ -10,8 +10,9 @@ on free ports, and stopped with ``fleet.sh down`` at the end, whatever happens.
    (tests/fleet/rig.py: each a WebSocket through HAProxy sending a frame of two tracked feet
    90 times a second, reconnecting with capped backoff and jitter, re-sending unanswered
    frames and resetting its tracks on the new connection) and an HTTP client solving 200
-   times a second through HAProxy (in a process of its own, each request at its time over a
-   pool of kept-alive connections), retrying once (after 50-150 ms) on a connection error or a 503. At one third, replica 1 is killed (``fleet.sh kill 1``); at two
+   times a second through HAProxy (in a process of its own, each request due at its time, over
+   a pool of at most 16 kept-alive connections), retrying once (after 50-150 ms) on a
+   connection error or a 503; no answer within 10 s is a failure (a timeout, not retried). At one third, replica 1 is killed (``fleet.sh kill 1``); at two
    thirds, replicas 2 and 3 are restarted one after the other (``fleet.sh restart``: SIGTERM,
    wait for the exit, start, wait until ready). Reported:
 
@@ -173,42 +174,56 @@ class Connection:
         self.reader = self.writer = None
 
     async def solve(self) -> str:
-        """'200', another status code, or 'connection error'."""
+        """'200', another status code, 'connection error' (refused, reset, or closed without an
+        answer) or 'timeout' (no answer within 10 s, the server's own request deadline)."""
         try:
-            if self.writer is None:
-                self.reader, self.writer = await asyncio.wait_for(
-                    asyncio.open_connection("127.0.0.1", self.port), timeout=5)
-            self.writer.write(REQUEST)
-            await self.writer.drain()
-            status = await asyncio.wait_for(self.reader.readline(), timeout=5)
-            if not status:
-                raise ConnectionError("closed before an answer")
-            length, close = 0, False
-            while (line := await asyncio.wait_for(self.reader.readline(), timeout=5)) not in (b"\r\n", b""):
-                name, _, value = line.partition(b":")
-                name = name.strip().lower()
-                if name == b"content-length":
-                    length = int(value)
-                elif name == b"connection" and value.strip().lower() == b"close":
-                    close = True
-            await asyncio.wait_for(self.reader.readexactly(length), timeout=5)
+            async with asyncio.timeout(10):
+                if self.writer is None:
+                    self.reader, self.writer = await asyncio.open_connection("127.0.0.1", self.port)
+                self.writer.write(REQUEST)
+                await self.writer.drain()
+                status = await self.reader.readline()
+                if not status:
+                    raise ConnectionError("closed before an answer")
+                length, close = 0, False
+                while (line := await self.reader.readline()) not in (b"\r\n", b""):
+                    name, _, value = line.partition(b":")
+                    name = name.strip().lower()
+                    if name == b"content-length":
+                        length = int(value)
+                    elif name == b"connection" and value.strip().lower() == b"close":
+                        close = True
+                await self.reader.readexactly(length)
             if close:
                 self.close()
             return status.split()[1].decode()
-        except (OSError, ConnectionError, asyncio.IncompleteReadError, TimeoutError, IndexError):
+        except TimeoutError:
+            self.close()
+            return "timeout"
+        except (OSError, ConnectionError, asyncio.IncompleteReadError, IndexError):
             self.close()
             return "connection error"
 
 
+HTTP_POOL = 16  # kept-alive connections at most, as a client library's pool holds
+
+
 async def http_client(port: int, rate: float, duration: float) -> list:
-    """Plain solves through HAProxy at ``rate`` a second for ``duration`` seconds, each at its
-    own time whether or not the ones before are answered (kept-alive connections from a pool),
-    retried once, 50 to 150 ms later on a new connection, after a connection error or a 503. Returns
-    ``(sent, latency, ok, attempts, outcome)`` per request."""
+    """Plain solves through HAProxy at ``rate`` a second for ``duration`` seconds, each due at
+    its own time whether or not the ones before are answered, over a pool of at most
+    ``HTTP_POOL`` kept-alive connections (a request due while all are busy waits for one, and
+    its time counts from when it was due); retried once, 50 to 150 ms later on a new
+    connection, after a connection error or a 503. Returns ``(due, latency, ok, attempts,
+    outcome)`` per request."""
     idle: list[Connection] = []
+    slots = asyncio.Semaphore(HTTP_POOL)
     records = []
 
     async def one(sent: float) -> None:
+        async with slots:
+            await attempt(sent)
+
+    async def attempt(sent: float) -> None:
         connection = idle.pop() if idle else Connection(port)
         outcome, attempts = await connection.solve(), 1
         if outcome in ("connection error", "503"):
