@@ -193,14 +193,13 @@ def _train(args) -> int:
     audit = model.audit
     validity = "all within R of a training posture" if audit["valid"] else (
         f"{audit['neurons_beyond_radius']} farther than R from every training posture")
+    skeleton_file = Path(args.skeleton_from or args.files[0]).name
+    scales = ", ".join(f"{c.name} {c.bone_scale:.3f}" for c in model.clips)
     print(
         f"{model.model_id}: {data.frames} frames from {len(args.files)} file(s), "
         f"{model.posture_map.n_neurons} neurons ({validity}), {model.limb.dof} DOF, "
-        f"{seconds:.2f} s -> {path}"
+        f"{seconds:.2f} s -> {path}; bones of {skeleton_file}, bone scale per clip: {scales}"
     )
-    skeleton_file = args.skeleton_from or args.files[0]
-    print(f"  bones from {skeleton_file}; bone scale per clip (its limb length over the model's): "
-          + ", ".join(f"{c.name} {c.bone_scale:.3f}" for c in model.clips))
     return 0
 
 
