@@ -240,7 +240,7 @@ def test_solve_refine_reaches_the_tolerance(answers, model, targets, check_solut
     assert doc["refined"] is True and doc["reachable"] is True
     assert doc["error"] <= 1e-4 * model.limb.limb_length
     assert np.linalg.norm(np.array(doc["end_effector"]) - targets[1]) <= 1e-4 * model.limb.limb_length
-    assert model.ranges.contains(np.array(doc["dofs"]))
+    assert model.limits.contains(model.space, model.space.from_channels(np.array(doc["dofs"]))).all()
 
 
 def test_solve_candidates(answers, model, solver, targets, check_solution):

@@ -89,7 +89,7 @@ def test_json_is_one_document_with_methods_as_keys(scores):
     assert doc["methods"][:5] == METHODS
     for name in doc["methods"]:
         entry = doc[name]
-        for key in ("end_effector_error_pct", "inner_joint_error_pct", "dofs_outside_table_pct", "us_per_solve_median"):
+        for key in ("end_effector_error_pct", "inner_joint_error_pct", "outside_limits_pct", "us_per_solve_median"):
             assert key in entry, (name, key)
         assert set(entry["inner_joint_error_pct"]["joints"]) == {"RightKnee", "RightAnkle"}
     assert doc["frames_scored"] == FRAMES and doc["frames_total"] > FRAMES
@@ -116,14 +116,14 @@ def test_refined_answers_reach_the_targets_within_tolerance(scores):
     assert doc["iik"]["end_effector_error_pct"]["mean"] > 10 * tolerance_pct
 
 
-def test_range_table_shares(scores):
+def test_shares_outside_the_joint_limits(scores):
     doc, _ = scores
-    assert doc["iik"]["dofs_outside_table_pct"] == 0.0
-    assert doc["iik+refine"]["dofs_outside_table_pct"] == 0.0
-    # limited CCD never leaves the table (its rest start lies inside it); free CCD and FABRIK do
-    assert doc["ccd_limited"]["dofs_outside_table_pct"] == 0.0
-    assert doc["ccd_free"]["dofs_outside_table_pct"] > doc["iik"]["dofs_outside_table_pct"] + 5
-    assert doc["fabrik"]["dofs_outside_table_pct"] > doc["iik"]["dofs_outside_table_pct"] + 5
+    assert doc["iik"]["outside_limits_pct"] == 0.0
+    assert doc["iik+refine"]["outside_limits_pct"] == 0.0
+    # limited CCD never leaves the regions (its rest start is projected into them); free CCD and FABRIK do
+    assert doc["ccd_limited"]["outside_limits_pct"] == 0.0
+    assert doc["ccd_free"]["outside_limits_pct"] > doc["iik"]["outside_limits_pct"] + 5
+    assert doc["fabrik"]["outside_limits_pct"] > doc["iik"]["outside_limits_pct"] + 5
 
 
 def test_iik_puts_the_inner_joints_nearer_the_truth_than_ccd(scores):
@@ -135,7 +135,6 @@ def test_iik_puts_the_inner_joints_nearer_the_truth_than_ccd(scores):
 
 def test_numbers_match_the_solvers_run_directly(scores, model, truth):
     from iik_core.peers import ccd, free_kinematics
-    from iik_core.refine import Kinematics
     from iik_core.solver import Solver
 
     doc, _ = scores
@@ -148,7 +147,7 @@ def test_numbers_match_the_solvers_run_directly(scores, model, truth):
     assert doc["iik"]["inner_joint_error_pct"]["mean"] == pytest.approx(inner.mean(), rel=1e-9)
     assert doc["iik"]["inner_joint_error_pct"]["p95"] == pytest.approx(np.percentile(inner, 95), rel=1e-9)
 
-    kin = free_kinematics(Kinematics.of(model.limb, model.ranges))
+    kin = free_kinematics(Solver(model).kinematics)
     free = [ccd(kin, t, model.default_tolerance, 100) for t in targets]
     positions = np.array([r.positions for r in free])
     inner = np.linalg.norm(positions[:, 1:-1] - truth[:, 1:-1], axis=-1) / length * 100
@@ -278,7 +277,7 @@ def test_fabrik_on_a_hinge_knee():
     motion = read_bvh(HINGE_LEG)
     limb = Limb.from_motion(motion, ["right_hip", "right_knee", "right_ankle"], "end-site")
     assert [len(c) for c in limb.channels] == [3, 1, 3]
-    truth = limb.forward(limb.continuous_dofs(motion))
+    truth = limb.forward(limb.raw_dofs(motion))
     fabrik = Fabrik(limb)
     errors = []
     for target in truth[::5, -1]:
@@ -300,17 +299,19 @@ def test_ikpy_chain_matches_the_limb(model):
         np.testing.assert_allclose(frame[:3, 3], model.limb.forward(dofs)[-1], atol=1e-9)
 
 
-def test_table_representation_forgives_notation(model):
-    from iik_core.evaluate import table_representation
+def test_the_outside_share_forgives_notation(model):
+    from iik_core.evaluate import outside_limits_pct
 
-    inside = model.posture_map.weights[:20]
+    inside = model.neuron_dofs[:20]
     other = inside.copy()
     for s in model.limb.dof_slices:  # the other Tait-Bryan branch, one turn away
         a, b, c = other[:, s.start], other[:, s.start + 1], other[:, s.start + 2]
         other[:, s] = np.stack([a + 180 + 360, 180 - b, c - 180], axis=1)
-    assert model.ranges.outside_share(other) > 0
-    assert model.ranges.outside_share(table_representation(model.limb, model.ranges, other)) == 0.0
+    assert outside_limits_pct(model, inside) == 0.0
+    assert outside_limits_pct(model, other) == 0.0
     np.testing.assert_allclose(model.limb.forward(other), model.limb.forward(inside), atol=1e-9)
+    # a rotation no training posture comes near is outside, whatever its channels say
+    assert outside_limits_pct(model, np.full((1, model.limb.dof), 170.0)) > 0.0
 
 
 # --- streaming and 6-DOF rows ---------------------------------------------------------------------
@@ -348,7 +349,7 @@ def test_stream_tracking_is_smooth_exact_and_natural(streamed):
         assert track["changes_over_30"] <= capture["changes_over_30"] + 0.005 * capture["transitions"], step
         assert track["inner_joint_error_mean_pct"] <= alone["inner_joint_error_mean_pct"], step
         assert track["end_effector_error_mean_pct"] <= 0.1 and track["reached_pct"] >= alone["reached_pct"], step
-        assert track["dofs_outside_table_pct"] == 0.0
+        assert track["outside_limits_pct"] == 0.0
         assert alone["changes_over_30"] > capture["changes_over_30"]  # what tracking removes
 
 
@@ -387,4 +388,4 @@ def test_orientation_and_hint_rows(models):
     assert oriented["position_and_orientation_met_pct"] >= 95.0
     assert oriented["inner_joint_error_pct"]["mean"] <= 0.3 * plain["inner_joint_error_pct"]["mean"]
     assert results["iik+hint+refine"]["inner_joint_error_pct"]["mean"] <= 0.4 * plain["inner_joint_error_pct"]["mean"]
-    assert oriented["dofs_outside_table_pct"] == 0.0
+    assert oriented["outside_limits_pct"] == 0.0
