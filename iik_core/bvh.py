@@ -165,11 +165,21 @@ class Motion:
         try:
             return self._indices[name]
         except KeyError:
-            names = [joint.name for joint in self.joints]
-            known = ", ".join(names[:_LISTED_JOINTS])
-            if len(names) > _LISTED_JOINTS:
-                known += f", ... ({len(names)} joints)"
-            raise _error(self.path, f"unknown joint {_show(str(name))}; known joints: {known}") from None
+            raise _error(self.path, f"unknown joint {_show(str(name))}; {self._nearest_names(str(name))}") from None
+
+    def _nearest_names(self, name: str) -> str:
+        """The joints named most like ``name`` first (case aside: thigh_R finds Thigh_r), then the
+        rest, cut after ``_LISTED_JOINTS``: a long skeleton's list must not hide the one meant."""
+        import difflib
+
+        names = [joint.name for joint in self.joints]
+        lowered = {n.lower(): n for n in names}
+        close = [lowered[n] for n in difflib.get_close_matches(name.lower(), list(lowered), n=5, cutoff=0.5)]
+        ordered = close + [n for n in names if n not in close]
+        known = ", ".join(ordered[:_LISTED_JOINTS])
+        if len(names) > _LISTED_JOINTS:
+            known += f", ... ({len(names)} joints)"
+        return (f"closest: {', '.join(close)}; known joints: {known}" if close else f"known joints: {known}")
 
     def joint(self, name: str) -> Joint:
         return self.joints[self.joint_index(name)]

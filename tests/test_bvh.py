@@ -465,3 +465,21 @@ def test_long_garbage_token_is_shortened(tmp_path: Path) -> None:
     with pytest.raises(BVHError) as info:
         read_bvh(path)
     assert len(str(info.value)) < len(str(path)) + 120 and "..." in str(info.value)
+
+
+def test_an_unknown_joint_lists_the_names_most_like_it_first():
+    # A long skeleton whose list is cut: the joint meant must not be among the names left out.
+    names = [f"spine_{i:02d}" for i in range(20)] + ["Thigh_R", "Thigh_L", "shin_R"]
+    text = "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 3 Zrotation Yrotation Xrotation\n"
+    for name in names:
+        text += f"  JOINT {name}\n  {{\n    OFFSET 0 1 0\n    CHANNELS 1 Xrotation\n    End Site\n    {{\n      OFFSET 0 1 0\n    }}\n  }}\n"
+    text += "}\nMOTION\nFrames: 1\nFrame Time: 0.1\n" + " ".join(["0"] * (3 + len(names))) + "\n"
+    motion = parse_bvh(text, path="long.bvh")
+    with pytest.raises(BVHError) as err:
+        motion.joint_index("thigh_R")
+    message = str(err.value)
+    assert message.startswith('long.bvh: unknown joint "thigh_R"; closest: Thigh_R, Thigh_L')
+    assert message.index("Thigh_R") < message.index("spine_00")
+    with pytest.raises(BVHError) as err:
+        motion.joint_index("Elbow")
+    assert "closest" not in str(err.value) and "known joints: Hips, spine_00" in str(err.value)
