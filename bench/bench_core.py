@@ -47,21 +47,26 @@ def bench_parse(cmu: list[Path]) -> None:
 
 def bench_training(cmu: list[Path]) -> None:
     print("## UPM training (paper's parameters)")
-    right = load_training_data(cmu, *LEG).postures
-    left = load_training_data(cmu, *LEFT_LEG).postures
+    data = load_training_data(cmu, *LEG)
+    space = data.limb.space
+    right, left = data.coords, load_training_data(cmu, *LEFT_LEG).coords
     start = time.perf_counter()
-    train_upm(right[:50], UPMParams())
+    train_upm(right[:50], space, UPMParams())
     print(f"  first call (compile or load numba cache): {time.perf_counter() - start:.2f} s")
-    for name, samples in [("CMU right leg, 3 clips", right), ("10,000 frames", ten_thousand(right, left))]:
-        times = timed(lambda: train_upm(samples, UPMParams()), 3)
-        n = train_upm(samples, UPMParams()).n_neurons
-        print(f"  {name}: {samples.shape[0]} frames x {samples.shape[1]} DOF -> {n} neurons, "
+    for name, samples in [("CMU right leg, 3 clips", right), ("10,000 frames", ten_thousand(space, right, left))]:
+        times = timed(lambda: train_upm(samples, space, UPMParams()), 3)
+        n = train_upm(samples, space, UPMParams()).n_neurons
+        print(f"  {name}: {samples.shape[0]} frames x {data.limb.dof} DOF -> {n} neurons, "
               f"{min(times):.2f} s (best of 3)")
 
 
-def ten_thousand(right: np.ndarray, left: np.ndarray) -> np.ndarray:
+def ten_thousand(space, right: np.ndarray, left: np.ndarray) -> np.ndarray:
     """10,000 leg postures: both legs of the three CMU clips, then midpoints of consecutive frames."""
-    mid = 0.5 * (right[1:] + right[:-1])
+    from iik_core.posture import toward
+
+    mid = np.empty_like(right[1:])
+    for out, a, b in zip(mid, right[:-1], right[1:]):
+        toward(a, b, 0.5, space.kinds, space.coord_start, out)
     return np.vstack([right, left, mid])[:10_000]
 
 
@@ -104,7 +109,8 @@ def naturalness(cmu: list[Path]) -> None:
           f"{', '.join(p.name for p in train)}; held-out {test.name}")
     results, runs, scored = evaluate(model, clips, ikpy_frames=0)
     truth = clips[0].positions[scored]
-    frames = NearestFrame(data.limb.forward(data.postures), data.postures)
+    dofs = data.limb.space.continuous(data.coords)
+    frames = NearestFrame(data.limb.forward(dofs), dofs)
     found, micros = [], []
     for t in truth[:, -1]:
         start = time.perf_counter_ns()
@@ -145,7 +151,7 @@ class NearestFrame:
 def bench_goals_and_tracking(cmu: list[Path]) -> None:
     """6-DOF lookup and refine, hinted refine, and tracked frames, on the held-out hop."""
     from iik_core.evaluate import load_heldout
-    from iik_core.refine import frame_quaternion
+    from iik_core.kinematics import frame_quaternion
 
     print("## 6-DOF targets, hints and tracking (map trained on 131_01 + 131_02, streaming 131_03, in-process)")
     for name, (chain, end) in (("cmu right leg", LEG), ("cmu right hand", HAND)):
@@ -194,7 +200,7 @@ def main() -> None:
     if len(cmu) != 3:
         raise SystemExit(f"bench: expected 131_01..03.bvh under {args.mocap / 'cmu'}")
     held = load_training_data([cmu[2]], *LEG)
-    held_out = held.limb.forward(held.postures)
+    held_out = held.limb.forward_local(held.limb.space.local_rotations(held.coords))
     bench_parse(cmu)
     bench_training(cmu)
     bench_solve(cmu, held_out)

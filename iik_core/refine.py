@@ -50,6 +50,8 @@ from .limits import ARC, SWING_TWIST, _arc_clip, _arc_inside, boundary_normals, 
 from .posture import BALL, to_channels, wrap180
 
 STALL_GAIN = 0.05  # a CCD sweep that removes less than this share of the error has stalled
+POLISH_ROUNDS = 2  # damped-least-squares phases after a CCD stall, each followed by CCD again
+POLISH_STALL = 1e-6  # a polish ends after three steps in a row gaining less than this share of the cost
 HALVINGS = 6
 ORIENTATION_TOLERANCE_DEG = 0.05
 ORIENTATION_SCALE = 0.5  # 1 rad of orientation error weighs as much as half a limb length
@@ -258,15 +260,21 @@ def _ccd_sweep(kin, q, t, positions, parents, frame, halvings):
 def _refine(kin, q, t, tolerance, max_iterations, halvings, polish, scale, scratch):
     """Limited CCD sweeps until the tolerance, the iteration limit or a stall; after a stall
     (with ``polish``) damped least squares on the position; where that ends short of the
-    target, CCD again from there (its joint-by-joint turns leave a bound that held the damped
-    steps), and so on while either gains. ``(error, iterations)``; the posture's positions and
-    end frame are left in ``scratch``."""
+    target, CCD once more from there (its joint-by-joint turns leave a bound that held the
+    damped steps) and damped steps again. Each damped phase ends after three steps in a row
+    that each gain less than ``POLISH_STALL`` of the cost: out of reach they only slide the
+    limb along the nearest postures. ``(error, iterations)``; the posture's positions and end
+    frame are left in ``scratch``."""
     positions, parents, frame = scratch[0], scratch[2], scratch[4]
+    settings = scratch[-1]
+    stall = settings[0]
+    settings[0] = max(stall, POLISH_STALL)
     project(q, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
     forward(kin, q, positions, parents, frame)
     n = kin[0].shape[0]
     error = distance(positions[n], t)
     iterations = 0
+    polished = 0
     free = np.ones(n, dtype=np.int64)
     while error > tolerance and iterations < max_iterations:
         iterations += 1
@@ -277,10 +285,12 @@ def _refine(kin, q, t, tolerance, max_iterations, halvings, polish, scale, scrat
         if stalled and polish and error > tolerance and iterations < max_iterations:
             iterations += _dls_phase(kin, q, t, _EYE, 0.0, _ZERO3, 0.0, tolerance, _ORIENTATION_TOLERANCE,
                                      max_iterations - iterations, scale, free, scratch)
-            polished = distance(positions[n], t)
-            if polished > error * (1.0 - 1e-9):
+            polished += 1
+            after = distance(positions[n], t)
+            if polished == POLISH_ROUNDS or after > error * (1.0 - 1e-9):
                 break  # neither gains any more: the target is out of reach
-            error = polished
+            error = after
+    settings[0] = stall
     return distance(positions[n], t), iterations
 
 
@@ -628,16 +638,13 @@ def refine_dls_in(kin, q, t, goal, weight, hint, hint_weight, tolerance, orient_
     settings[0] = stall
     positions = scratch[0]
     if goals and distance(positions[n], t) > tolerance and iterations < max_iterations:
-        # Position wins: from the compromise, reach the target and let orientation and hint give,
-        # as a refinement of the position alone (CCD and damped steps while either gains).
-        if everyone:  # half of what is left: the rest for a search from the start, should this one fail
-            left = max_iterations - iterations
-            iterations += _refine(kin, q, t, tolerance, max(1, left // 2), HALVINGS, True, scale, scratch)[1]
-        else:
-            iterations += _dls_phase(kin, q, t, goal, 0.0, hint, 0.0, tolerance, orient_tolerance,
-                                     max_iterations - iterations, scale, free, scratch)
+        # Position wins: from the compromise, reach the target and let orientation and hint give
+        # (half of what is left, the rest for a search from the start should this one fail).
+        left = max_iterations - iterations
+        iterations += _dls_phase(kin, q, t, goal, 0.0, hint, 0.0, tolerance, orient_tolerance,
+                                 max(1, left // 2) if everyone else left, scale, free, scratch)
         if everyone and distance(positions[n], t) > tolerance and iterations < max_iterations:
-            # the compromise led where the position cannot be met: from the start again
+            # the compromise led where the position cannot be met: CCD and damped steps from the start
             reached = q.copy()
             error = distance(positions[n], t)
             q[:] = start

@@ -149,6 +149,16 @@ class Limb:
         columns = [motion.joint(name).rotation_columns for name in self.joint_names]
         return motion.frames[:, np.concatenate(columns)].astype(float)
 
+    def continuous_dofs(self, motion: Motion) -> np.ndarray:
+        """The chain's channel values per frame, each frame's encoding the one nearest the frame
+        before (the first as the file has it): no turn or branch jumps, the same rotations
+        (:meth:`PostureSpace.continuous`). For plots and for targets driven by a clip."""
+        raw = self.raw_dofs(motion)
+        if len(raw) == 0:
+            return raw
+        space = self.space.with_reference(raw[0])
+        return space.continuous(space.from_channels(raw))
+
     def transfer_to(self, model: "Limb", path: str) -> float:
         """How this limb's rotations (read from ``path``) carry over to ``model``'s skeleton:
         returns the bone scale (this limb's length over the model's). BVHError when they cannot:

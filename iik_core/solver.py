@@ -57,7 +57,6 @@ POSITION_SCALE = 0.05  # limb lengths: the candidates' default radius
 ORIENTATION_SCALE_DEG = 10.0
 HINT_SCALE_DEG = 20.0
 UNIT_QUATERNION_SLACK = 1e-3
-OTHER_STARTS = 4  # neurons tried after the nearest when its refinement ends short of the target
 _ZERO3 = np.zeros(3)
 _ZERO4 = np.zeros(4)
 
@@ -387,11 +386,8 @@ class Solver:
     def _refined(self, start, target, goal: Goal, tolerance, max_iterations, neuron) -> Solution:
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
         if goal.plain:
-            posed = refine_ccd_posed(self.kinematics, start, target, tolerance, max_iterations, self._reference,
-                                     self.limb.limb_length)
-            if posed.error > tolerance and neuron is not None:
-                posed = self._from_other_starts(posed, neuron, target, tolerance, max_iterations)
-            dofs, _, positions, quaternions, orientation, error, iterations = posed
+            dofs, _, positions, quaternions, orientation, error, iterations = refine_ccd_posed(
+                self.kinematics, start, target, tolerance, max_iterations, self._reference, self.limb.limb_length)
             return Solution(dofs, positions, quaternions, error, error <= tolerance, neuron, True, iterations,
                             orientation, orientation_error(goal, orientation))
         start = np.array(start, dtype=np.float64)
@@ -400,22 +396,6 @@ class Solver:
                             goal.frame, goal.orientation_weight, goal.hint, goal.hint_weight)
         return self._assemble(result.coords, result.positions, target, goal, tolerance, neuron, result.iterations,
                               result.frame)
-
-    def _from_other_starts(self, posed, neuron: int, target: np.ndarray, tolerance: float, max_iterations: int):
-        """The refinement from the neuron nearest ``target`` ended short of it: the search is
-        local, and out of reach the regions' bounds hold it in the first family of postures it
-        meets, so the next nearest neurons are tried too and the nearest end kept."""
-        _, others = self._index.query_k(target, OTHER_STARTS + 1)
-        for other in others:
-            if other == neuron:
-                continue
-            tried = refine_ccd_posed(self.kinematics, self._weights[other], target, tolerance, max_iterations,
-                                     self._reference, self.limb.limb_length)
-            if tried.error < posed.error:
-                posed = tried
-            if posed.error <= tolerance:
-                break
-        return posed
 
     def _assemble(self, coords, positions, target, goal: Goal, tolerance, neuron, iterations,
                   frame: np.ndarray) -> Solution:

@@ -80,7 +80,8 @@ from .kinematics import _frame_quaternion, distance, forward, joint_quaternions_
 from .limits import ARC, SWING_TWIST, boundary_normals, hinge_pressed, on_boundary, project
 from .nearest import k_nearest_in
 from .posture import blend, from_channels, step_toward, to_channels, toward
-from .refine import HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _dls_scratch, refine_dls_in
+from .refine import HALVINGS, HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _dls_scratch, _refine, \
+    refine_dls_in
 
 if TYPE_CHECKING:  # the solver imports this module
     from .solver import Goal, Solver
@@ -231,9 +232,7 @@ def _track_frame(kin, ee, orientations, inner, weights, tree, joint_step, fixed,
     else:  # the cost is the end-effector distance alone: the tree finds the least without a scan
         neuron = _blend_nearest(tree, target, weights, blend_count, kinds, cstart, natural)
     project(natural, kinds, cstart, chstart, axes, lkinds, lstart, ldata)
-    natural_positions = np.empty((n + 1, 3))
-    natural_frame = np.empty((3, 3))
-    natural_error, used = _onto(goals, natural, free, natural, natural_positions, natural_frame)
+    used = 0
     # step 3: a rate-limited step toward it
     scale = max(rate_floor, travel / ee_step)
     stepped = np.empty(size)
@@ -258,19 +257,30 @@ def _track_frame(kin, ee, orientations, inner, weights, tree, joint_step, fixed,
             if tried <= tolerance:
                 _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
                 return neuron, used, 0
-        if natural_error <= tolerance:
-            _copy_answer(natural, natural_positions, natural_frame, out_q, out_positions, out_frame)
-            return neuron, used, 0
-        # the least-cost neuron alone (the blend's first), as a stateless answer starts
-        start[:] = weights[neuron]
-        project(start, kinds, cstart, chstart, axes, lkinds, lstart, ldata)
-        tried, more = _onto(goals, start, free, trial, trial_positions, trial_frame)
+        # the natural goal itself, refined onto the target
+        tried, more = _onto(goals, natural, free, trial, trial_positions, trial_frame)
         used += more
         if tried <= tolerance:
             _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
             return neuron, used, 0
+        # the least-cost neuron alone (the blend's first), refined as a stateless answer is
+        trial[:] = weights[neuron]
+        if w_o > 0.0 or w_h > 0.0:
+            tried, more = _onto(goals, trial, free, trial, trial_positions, trial_frame)
+        else:
+            scratch = goals[10]
+            tried, more = _refine(kin, trial, target, tolerance, max_iterations, HALVINGS, True, length, scratch)
+            trial_positions[:, :] = scratch[0]
+            trial_frame[:, :] = scratch[4]
+        used += more
+        if tried <= tolerance:
+            _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
+            return neuron, used, 0
+        if tried < error:  # out of reach: the nearest end found so far
+            _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
+            error = tried
         # Out of reach: the search from the previous answer itself, kept when it ends as near
-        # the target as the pulled one (the pull toward the goal only drags the limb into
+        # the target as the nearest other (the pull toward the goal only drags the limb into
         # another family of the postures nearest the target).
         tried, more = _onto(goals, last, free, trial, trial_positions, trial_frame)
         used += more

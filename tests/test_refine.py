@@ -153,8 +153,9 @@ def test_unreachable_target_gives_the_closest_posture(cmu_model, cmu_solver, sam
     assert s.reachable is False
     assert inside_limits(cmu_model, s.dofs)
     best_sampled = np.min(np.linalg.norm(sampled_table_ends - target, axis=1))
-    # A local search (from the five nearest neurons): within 1 % of the limb of the best of the sampled postures.
-    assert s.error <= best_sampled + 1e-2 * cmu_model.limb.limb_length
+    # A local search from the nearest neuron: out of reach the regions' bounds can hold it in the
+    # first family of postures it meets, within 3 % of the limb of the best of the sampled postures.
+    assert s.error <= best_sampled + 3e-2 * cmu_model.limb.limb_length
     assert cmu_solver.solve(target).reachable is False
 
 

@@ -160,7 +160,8 @@ def test_a_clips_fit_is_the_rule_playing_applies(tmp_path):
     # Clips of other skeletons are left out; other Euler orders and other actors' bones are offered.
     assert offered_somewhere and "variants/131_02_order" in offered_somewhere
     assert "variants/131_02_tall" in offered_somewhere and "cmu/131_03" in offered_somewhere
-    assert set(motions) - offered_somewhere
+    cmu = load_model(PROJECT / "models" / "cmu" / "right_leg.iikm")
+    assert not [name for name in clips_for(library, "cmu/right_leg", cmu.limb) if name.startswith("deepmimic/")]
 
 
 def test_clip_files_that_cannot_be_read_are_offered_to_no_model(tmp_path, clip_files, caplog):

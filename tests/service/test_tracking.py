@@ -13,6 +13,7 @@ import pytest
 from websockets.sync.client import connect
 
 from iik_core.bvh import read_bvh
+from iik_core.streaming import rotation_changes
 from iik_core.serialize import solution_to_dict
 from service.client import Client, ServiceError
 
@@ -82,10 +83,10 @@ def alone(server, model, path) -> list[dict]:
         return follow(socket, model, "alone", path)
 
 
-def steps(answers: list[dict]) -> np.ndarray:
-    """Per consecutive pair of answers, the largest change of any DOF (degrees)."""
-    dofs = np.array([a["dofs"] for a in answers])
-    return np.abs(np.diff(dofs, axis=0)).max(axis=1)
+def steps(answers: list[dict], space) -> np.ndarray:
+    """Per consecutive pair of answers, the largest rotation of any joint (degrees, whatever the
+    channels' encoding)."""
+    return rotation_changes(space, np.array([a["dofs"] for a in answers])).max(axis=1)
 
 
 def without_tracked(answer: dict) -> dict:
@@ -95,14 +96,14 @@ def without_tracked(answer: dict) -> dict:
 # --- what a track answers --------------------------------------------------------------------
 
 @pytest.mark.parametrize("model_id", [LEG, ARM, DM])
-def test_tracked_answers_stay_in_the_dof_table_and_reach_the_targets(server, http, ws, solvers, paths, model_id):
-    detail = http.get(f"/v1/models/{model_id}").json()
-    lo, hi = np.array(detail["dof_ranges"]).T
-    tolerance = solvers[model_id].model.default_tolerance
+def test_tracked_answers_stay_in_the_joint_limits_and_reach_the_targets(server, http, ws, solvers, paths, model_id):
+    model = solvers[model_id].model
+    tolerance = model.default_tolerance
     answers = follow(ws, model_id, "limb", paths[model_id])
     for i, answer in enumerate(answers):
         dofs = np.array(answer["dofs"])
-        assert np.all(dofs >= lo - 1e-9) and np.all(dofs <= hi + 1e-9), f"frame {i} leaves the DOF table"
+        inside = model.limits.contains(model.space, model.space.from_channels(dofs))
+        assert inside.all(), f"frame {i} leaves the joint limits"
         assert answer["refined"] is True
         assert answer["error"] <= tolerance and answer["reachable"] is True, (
             f"frame {i} of {model_id}: error {answer['error']:.4g} > tolerance {tolerance:.4g}")
@@ -121,10 +122,10 @@ def test_a_walk_tracked_at_60_and_120_hz_reaches_every_frame(ws, solvers, mocap_
 
 
 @pytest.mark.parametrize("model_id", [LEG, ARM, DM])
-def test_tracked_answers_move_much_less_than_stateless_ones(ws, paths, captured, model_id):
-    path = paths[model_id]
-    tracked, fresh = steps(follow(ws, model_id, "limb", path)), steps(stateless(ws, model_id, path))
-    motion = np.abs(np.diff(captured[model_id], axis=0)).max(axis=1)
+def test_tracked_answers_move_much_less_than_stateless_ones(ws, solvers, paths, captured, model_id):
+    path, space = paths[model_id], solvers[model_id].space
+    tracked, fresh = steps(follow(ws, model_id, "limb", path), space), steps(stateless(ws, model_id, path), space)
+    motion = rotation_changes(space, captured[model_id]).max(axis=1)
     # Each stateless answer starts from its own nearest neuron and pops between posture
     # families; the track moves on from its last answer, no faster than the captured motion.
     assert tracked.sum() <= 0.5 * fresh.sum(), (tracked.sum(), fresh.sum())
