@@ -49,6 +49,36 @@ class Kinematics:
         return int(self.arrays[6][-1])
 
 
+# Copies by explicit loops: a slice assignment (``a[:] = b``) makes numba compile its shape-mismatch
+# error path, seconds of compilation per kernel that holds one; a loop compiles in milliseconds.
+
+@numba.njit(cache=True, nogil=True)
+def set1(dst, src):
+    for i in range(dst.shape[0]):
+        dst[i] = src[i]
+
+
+@numba.njit(cache=True, nogil=True)
+def set2(dst, src):
+    for i in range(dst.shape[0]):
+        for j in range(dst.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def set3(dst, src):
+    for i in range(dst.shape[0]):
+        for j in range(dst.shape[1]):
+            for k in range(dst.shape[2]):
+                dst[i, j, k] = src[i, j, k]
+
+
+@numba.njit(cache=True, nogil=True)
+def fill1(dst, value):
+    for i in range(dst.shape[0]):
+        dst[i] = value
+
+
 @numba.njit(cache=True, nogil=True)
 def mm(a, b, out):
     """``out ← a @ b`` for 3×3 (``out`` must not be ``a`` or ``b``)."""
@@ -84,12 +114,15 @@ def forward(kin, q, positions, parents, end_frame):
     offsets, end_offset, kinds, cstart, chstart, axes = kin[0], kin[1], kin[2], kin[3], kin[4], kin[5]
     n = offsets.shape[0]
     local = np.empty((3, 3))
-    end_frame[:, :] = 0.0
-    end_frame[0, 0] = end_frame[1, 1] = end_frame[2, 2] = 1.0
+    for i in range(3):
+        for k in range(3):
+            end_frame[i, k] = 1.0 if i == k else 0.0
     for j in range(n):
-        parents[j, :, :] = end_frame
+        for i in range(3):
+            for k in range(3):
+                parents[j, i, k] = end_frame[i, k]
         if j == 0:
-            positions[0, :] = 0.0
+            positions[0, 0] = positions[0, 1] = positions[0, 2] = 0.0
         else:
             for i in range(3):
                 positions[j, i] = positions[j - 1, i] + (end_frame[i, 0] * offsets[j, 0] + end_frame[i, 1]

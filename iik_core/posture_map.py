@@ -166,7 +166,8 @@ def _train_pass(samples, order, weights, adjacency, degree, n, eta, reach, radiu
             n += 1
             continue
         _moved_toward(weights[winner], x, eta, kinds, cstart, moved)
-        weights[winner, :] = moved
+        for k in range(moved.shape[0]):
+            weights[winner, k] = moved[k]
         if reach > 0 and decay > 0:
             _update_neighbours(x, weights, adjacency, degree, winner, eta, reach, decay, r2, depth, queue, kinds,
                                cstart, moved)
@@ -192,7 +193,8 @@ def _moved_toward(w, x, eta, kinds, cstart, out):
 
 @numba.njit(cache=True)
 def _give_birth(x, weights, adjacency, degree, d2, n, nearest, r2, links, kinds, cstart):
-    weights[n, :] = x
+    for k in range(x.shape[0]):
+        weights[n, k] = x[k]
     _link(adjacency, degree, n, nearest)
     touching = 4.0 * r2  # (2R)^2: the two neurons' radius-R balls overlap
     # d2 holds lower bounds where the search could drop a neuron early: exact where it matters
@@ -249,7 +251,8 @@ def _update_neighbours(x, weights, adjacency, degree, winner, eta, reach, decay,
             tail += 1
             _moved_toward(weights[other], x, rate, kinds, cstart, moved)
             if distance2(x, moved, kinds, cstart) <= r2:
-                weights[other, :] = moved
+                for k in range(moved.shape[0]):
+                    weights[other, k] = moved[k]
     for q in range(tail):
         depth[queue[q]] = -1
 

@@ -43,8 +43,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from .kinematics import Kinematics, _frame_quaternion, cross, distance, dot, forward, joint_quaternions_into, \
-    rotation_vector, turn_joint
+from .kinematics import Kinematics, _frame_quaternion, cross, distance, dot, fill1, forward, \
+    joint_quaternions_into, rotation_vector, set1, set2, set3, turn_joint
 from .limits import ARC, SWING_TWIST, _arc_clip, _arc_inside, boundary_normals, hinge_pressed, joint_inside, \
     project, project_joint
 from .posture import BALL, to_channels, wrap180
@@ -298,9 +298,9 @@ def _refine(kin, q, t, tolerance, max_iterations, halvings, polish, scale, scrat
 def _refine_posed(kin, q, t, tolerance, max_iterations, scale, near, dofs, positions, quaternions, orientation):
     scratch = _dls_scratch(kin, 0.0)
     error, iterations = _refine(kin, q, t, tolerance, max_iterations, HALVINGS, True, scale, scratch)
-    positions[:, :] = scratch[0]
+    set2(positions, scratch[0])
     joint_quaternions_into(kin, q, quaternions)
-    orientation[:] = _frame_quaternion(scratch[4])
+    set1(orientation, _frame_quaternion(scratch[4]))
     to_channels(q, near, kin[2], kin[3], kin[4], kin[5], dofs)
     return error, iterations
 
@@ -422,8 +422,9 @@ def _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, sc
     n = positions.shape[0] - 1
     for i in range(3):
         e[i] = (t[i] - positions[n, i]) / scale
-    e[3:] = 0.0
-    tangent[:] = 0.0
+    for i in range(3, 10):
+        e[i] = 0.0
+    fill1(tangent, 0.0)
     if root_weight > 0.0:
         m = np.empty((3, 3))
         for i in range(3):
@@ -442,7 +443,7 @@ def _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, sc
             if k_norm > 1e-12 and h_norm > 1e-12:
                 swing = np.arctan2(dot(a, cross(k, h)), dot(k, h))
                 direction = cross(a, k) / k_norm
-                tangent[:] = direction
+                set1(tangent, direction)
                 e[6] = hint_root_weight * swing * k_norm / scale
         # and toward the hint itself, relative to its distance: strong for a hint where the knee
         # can be, fading for a pole far out (as in the solver's cost)
@@ -471,8 +472,8 @@ def _dls_phase(kin, q, t, goal, weight, hint, hint_weight, tolerance, orient_tol
     rows = 10 if hint_weight > 0.0 else (6 if weight > 0.0 else 3)
     root_weight = np.sqrt(weight)
     hint_root_weight = np.sqrt(hint_weight)
-    tangent[:] = 0.0
-    tangent_new[:] = 0.0
+    fill1(tangent, 0.0)
+    fill1(tangent_new, 0.0)
     forward(kin, q, positions, parents, frame)
     cost = _residual(positions, frame, t, goal, root_weight, hint, hint_root_weight, scale, e, tangent)
     reach = max(np.sqrt(dot(hint, hint)), 1e-300)
@@ -568,12 +569,12 @@ def _dls_phase(kin, q, t, goal, weight, hint, hint_weight, tolerance, orient_tol
                                  e_new, tangent_new)
             if new_cost < cost:
                 gain = cost - new_cost
-                q[:] = trial
-                e[:] = e_new
-                tangent[:] = tangent_new
-                positions[:, :] = trial_positions
-                parents[:, :, :] = trial_parents
-                frame[:, :] = trial_frame
+                set1(q, trial)
+                set1(e, e_new)
+                set1(tangent, tangent_new)
+                set2(positions, trial_positions)
+                set3(parents, trial_parents)
+                set2(frame, trial_frame)
                 cost = new_cost
                 lam = max(lam / 3.0, 1e-9)
                 improved = gain > 1e-14 * max(cost, 1e-300) or gain > 1e-24
@@ -647,11 +648,11 @@ def refine_dls_in(kin, q, t, goal, weight, hint, hint_weight, tolerance, orient_
             # the compromise led where the position cannot be met: CCD and damped steps from the start
             reached = q.copy()
             error = distance(positions[n], t)
-            q[:] = start
+            set1(q, start)
             iterations += _refine(kin, q, t, tolerance, max_iterations - iterations, HALVINGS, True, scale,
                                   scratch)[1]
             if distance(positions[n], t) >= error:
-                q[:] = reached
+                set1(q, reached)
                 _position_of(kin, q, scratch)
     return distance(positions[n], t), iterations
 

@@ -76,7 +76,7 @@ import numba
 import numpy as np
 
 from .costs import goal_costs
-from .kinematics import _frame_quaternion, distance, forward, joint_quaternions_into
+from .kinematics import _frame_quaternion, distance, forward, joint_quaternions_into, set1, set2
 from .limits import ARC, SWING_TWIST, boundary_normals, hinge_pressed, on_boundary, project
 from .nearest import k_nearest_in
 from .posture import blend, from_channels, step_toward, to_channels, toward
@@ -185,7 +185,7 @@ def _track(kin, ee, orientations, inner, weights, tree, joint_step, fixed, way_o
     if status != 0:
         return neuron, iterations, status, np.nan
     joint_quaternions_into(kin, out_coords, out_quaternions)
-    out_orientation[:] = _frame_quaternion(frame)
+    set1(out_orientation, _frame_quaternion(frame))
     to_channels(out_coords, previous, kin[2], kin[3], kin[4], kin[5], out_dofs)
     return neuron, iterations, 0, distance(out_positions[out_positions.shape[0] - 1], target)
 
@@ -203,9 +203,13 @@ def _track_frame(kin, ee, orientations, inner, weights, tree, joint_step, fixed,
     unreached_slack = fixed[15]
     w_o, dls_weight, w_h, hint_pull, tolerance = asked[0], asked[1], asked[2], asked[3], asked[4]
     max_iterations = int(asked[5])
-    goal_q = asked[6:10].copy()
-    goal_frame = asked[10:19].copy().reshape(3, 3)
-    hint = asked[19:22].copy()
+    goal_q, goal_frame, hint = np.empty(4), np.empty((3, 3)), np.empty(3)
+    for i in range(4):
+        goal_q[i] = asked[6 + i]
+    for i in range(9):
+        goal_frame[i // 3, i % 3] = asked[10 + i]
+    for i in range(3):
+        hint[i] = asked[19 + i]
     n = kin[0].shape[0]
     size = cstart[-1]
     last = np.empty(size)
@@ -264,14 +268,14 @@ def _track_frame(kin, ee, orientations, inner, weights, tree, joint_step, fixed,
             _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
             return neuron, used, 0
         # the least-cost neuron alone (the blend's first), refined as a stateless answer is
-        trial[:] = weights[neuron]
+        set1(trial, weights[neuron])
         if w_o > 0.0 or w_h > 0.0:
             tried, more = _onto(goals, trial, free, trial, trial_positions, trial_frame)
         else:
             scratch = goals[10]
             tried, more = _refine(kin, trial, target, tolerance, max_iterations, HALVINGS, True, length, scratch)
-            trial_positions[:, :] = scratch[0]
-            trial_frame[:, :] = scratch[4]
+            set2(trial_positions, scratch[0])
+            set2(trial_frame, scratch[4])
         used += more
         if tried <= tolerance:
             _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
@@ -321,7 +325,7 @@ def _unpin(q, centers, share, kin, out):
     moved = np.empty(q.shape[0])
     toward(q, centers, share, kinds, cstart, moved)
     normals = np.empty((3, 3))
-    out[:] = q
+    set1(out, q)
     for j in range(kinds.shape[0]):
         pressed = False
         if lkinds[j] == SWING_TWIST:
@@ -390,9 +394,9 @@ def _weighted_blend(neurons, costs, weights, kinds, cstart, out):
 @numba.njit(cache=True, nogil=True)
 def _copy_answer(q, positions, frame, out_q, out_positions, out_frame):
     """A refinement's posture, positions and end frame as the frame's answer."""
-    out_q[:] = q
-    out_positions[:] = positions
-    out_frame[:] = frame
+    set1(out_q, q)
+    set2(out_positions, positions)
+    set2(out_frame, frame)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -401,11 +405,11 @@ def _onto(goals, start, free, q, positions, frame):
     ``frame`` (``q`` may be ``start``); ``(error, iterations)``."""
     kin, target, goal_frame, dls_weight, hint, hint_pull, tolerance, orient_tolerance, max_iterations, length, \
         scratch = goals
-    q[:] = start
+    set1(q, start)
     error, iterations = refine_dls_in(kin, q, target, goal_frame, dls_weight, hint, hint_pull, tolerance,
                                       orient_tolerance, max_iterations, length, free, scratch)
-    positions[:, :] = scratch[0]
-    frame[:, :] = scratch[4]
+    set2(positions, scratch[0])
+    set2(frame, scratch[4])
     return error, iterations
 
 
