@@ -44,7 +44,7 @@ PROJECT = Path(__file__).resolve().parents[2]
 SHIPPED = PROJECT / "models"
 TEST_MODELS = ("cmu/right_leg", "cmu/left_arm", "deepmimic/right_leg")
 REMOTE_URL = os.environ.get("IIK_TEST_SERVER_URL", "").rstrip("/")
-STARTUP_TIMEOUT = 180.0  # a first start on a fresh machine compiles the numerical kernels
+STARTUP_TIMEOUT = 600.0  # a first start on a fresh machine compiles the numerical kernels (minutes on 2 busy cores)
 IIK = Path(sys.executable).with_name("iik")
 
 LOCAL_ONLY = "needs the server started by the tests (its models directory and log), not IIK_TEST_SERVER_URL"

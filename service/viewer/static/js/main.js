@@ -564,14 +564,14 @@ function installControls() {
   });
 }
 
-// Another API key: a new WebSocket with it, and the models and clips read again.
+// Another API key: a new WebSocket with it, and the models read again (choosing a model reads
+// its clip list).
 async function useKey(key) {
   setApiKey(key);
   $("api-key").value = "";
   $("api-key").placeholder = hasApiKey() ? "a key is in use (enter another to change it)" : "API key, if the server needs one";
   stream.reconnect();
   await loadModels();
-  await loadClips();
   setStatus(hasApiKey() ? "the key is accepted" : "no key in use");
   window.iikViewer.ready = true;
 }
