@@ -51,8 +51,11 @@ def with_ids(relay, answers: list[dict]) -> list[dict]:
             for request in connection.requests_of(index):
                 key = (request.get("track"), tuple(request["target"]))
                 assert ids.setdefault(key, request["id"]) == request["id"], f"{key} sent with two ids"
-    return [{"id": ids[(a["track"], tuple(a["target"]))], **{k: v for k, v in a.items() if k not in ("frame", "target")}}
-            for a in answers]
+    # A request the client failed before it reached the wire (the connection went first) has
+    # no id there: its error answer is reported with id None. An answer always has one.
+    return [{"id": ids[key] if "error" not in a else ids.get(key),
+             **{k: v for k, v in a.items() if k not in ("frame", "target")}}
+            for a in answers for key in [(a["track"], tuple(a["target"]))]]
 
 
 def check_keys(relay) -> None:
