@@ -15,8 +15,13 @@ Started here, each as its own process on loopback:
 Measured:
 
 * HTTP throughput and latency (wrk with a Lua POST script when ``wrk`` is installed, else a
-  raw asyncio keep-alive client), solve vs the no-op floors, at 1 and 8 connections; rounds
-  alternate between the servers and the median round is reported, so background load hits all;
+  raw asyncio keep-alive client) of each request shape an engine sends (:data:`HTTP_SHAPES`: a
+  bare target; ``refine``, ``orientation``, ``hint``, ``previous``, ``limb_length``,
+  ``tolerance`` and ``max_iterations``; candidates; refine) against the no-op floors, at 1 and
+  8 connections. Within a round the default-install floor is measured before the first shape
+  and after every shape, and each shape's ratio is taken against the floor measured just before
+  and just after it (this shared machine's speed drifts within seconds); the table gives the
+  median round's requests/s and the median and lowest of the rounds' ratios;
 * WebSocket round trip (sequential, one message in flight): one solve vs the echo of the
   same message, plus the four limbs of one VR frame in one array message; a tracked solve (a
   ``track`` following a smoothly moving target, frame after frame) and a 6-DOF solve
@@ -24,6 +29,11 @@ Measured:
   against the fast echo measured just before and after it in its own round); for
   reference, a bare endpoint in the echo's process that parses, calls the core and encodes
   (what the answer costs without any of the service's code);
+* the server's CPU time per tracked WebSocket message (every thread's, from
+  ``/proc/PID/task/*/schedstat``), the service's tracked solve against the bare endpoint
+  calling the core for the same frames, every process (the bench's client too) pinned to one
+  CPU meanwhile so that neither side pays for waking an idle core: the difference is what the
+  service's own code costs a frame;
 * batches: 1,000 targets as full JSON Solutions, as ``dofs`` only and as ``.npy``; a clip of
   100,000 targets, ``dofs`` only, as JSON and as ``.npy``: the ``Server-Timing`` solve time
   and the whole HTTP answer (request sent to last byte received);
@@ -35,9 +45,11 @@ Measured:
   (VmRSS) of the single process and, with ``--workers 2``, of the parent and of each worker,
   once every process has finished its warm-up.
 
-Usage (from the project root): ``python bench/bench_service.py [--quick] [--start-only | --ws-only]``;
-``--ws-only`` runs only the WebSocket round trips (the service, once its background warm-up is
-over, and the two echo floors), without the start-up, HTTP and batch sections.
+Usage (from the project root):
+``python bench/bench_service.py [--quick] [--start-only | --ws-only | --http-only]``;
+``--ws-only`` runs only the WebSocket round trips and CPU times (the service, once its
+background warm-up is over, and the two echo floors), ``--http-only`` only the HTTP request
+shapes, without the start-up and batch sections.
 Loopback only; every loop is bounded and the script stops its servers by itself.
 """
 
@@ -66,8 +78,9 @@ SOLVE_BODY = json.dumps({"target": TARGET})
 FRAME_MODELS = ("cmu/right_leg", "cmu/left_leg", "cmu/right_arm", "cmu/left_arm")
 
 # The figures the service is held to (ratios to the floors of the same run).
-HTTP_VS_DEFAULT_MIN = 1.4  # requests/s over the default-install no-op
-HTTP_VS_FAST_MIN = 0.9  # requests/s over the httptools + uvloop no-op
+HTTP_VS_DEFAULT_MIN = 1.5  # every request shape's requests/s over the default-install no-op
+HTTP_VS_FAST_MIN = 0.9  # the bare target's requests/s over the httptools + uvloop no-op
+TRACKED_CPU_OVER_CORE_US_MAX = 15.0  # server CPU per tracked message, service minus bare core endpoint
 WS_VS_DEFAULT_ECHO_MAX = 0.85  # one solve's round trip p50 over the default-install echo
 FRAME_VS_DEFAULT_ECHO_MAX = 1.0  # four limbs in one message
 TRACKED_VS_ECHO_MAX = 1.3  # a tracked solve
@@ -295,24 +308,124 @@ def asyncio_load(url: str, connections: int, seconds: float, body: str) -> Load:
     return Load(len(latencies) / seconds, latencies[len(latencies) // 2], latencies[int(len(latencies) * 0.99)])
 
 
+def http_shapes() -> list[tuple[str, str, dict]]:
+    """(label, route, body) of each request shape measured over HTTP, all for cmu/right_leg.
+
+    The values are the schemas' documented examples: ``ORIENTATION_EXAMPLE`` and
+    ``PREVIOUS_EXAMPLE`` are the leg's own refined answer for TARGET (the foot's orientation
+    and the dofs), ``HINT_EXAMPLE`` puts the knee forward of where that answer has it, and the
+    ``limb_length`` target is TARGET for a leg of 0.9 (metres, say).
+    """
+    from service.schemas import HINT_EXAMPLE, ORIENTATION_EXAMPLE, PREVIOUS_EXAMPLE
+
+    near = [1.6, -14.0, 2.1]  # the next frame of a foot that was at TARGET
+    scaled = [0.083, -0.774, 0.111]
+    return [
+        ("solve: target only", "solve", {"target": TARGET}),
+        ("solve: refine", "solve", {"target": TARGET, "refine": True}),
+        ("solve: refine, tolerance, max_iterations", "solve",
+         {"target": TARGET, "refine": True, "tolerance": 0.005, "max_iterations": 50}),
+        ("solve: orientation", "solve", {"target": TARGET, "orientation": ORIENTATION_EXAMPLE}),
+        ("solve: refine, orientation, orientation_weight", "solve",
+         {"target": TARGET, "refine": True, "orientation": ORIENTATION_EXAMPLE, "orientation_weight": 0.5}),
+        ("solve: hint, hint_weight", "solve", {"target": TARGET, "hint": HINT_EXAMPLE, "hint_weight": 0.5}),
+        ("solve: refine, hint, hint_weight", "solve",
+         {"target": TARGET, "refine": True, "hint": HINT_EXAMPLE, "hint_weight": 0.5}),
+        ("solve: previous (tracked)", "solve", {"target": near, "previous": PREVIOUS_EXAMPLE}),
+        ("solve: previous, orientation", "solve",
+         {"target": near, "previous": PREVIOUS_EXAMPLE, "orientation": ORIENTATION_EXAMPLE}),
+        ("solve: limb_length", "solve", {"target": scaled, "limb_length": 0.9}),
+        ("solve: refine, limb_length", "solve", {"target": scaled, "refine": True, "limb_length": 0.9}),
+        ("candidates", "candidates", {"target": TARGET}),
+        ("candidates: max_candidates 4", "candidates", {"target": TARGET, "max_candidates": 4}),
+        ("refine", "refine", {"target": near, "dofs": PREVIOUS_EXAMPLE}),
+        ("refine: orientation", "refine", {"target": near, "dofs": PREVIOUS_EXAMPLE, "orientation": ORIENTATION_EXAMPLE}),
+    ]
+
+
+@dataclass
+class ShapeLoad:
+    """One shape's runs over the rounds, and each run's ratio to the floors of its own round."""
+
+    loads: list[Load]
+    vs_default: list[float]  # to the default-install floor measured just before and just after it
+    vs_fast: list[float]  # to the httptools + uvloop floor measured at the start of its round
+
+    @property
+    def median(self) -> Load:
+        return _median_round(self.loads)
+
+
 def http_rounds(floors: dict[str, Process], service: Process, connections: int, seconds: float, rounds: int,
-                work: Path) -> dict[str, Load]:
-    """The median round's load of each floor's no-op and of the service's solve."""
-    urls = {name: floor.url + "/noop" for name, floor in floors.items()}
-    urls["solve"] = f"{service.url}/v1/models/{MODEL}/solve"
-    script = work / "post.lua"
-    script.write_text(WRK_SCRIPT % SOLVE_BODY)
+                work: Path, shapes: list[tuple[str, str, dict]]) -> dict:
+    """Each round: the fast floor, then the default floor, then each shape followed by the
+    default floor again. Returns the floors' runs and each shape's :class:`ShapeLoad`."""
     use_wrk = shutil.which("wrk") is not None
-    results: dict[str, list[Load]] = {name: [] for name in urls}
+
+    def load(url: str, body: str, name: str) -> Load:
+        if not use_wrk:
+            return asyncio_load(url, connections, seconds, body)
+        script = work / f"post-{name}.lua"
+        if not script.exists():
+            script.write_text(WRK_SCRIPT % body)
+        return wrk_load(url, connections, seconds, script)
+
+    floor_urls = {name: floor.url + "/noop" for name, floor in floors.items()}
+    found = {"floors": {name: [] for name in floors},
+             "shapes": {label: ShapeLoad([], [], []) for label, _, _ in shapes}}
     for _ in range(rounds):
-        for name, url in urls.items():
-            results[name].append(wrk_load(url, connections, seconds, script) if use_wrk
-                                 else asyncio_load(url, connections, seconds, SOLVE_BODY))
-    return {name: _median_round(loads) for name, loads in results.items()}
+        fast = load(floor_urls["fast"], SOLVE_BODY, "floor")
+        before = load(floor_urls["default"], SOLVE_BODY, "floor")
+        found["floors"]["fast"].append(fast)
+        found["floors"]["default"].append(before)
+        for i, (label, route, body) in enumerate(shapes):
+            got = load(f"{service.url}/v1/models/{MODEL}/{route}", json.dumps(body), f"shape-{i}")
+            after = load(floor_urls["default"], SOLVE_BODY, "floor")
+            found["floors"]["default"].append(after)
+            shape = found["shapes"][label]
+            shape.loads.append(got)
+            shape.vs_default.append(got.rps / (0.5 * (before.rps + after.rps)))
+            shape.vs_fast.append(got.rps / fast.rps)
+            before = after
+    return found
 
 
 def _median_round(loads: list[Load]) -> Load:
     return sorted(loads, key=lambda load: load.rps)[len(loads) // 2]
+
+
+def http_table(http: dict, shapes: list[tuple[str, str, dict]]) -> list[str]:
+    lines = ["| HTTP POST (cmu/right_leg) | connections | requests/s | p50 ms | p99 ms "
+             "| / default floor, median (lowest) | / fast floor |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for connections, found in http.items():
+        for name, label in FLOOR_LABELS.items():
+            load = _median_round(found["floors"][name])
+            lines.append(f"| {label} | {connections} | {load.rps:,.0f} | {load.p50_ms:.3f} | {load.p99_ms:.3f} | | |")
+        for label, _, _ in shapes:
+            shape = found["shapes"][label]
+            load, low = shape.median, min(shape.vs_default)
+            lines.append(f"| {label} | {connections} | {load.rps:,.0f} | {load.p50_ms:.3f} | {load.p99_ms:.3f} "
+                         f"| {statistics.median(shape.vs_default):.2f} ({low:.2f}) "
+                         f"| {statistics.median(shape.vs_fast):.2f} |")
+    return lines
+
+
+def http_figures(http: dict, shapes: list[tuple[str, str, dict]]) -> list[str]:
+    lines, missed = [], []
+    for connections, found in http.items():
+        for label, _, _ in shapes:
+            ratio = statistics.median(found["shapes"][label].vs_default)
+            if ratio < HTTP_VS_DEFAULT_MIN:
+                missed.append(f"{label} at {connections} ({ratio:.2f})")
+        plain = statistics.median(found["shapes"][shapes[0][0]].vs_fast)
+        lines.append(f"- HTTP {shapes[0][0]} requests/s / {FLOOR_LABELS['fast']} at {connections} connection(s): "
+                     f"{plain:.2f} (target >= {HTTP_VS_FAST_MIN}): {verdict(plain >= HTTP_VS_FAST_MIN)}")
+    count = len(shapes) * len(http)
+    lines.insert(0, f"- HTTP request shapes at >= {HTTP_VS_DEFAULT_MIN}x the default-install no-op floor "
+                    f"(median of rounds): {count - len(missed)} of {count}: {verdict(not missed)}"
+                    + (f"; below: {', '.join(missed)}" if missed else ""))
+    return lines
 
 
 # --- WebSocket round trips ---------------------------------------------------------------------
@@ -392,6 +505,78 @@ def ws_rounds(echoes: dict[str, Process], service: Process, count: int, rounds: 
             paired[name].append(runs[name][-1][0] / floor)
     out = {name: sorted(found)[len(found) // 2] for name, found in runs.items()}  # the median run by p50
     out["paired"] = {name: sorted(ratios) for name, ratios in paired.items()}
+    return out
+
+
+def _cpu_ns(pid: int) -> int:
+    """Nanoseconds on a CPU so far, summed over the process's threads (``/proc/PID/task/*/schedstat``)."""
+    total = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            total += int((task / "schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):  # a thread that ended meanwhile
+            continue
+    return total
+
+
+def _pin(pids: list[int], cpu: int) -> dict[int, set[int]]:
+    """Every thread of ``pids`` onto ``cpu``; returns each thread's CPUs before, to restore."""
+    before = {}
+    for pid in pids:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            tid = int(task.name)
+            try:
+                before[tid] = os.sched_getaffinity(tid)
+                os.sched_setaffinity(tid, {cpu})
+            except OSError:  # gone meanwhile
+                continue
+    return before
+
+
+def _unpin(before: dict[int, set[int]]) -> None:
+    for tid, cpus in before.items():
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except OSError:
+            continue
+
+
+def _cpu_per_message(pid: int, url: str, messages: list[str], count: int, warm_up: int = 300) -> float:
+    """Microseconds of ``pid``'s CPU time per message over ``count`` sequential round trips."""
+    from websockets.sync.client import connect
+
+    with connect(url, compression=None, max_size=None) as ws:
+        for i in range(warm_up):
+            ws.send(messages[i % len(messages)])
+            ws.recv()
+        before = _cpu_ns(pid)
+        for i in range(count):
+            ws.send(messages[(warm_up + i) % len(messages)])
+            answer = ws.recv()
+        used = _cpu_ns(pid) - before
+    if '"error"' in answer[:200]:
+        raise SystemExit(f"{url} answered an error: {answer[:300]}")
+    return used / count / 1000
+
+
+def ws_cpu(service: Process, echo: Process, count: int, runs: int) -> dict[str, list[float]]:
+    """The server's CPU time per tracked message (µs): the service's tracked solve and the bare
+    endpoint calling the core for the same frames (in the fast echo's process), ``runs`` runs of
+    each in turn, with the two servers and this process on one CPU meanwhile."""
+    if not hasattr(os, "sched_setaffinity") or not Path("/proc/self/task").is_dir():
+        return {}
+    tracked = tracked_messages()
+    cpu = max(os.sched_getaffinity(0))
+    pinned = _pin([service.popen.pid, echo.popen.pid, os.getpid()], cpu)
+    out: dict[str, list[float]] = {"service": [], "core": []}
+    try:
+        for _ in range(runs):
+            out["service"].append(_cpu_per_message(service.popen.pid, "ws" + service.url.removeprefix("http")
+                                                   + "/v1/stream", tracked, count))
+            out["core"].append(_cpu_per_message(echo.popen.pid, "ws" + echo.url.removeprefix("http")
+                                                + "/core-tracked", tracked, count))
+    finally:
+        _unpin(pinned)
     return out
 
 
@@ -554,28 +739,18 @@ def verdict(ok: bool) -> str:
     return "met" if ok else "NOT met"
 
 
-def report(http: dict, ws: dict, batch: dict, tool: str, machine: str) -> list[str]:
+FLOOR_LABELS = {"default": "no-op floor, default install (h11, asyncio)", "fast": "no-op floor, httptools + uvloop"}
+
+
+def report(http: dict, shapes: list, ws: dict, batch: dict, tool: str, machine: str) -> list[str]:
     lines = [f"# iik pose service benchmark ({machine}; HTTP load: {tool})", ""]
-    lines += ["| HTTP POST | connections | requests/s | p50 ms | p99 ms |", "| --- | ---: | ---: | ---: | ---: |"]
-    labels = {"default": "no-op floor, default install (h11, asyncio)", "fast": "no-op floor, httptools + uvloop",
-              "solve": "solve"}
-    for connections, loads in http.items():
-        for name, label in labels.items():
-            load = loads[name]
-            lines.append(f"| {label} | {connections} | {load.rps:,.0f} | {load.p50_ms:.3f} | {load.p99_ms:.3f} |")
-    lines += ["", *ws_table(ws)]
+    lines += [*http_table(http, shapes), "", *ws_table(ws)]
     lines += ["", "| batch answer | bytes | Server-Timing p50 ms | p90 ms | whole answer p50 ms | p90 ms |",
               "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for label, found in batch.items():
         lines.append(f"| {label} | {found['bytes']:,} | {found['solve'][0]:.2f} | {found['solve'][1]:.2f} "
                      f"| {found['whole'][0]:.2f} | {found['whole'][1]:.2f} |")
-    lines += ["", "Figures:"]
-    for connections, loads in http.items():
-        for floor, least in (("default", HTTP_VS_DEFAULT_MIN), ("fast", HTTP_VS_FAST_MIN)):
-            ratio = loads["solve"].rps / loads[floor].rps
-            lines.append(f"- HTTP solve requests/s / {labels[floor]} at {connections} connection(s): {ratio:.2f} "
-                         f"(target >= {least}): {verdict(ratio >= least)}")
-    lines += ws_figures(ws)
+    lines += ["", "Figures:", *http_figures(http, shapes), *ws_figures(ws)]
     full, clip = batch[BATCH_FORMS[0][0]]["whole"][0], min(batch[form[0]]["whole"][0] for form in BATCH_FORMS[3:])
     lines.append(f"- batch of 1,000 full Solutions, whole answer p50: {full:.2f} ms "
                  f"(target <= {BATCH_WHOLE_MS_MAX:.0f}): {verdict(full <= BATCH_WHOLE_MS_MAX)}")
@@ -617,6 +792,17 @@ def ws_figures(ws: dict) -> list[str]:
                      f"of its own round, median of {len(paired)} rounds {median:.2f} (from {paired[0]:.2f} to "
                      f"{paired[-1]:.2f}; target <= {TRACKED_VS_ECHO_MAX}: {verdict(median <= TRACKED_VS_ECHO_MAX)}); "
                      f"p99 / fast echo p99 {ws[name][1] / ws['echo fast'][1]:.2f}")
+    cpu = ws.get("cpu")
+    if cpu:
+        service, core = statistics.median(cpu["service"]), statistics.median(cpu["core"])
+        over = statistics.median(s - c for s, c in zip(cpu["service"], cpu["core"]))
+        lines.append(f"- server CPU per tracked WebSocket message, one CPU, median of {len(cpu['service'])} runs: "
+                     f"service {service:.1f} µs, bare core endpoint {core:.1f} µs; the service's own code "
+                     f"(median of the runs' differences) {over:.1f} µs (target <= {TRACKED_CPU_OVER_CORE_US_MAX:.0f}): "
+                     f"{verdict(over <= TRACKED_CPU_OVER_CORE_US_MAX)}; runs: service "
+                     f"{', '.join(f'{v:.1f}' for v in cpu['service'])}, core {', '.join(f'{v:.1f}' for v in cpu['core'])}")
+    else:
+        lines.append("- server CPU per tracked WebSocket message: not measured (needs Linux's /proc and CPU affinity)")
     return lines
 
 
@@ -625,7 +811,7 @@ def machine_text() -> str:
     return f"{os.cpu_count()} CPUs, load average {load:.2f} at start, Python {sys.version.split()[0]}"
 
 
-def ws_only(count: int, rounds: int, machine: str) -> list[str]:
+def ws_only(count: int, rounds: int, cpu_runs: int, machine: str) -> list[str]:
     """The WebSocket section alone: the service (once warmed up) and the two echo floors."""
     with tempfile.TemporaryDirectory(prefix="iik-bench-") as work_dir:
         work = Path(work_dir)
@@ -638,6 +824,7 @@ def ws_only(count: int, rounds: int, machine: str) -> list[str]:
             # Without the HTTP section first, the background warm-up may still be running.
             _wait_log(service, "warm-up done", 1)
             ws = ws_rounds(echoes, service, count, rounds)
+            ws["cpu"] = ws_cpu(service, echoes["fast"], count, cpu_runs)
         finally:
             for process in processes:
                 process.stop()
@@ -645,25 +832,57 @@ def ws_only(count: int, rounds: int, machine: str) -> list[str]:
             *ws_figures(ws)]
 
 
+def http_only(seconds: float, rounds: int, machine: str) -> list[str]:
+    """The HTTP request shapes alone: the service (once warmed up) and the two no-op floors."""
+    shapes = http_shapes()
+    with tempfile.TemporaryDirectory(prefix="iik-bench-") as work_dir:
+        work = Path(work_dir)
+        service = start_service(work)
+        floors = {stack: start_floor(f"http-floor-{stack}", "floor_http_app", stack, work) for stack in FLOOR_STACKS}
+        processes = [service, *floors.values()]
+        try:
+            for process in processes:
+                wait_listening(process)
+            _wait_log(service, "warm-up done", 1)
+            http = {c: http_rounds(floors, service, c, seconds, rounds, work, shapes) for c in (1, 8)}
+        finally:
+            for process in processes:
+                process.stop()
+    tool = "wrk" if shutil.which("wrk") else "asyncio client (wrk not installed)"
+    return [f"# iik pose service benchmark, HTTP only ({machine}; HTTP load: {tool})", "",
+            *http_table(http, shapes), "", "Figures:", *http_figures(http, shapes),
+            f"- load average at the end: {_load_text()}"]
+
+
+def _load_text() -> str:
+    return " ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "unknown"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seconds", type=float, default=4.0, help="length of one HTTP load run")
+    parser.add_argument("--seconds", type=float, default=2.0, help="length of one HTTP load run")
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per measurement")
     parser.add_argument("--round-trips", type=int, default=3000, help="WebSocket round trips per run")
+    parser.add_argument("--cpu-runs", type=int, default=5, help="runs of the CPU time per tracked message")
     parser.add_argument("--batches", type=int, default=50, help="batch requests timed")
-    parser.add_argument("--quick", action="store_true", help="1 round, 2 s runs (a smoke test)")
-    parser.add_argument("--start-only", action="store_true", help="only the start-up and memory figures")
-    parser.add_argument("--ws-only", action="store_true",
-                        help="only the WebSocket round trips (no start-up, HTTP or batch sections)")
+    parser.add_argument("--quick", action="store_true", help="1 round, 1 s runs (a smoke test)")
+    only = parser.add_mutually_exclusive_group()
+    only.add_argument("--start-only", action="store_true", help="only the start-up and memory figures")
+    only.add_argument("--ws-only", action="store_true",
+                      help="only the WebSocket round trips and CPU times (no start-up, HTTP or batch sections)")
+    only.add_argument("--http-only", action="store_true",
+                      help="only the HTTP request shapes (no start-up, WebSocket or batch sections)")
     args = parser.parse_args(argv)
-    if args.start_only and args.ws_only:
-        parser.error("--start-only and --ws-only exclude each other; give one")
     if args.quick:
-        args.seconds, args.rounds, args.round_trips, args.batches = 2.0, 1, 1000, 15
+        args.seconds, args.rounds, args.round_trips, args.cpu_runs, args.batches = 1.0, 1, 1000, 1, 15
     machine = machine_text()
     if args.ws_only:
-        print("\n".join(ws_only(args.round_trips, args.rounds, machine)))
+        print("\n".join(ws_only(args.round_trips, args.rounds, args.cpu_runs, machine)))
         return 0
+    if args.http_only:
+        print("\n".join(http_only(args.seconds, args.rounds, machine)))
+        return 0
+    shapes = http_shapes()
     with tempfile.TemporaryDirectory(prefix="iik-bench-") as work_dir:
         work = Path(work_dir)
         # First, alone: the start-up times are what a user waits, not what a busy machine adds.
@@ -678,14 +897,17 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for process in processes:
                 wait_listening(process)
-            http = {c: http_rounds(floors, service, c, args.seconds, args.rounds, work) for c in (1, 8)}
+            _wait_log(service, "warm-up done", 1)  # else the shapes that need it would wait for it
+            http = {c: http_rounds(floors, service, c, args.seconds, args.rounds, work, shapes) for c in (1, 8)}
             ws = ws_rounds(echoes, service, args.round_trips, args.rounds)
+            ws["cpu"] = ws_cpu(service, echoes["fast"], args.round_trips, args.cpu_runs)
             batch = batch_timings(service, args.batches)
         finally:
             for process in processes:
                 process.stop()
     tool = "wrk" if shutil.which("wrk") else "asyncio client (wrk not installed)"
-    print("\n".join([*report(http, ws, batch, tool, machine), "", *start_report(starts)]))
+    print("\n".join([*report(http, shapes, ws, batch, tool, machine), f"- load average at the end: {_load_text()}",
+                     "", *start_report(starts)]))
     return 0
 
 

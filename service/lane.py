@@ -1,45 +1,73 @@
-"""The plain-solve lane: ``POST /v1/models/S/L/solve`` with ``{"target": [x, y, z]}``, answered
-before the web framework's routing.
+"""The compute lane: ``POST /v1/models/S/L/solve``, ``.../candidates`` and ``.../refine`` with a
+small, valid body, answered before the web framework's routing.
 
-That request is what a game engine sends every frame, and its answer is ready-made (the
-neuron's encoded posture, see :meth:`~.registry.ModelEntry.neuron_answer`): looking it up takes
-a few microseconds, while FastAPI's middleware, routing, dependency and response machinery
-around it take about a hundred on the reference machine. The lane answers it straight from the
-ASGI messages, with the same bytes, the same headers and the same metrics as the route would.
+These are what a game engine sends every frame: a bare target, or a target with the options of
+its foot or hand IK (``refine``, ``orientation``, ``hint``, ``previous``, ``limb_length``, ...).
+Their answers take from a few microseconds (a neuron's ready-encoded posture, see
+:meth:`~.registry.ModelEntry.neuron_answer`) to a few tens (a refinement), while FastAPI's
+middleware, routing, dependency, validation and response machinery around them take about a
+hundred on the reference machine. The lane reads such a request straight from the ASGI
+messages, checks its body by hand (:mod:`.lane_bodies`: exactly what the request schema
+accepts), calls the same compute function as the route, and answers with the same bytes, the
+same headers and the same metrics as the route would.
 
-Anything else passes to the application untouched: other paths and methods, an unknown model, a
-body that is not exactly a plain solve (options, bad JSON, NaN, a missing or wrong target), a
-body sent in parts or larger than :data:`MAX_BODY` bytes. The body the lane read is replayed to
-the application, so the route then answers (or refuses) it as ever. With CORS configured the
-lane is not installed: the CORS middleware must see every request.
+Anything else passes to the application untouched, so that the route answers (or refuses) it as
+ever, in its own words:
+
+* other paths and methods, an unknown model, a body sent in parts, without a Content-Length or
+  larger than :data:`MAX_BODY` bytes (or than the body limit, if that is smaller);
+* a body the hand check does not take: bad JSON, NaN, an unknown or missing field, a value the
+  schema refuses, or any value it might word an error about;
+* a request whose work is over :data:`~.compute.INLINE_WORK` (the route runs it on the heavy-work
+  threads, with its deadline and disconnect watch) or over the work budget (the route's 413);
+* a request the compute function refuses (a ``previous`` of the wrong length, a ``limb_length``
+  scaling a target out of bounds): the route computes it again and answers the same refusal;
+* while the background warm-up runs, everything but a bare target (``{"target": [x, y, z]}``,
+  served by kernels compiled before serving), so that the warm-up gate holds what needs the rest.
+
+The body the lane read is replayed to the application. With CORS configured the lane is not
+installed: the CORS middleware must see every request.
 """
 from __future__ import annotations
 
 import re
 
-from . import codec, compute, metrics
+from . import codec, compute, lane_bodies, metrics
 from .bodies import _plain_solve, declared_length
 
-# A plain solve's body is about 40 bytes; anything much larger is not one.
-MAX_BODY = 512
-_SOLVE_PATH = re.compile(r"/v1/models/([^/]+/[^/]+)/solve")
+# A plain solve's body is about 40 bytes, an engine's refined 6-DOF frame with its last posture
+# about 400; anything much larger is a batch sent to the wrong route, or not worth the lane.
+MAX_BODY = 4096
+_COMPUTE_PATH = re.compile(r"/v1/models/([^/]+/[^/]+)/(solve|candidates|refine)")
 _JSON = b"application/json"
+# Per route: the hand check of its body and the compute function the route calls.
+_ROUTES = {
+    "solve": (lane_bodies.solve, compute.solve),
+    "candidates": (lane_bodies.candidates, compute.candidates),
+    "refine": (lane_bodies.refine, compute.refine),
+}
 
 
 def with_lane(app):
     """The ASGI application to serve: ``app`` (the service's FastAPI application) behind the
     lane, or ``app`` itself when CORS is configured."""
-    if app.state.settings.cors_origins:
+    settings = app.state.settings
+    if settings.cors_origins:
         return app
-    return PlainSolveLane(app, app.state.registry)
+    return ComputeLane(app, app.state.registry, settings.max_body_bytes, settings.work_budget)
 
 
-class PlainSolveLane:
-    """ASGI wrapper of the service application (``app``) serving its ``registry``'s models."""
+class ComputeLane:
+    """ASGI wrapper of the service application (``app``) serving its ``registry``'s models,
+    under the application's body limit and work budget (bytes and work units; see Settings)."""
 
-    def __init__(self, app, registry) -> None:
+    def __init__(self, app, registry, max_body_bytes: int, work_budget: int) -> None:
         self.app = app
         self.registry = registry
+        self.max_body = min(MAX_BODY, max_body_bytes)
+        # What the lane computes itself: light work (heavy work goes to the route's threads)
+        # within the budget (over it, the route's 413).
+        self.max_work = min(compute.INLINE_WORK, work_budget)
 
     def __getattr__(self, name: str):
         # The application's own attributes (its state, its routes) stay reachable through the lane.
@@ -47,33 +75,38 @@ class PlainSolveLane:
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] == "http" and scope["method"] == "POST":
-            found = _SOLVE_PATH.fullmatch(scope["path"])
+            found = _COMPUTE_PATH.fullmatch(scope["path"])
             if found is not None:
                 entry = self.registry.get(found[1])
                 length = declared_length(scope)  # a chunked body (no length) is left to the route
-                if entry is not None and length is not None and length <= MAX_BODY:
+                if entry is not None and length is not None and length <= self.max_body:
                     message = await receive()
-                    if await self._answered(entry, message, send):
+                    if await self._answered(found[2], entry, message, send):
                         return
                     receive = _replay(message, receive)
         await self.app(scope, receive, send)
 
-    async def _answered(self, entry, message: dict, send) -> bool:
-        """Whether ``message`` held a whole plain solve, now answered."""
+    async def _answered(self, route: str, entry, message: dict, send) -> bool:
+        """Whether ``message`` held a whole request the lane takes, now answered."""
         if message["type"] != "http.request" or message.get("more_body", False):
             return False
         try:
             data = codec.loads(message.get("body", b""))
         except codec.JSONDecodeError:
             return False
-        req = _plain_solve(data)
+        check, operation = _ROUTES[route]
+        req = _plain_solve(data) if route == "solve" else None  # the most frequent body first
         if req is None:
-            return False
+            if not self.registry.warming.done:  # the warm-up gate decides: it may hold the request
+                return False
+            req = check(data)
+            if req is None or compute.work_of(req) > self.max_work:
+                return False
         try:
-            body, seconds = compute.encoded_timed(compute.solve, entry, req)
+            body, seconds = compute.encoded_timed(operation, entry, req)
         except Exception:  # noqa: BLE001 - the route answers (and logs) whatever went wrong, in its own words
             return False
-        metrics.answered("solve", entry.id, seconds)
+        metrics.answered(route, entry.id, seconds)
         await send({"type": "http.response.start", "status": 200, "headers": [
             (b"content-length", str(len(body)).encode()), (b"content-type", _JSON),
             (b"server-timing", f"solve;dur={seconds * 1000:.3f}".encode()),

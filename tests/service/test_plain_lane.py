@@ -1,4 +1,4 @@
-"""The plain-solve lane (service/lane.py) answers ``{"target": [x, y, z]}`` with the same bytes,
+"""The lane (service/lane.py) answers a bare ``{"target": [x, y, z]}`` with the same bytes,
 headers and metrics as the route, and hands everything else to the route untouched.
 
 A body the lane answers is compared with the same request sent in a form the lane leaves to
@@ -157,6 +157,15 @@ def _call(lane, body: bytes, path: str = f"/v1/models/{LEG}/solve", method: str 
     return sent
 
 
+def _lane(app, registry):
+    """The lane around ``app`` with the default settings' body limit and work budget."""
+    from service.lane import ComputeLane
+    from service.settings import Settings
+
+    settings = Settings()
+    return ComputeLane(app, registry, settings.max_body_bytes, settings.work_budget)
+
+
 @pytest.fixture(scope="module")
 def registry():
     from service.registry import ModelRegistry
@@ -166,10 +175,8 @@ def registry():
 
 
 def test_the_lane_answers_a_plain_solve_itself(registry):
-    from service.lane import PlainSolveLane
-
     inner = _Recorder()
-    sent = _call(PlainSolveLane(inner, registry), b'{"target": [1.5, -14.0, 2.0]}')
+    sent = _call(_lane(inner, registry), b'{"target": [1.5, -14.0, 2.0]}')
     assert inner.bodies == []  # the application never saw it
     assert sent[0]["status"] == 200
     answer = json.loads(sent[1]["body"])
@@ -177,7 +184,7 @@ def test_the_lane_answers_a_plain_solve_itself(registry):
 
 
 @pytest.mark.parametrize("body, kwargs", [
-    (b'{"target": [1.5, -14.0, 2.0], "refine": true}', {}),
+    (b'{"target": [1.5, -14.0, 2.0], "refine": true}', {}),  # this registry has not warmed up: only a bare target is taken (test_compute_lane.py)
     (b'{"target": [1.5, -14.0, NaN]}', {}),
     (b'{"target": [1.5, -14.0]}', {}),
     (b'not json', {}),
@@ -186,12 +193,10 @@ def test_the_lane_answers_a_plain_solve_itself(registry):
     (b'{"target": [1.5, -14.0, 2.0]}', {"path": "/v1/models/cmu/no_such_limb/solve"}),
     (b'{"target": [1.5, -14.0, 2.0]}', {"path": f"/v1/models/{LEG}/solve/batch"}),
     (b'{"target": [1.5, -14.0, 2.0]}', {"method": "PUT"}),
-    (b'{"target": [1.5, -14.0, 2.0]' + b" " * 600 + b"}", {}),  # larger than a plain solve
+    (b'{"target": [1.5, -14.0, 2.0]' + b" " * 4096 + b"}", {}),  # larger than the lane reads
 ])
 def test_everything_else_reaches_the_application_whole(registry, body, kwargs):
-    from service.lane import PlainSolveLane
-
     inner = _Recorder()
-    sent = _call(PlainSolveLane(inner, registry), body, **kwargs)
+    sent = _call(_lane(inner, registry), body, **kwargs)
     assert inner.bodies == [body]  # the body the lane read is replayed, none of it lost
     assert sent[0]["status"] == 204
