@@ -174,8 +174,25 @@ def candidates(entry: ModelEntry, req: CandidatesRequest) -> dict:
         orientation=req.orientation, orientation_weight=req.orientation_weight,
         hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight,
     )
-    answer = {"candidates": scale.answers([solution_to_dict(entry.limb, s) for s in found])}
-    return _warn_if_far(entry, scale, target, req.target, answer)
+    if scale.to_caller is None:  # nothing to scale back: the neurons' ready-encoded postures serve
+        answers = [_candidate(entry, s) for s in found]
+    else:
+        answers = scale.answers([solution_to_dict(entry.limb, s) for s in found])
+    return _warn_if_far(entry, scale, target, req.target, {"candidates": answers})
+
+
+def _candidate(entry: ModelEntry, solution) -> dict:
+    """One candidate, as ``solution_to_dict`` gives it (the same keys in the same order, the same
+    JSON). The core's candidates are neurons' postures, unrefined: their dofs, joints, positions
+    and orientation come from the neuron's ready-encoded fields (see ModelEntry.neuron_answer),
+    which saves building and formatting some 60 floats per candidate, eight a request."""
+    if solution.refined or solution.neuron is None:
+        return solution_to_dict(entry.limb, solution)
+    dofs, joints, positions, end_effector, orientation = entry.neuron_json[solution.neuron]
+    return {"dofs": dofs, "joints": joints, "positions": positions, "end_effector": end_effector,
+            "error": float(solution.error), "reachable": bool(solution.reachable), "neuron": solution.neuron,
+            "refined": False, "iterations": int(solution.iterations), "end_effector_orientation_wxyz": orientation,
+            "orientation_error_deg": solution.orientation_error_deg, "tracked": solution.tracked}
 
 
 def refine(entry: ModelEntry, req: RefineRequest) -> dict:

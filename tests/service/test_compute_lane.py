@@ -438,3 +438,33 @@ def test_lane_answers_are_counted_and_timed_as_the_routes(server, http, route):
         assert re.fullmatch(r"solve;dur=\d+\.\d{3}", got.headers["server-timing"])
     assert _answered(server, route) == before + len(bodies)
     assert _timed(server, route) == timed + len(bodies)
+
+
+# --- the answers the lane and the routes share ---------------------------------------------------
+
+@pytest.mark.parametrize("options", [
+    {}, {"max_candidates": 3}, {"max_candidates": 64, "max_distance": 3.0}, {"orientation": UNIT},
+    {"orientation": UNIT, "orientation_weight": 0.3}, {"hint": HINT, "hint_weight": 0.5},
+    {"limb_length": 16.27}, {"limb_length": 0.9}, {"max_distance": 0.0},
+], ids=repr)
+@pytest.mark.parametrize("target", [TARGET, [0.0, -8.0, 3.0], [40.0, 0.0, 0.0], [0.0, 0.0, 0.0]], ids=repr)
+def test_candidates_are_the_cores_solutions_byte_for_byte(registry, target, options):
+    """Candidates are assembled from the neurons' ready-encoded postures: the bytes must be those of
+    the core's own Solutions through solution_to_dict (the route's answer before that), in order."""
+    from iik_core.serialize import solution_to_dict
+
+    from service import codec
+
+    entry = registry.get(LEG)
+    request = CandidatesRequest.model_validate({"target": target, **options})
+    body, _ = compute.encoded_timed(compute.candidates, entry, request)
+    scale = compute.Scale.of(entry, request.limb_length)
+    found = entry.solver.candidates(
+        scale.point(request.target, "target"), request.max_candidates, scale.distance(request.max_distance),
+        orientation=request.orientation, orientation_weight=request.orientation_weight,
+        hint=scale.point(request.hint, "hint"), hint_weight=request.hint_weight)
+    expected = {"candidates": scale.answers([solution_to_dict(entry.limb, s) for s in found])}
+    got = json.loads(body)
+    if "warnings" in got:
+        expected["warnings"] = got["warnings"]
+    assert body == codec.dumps(expected)

@@ -1,9 +1,9 @@
 """The lane (service/lane.py) answers a bare ``{"target": [x, y, z]}`` with the same bytes,
 headers and metrics as the route, and hands everything else to the route untouched.
 
-A body the lane answers is compared with the same request sent in a form the lane leaves to
-the route: with ``"refine": false`` (the default, so the same answer) or in two chunks with no
-Content-Length.
+A body the lane answers is compared with the same request sent in two chunks with no
+Content-Length, which only the route reads, and with ``"refine": false`` (the default, so the
+same answer), which the lane takes through its check of the options rather than as a bare target.
 """
 from __future__ import annotations
 
