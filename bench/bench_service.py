@@ -561,20 +561,21 @@ def _cpu_per_message(pid: int, url: str, messages: list[str], count: int, warm_u
 
 def ws_cpu(service: Process, echo: Process, count: int, runs: int) -> dict[str, list[float]]:
     """The server's CPU time per tracked message (µs): the service's tracked solve and the bare
-    endpoint calling the core for the same frames (in the fast echo's process), ``runs`` runs of
-    each in turn, with the two servers and this process on one CPU meanwhile."""
+    endpoint calling the core for the same frames (in the fast echo's process), ``runs`` pairs of
+    runs, with the two servers and this process on one CPU meanwhile."""
     if not hasattr(os, "sched_setaffinity") or not Path("/proc/self/task").is_dir():
         return {}
     tracked = tracked_messages()
     cpu = max(os.sched_getaffinity(0))
     pinned = _pin([service.popen.pid, echo.popen.pid, os.getpid()], cpu)
+    targets = {"service": (service.popen.pid, "ws" + service.url.removeprefix("http") + "/v1/stream"),
+               "core": (echo.popen.pid, "ws" + echo.url.removeprefix("http") + "/core-tracked")}
     out: dict[str, list[float]] = {"service": [], "core": []}
     try:
-        for _ in range(runs):
-            out["service"].append(_cpu_per_message(service.popen.pid, "ws" + service.url.removeprefix("http")
-                                                   + "/v1/stream", tracked, count))
-            out["core"].append(_cpu_per_message(echo.popen.pid, "ws" + echo.url.removeprefix("http")
-                                                + "/core-tracked", tracked, count))
+        for run in range(runs):
+            # In turn, which goes first: a drift of the machine's speed then favours neither.
+            for name in ("service", "core") if run % 2 == 0 else ("core", "service"):
+                out[name].append(_cpu_per_message(*targets[name], tracked, count))
     finally:
         _unpin(pinned)
     return out
@@ -863,7 +864,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=2.0, help="length of one HTTP load run")
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per measurement")
     parser.add_argument("--round-trips", type=int, default=3000, help="WebSocket round trips per run")
-    parser.add_argument("--cpu-runs", type=int, default=5, help="runs of the CPU time per tracked message")
+    parser.add_argument("--cpu-runs", type=int, default=9, help="runs of the CPU time per tracked message")
     parser.add_argument("--batches", type=int, default=50, help="batch requests timed")
     parser.add_argument("--quick", action="store_true", help="1 round, 1 s runs (a smoke test)")
     only = parser.add_mutually_exclusive_group()

@@ -4,6 +4,11 @@ Each answers with the core's dicts encoded directly (no response-model validatio
 ``Server-Timing: solve;dur=<ms>`` header covering the computation and the assembly of the
 answer's dicts. What each body may hold (6-DOF targets, hints, ``previous``, ``sequence``,
 ``limb_length``) is in :mod:`..schemas`; the work in :mod:`..compute`.
+
+Most valid solve, candidates and refine bodies never reach these routes: the lane
+(:mod:`..lane`) answers them before routing, with the same compute functions and the same
+bytes, headers and metrics. What it leaves (every error, heavy work, anything unusual) is
+answered here.
 """
 from __future__ import annotations
 
