@@ -29,7 +29,6 @@ from iik_core.solver import DEFAULT_MAX_ITERATIONS
 from . import codec, columns
 from .bodies import PlainSolve
 from .errors import ApiError
-from .lane_bodies import LaneCandidates, LaneRefine
 from .registry import FAR_FACTOR, ModelEntry
 from .schemas import MAX_MAGNITUDE, BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
 from .work import Ticket, offload
@@ -336,10 +335,10 @@ def work_of(req) -> int:
     """Estimated cost of a request in :data:`INLINE_WORK` units."""
     if type(req) is PlainSolve:  # the frame-rate case first
         return 1
-    if isinstance(req, (CandidatesRequest, LaneCandidates)):
+    if isinstance(req, CandidatesRequest):
         return 20 * req.max_candidates
     iterations = 1
-    if (isinstance(req, (RefineRequest, LaneRefine)) or req.refine or req.previous is not None
+    if (isinstance(req, RefineRequest) or req.refine or req.previous is not None
             or isinstance(req, BatchRequest) and req.sequence):
         iterations = DEFAULT_MAX_ITERATIONS if req.max_iterations is None else max(req.max_iterations, 1)
     count = len(req.targets) if isinstance(req, BatchRequest) else 1

@@ -5,19 +5,20 @@ These are what a game engine sends every frame: a bare target, or a target with 
 its foot or hand IK (``refine``, ``orientation``, ``hint``, ``previous``, ``limb_length``, ...).
 Their answers take from a few microseconds (a neuron's ready-encoded posture, see
 :meth:`~.registry.ModelEntry.neuron_answer`) to a few tens (a refinement), while FastAPI's
-middleware, routing, dependency, validation and response machinery around them take about a
-hundred on the reference machine. The lane reads such a request straight from the ASGI
-messages, checks its body by hand (:mod:`.lane_bodies`: exactly what the request schema
-accepts), calls the same compute function as the route, and answers with the same bytes, the
-same headers and the same metrics as the route would.
+middleware, routing, dependency and response machinery around them take about a hundred on the
+reference machine. The lane reads such a request straight from the ASGI messages, validates its
+body as the route does (:func:`~.bodies.validate`: the same schema, the same request object),
+calls the same compute function, and answers with the same bytes, the same headers and the same
+metrics as the route would. Validating with the route's own code rather than a check of its own
+costs one to five microseconds a request (measured in process) and leaves one definition of
+what is valid.
 
 Anything else passes to the application untouched, so that the route answers (or refuses) it as
 ever, in its own words:
 
 * other paths and methods, an unknown model, a body sent in parts, without a Content-Length or
   larger than :data:`MAX_BODY` bytes (or than the body limit, if that is smaller);
-* a body the hand check does not take: bad JSON, NaN, an unknown or missing field, a value the
-  schema refuses, or any value it might word an error about;
+* a body that is not valid JSON or that the validation refuses: every error answer is the route's;
 * a request whose work is over :data:`~.compute.INLINE_WORK` (the route runs it on the heavy-work
   threads, with its deadline and disconnect watch) or over the work budget (the route's 413);
 * a request the compute function refuses (a ``previous`` of the wrong length, a ``limb_length``
@@ -32,19 +33,20 @@ from __future__ import annotations
 
 import re
 
-from . import codec, compute, lane_bodies, metrics
-from .bodies import _plain_solve, declared_length
+from . import codec, compute, metrics
+from .bodies import _plain_solve, declared_length, validate
+from .schemas import CandidatesRequest, RefineRequest, SolveRequest
 
 # A plain solve's body is about 40 bytes, an engine's refined 6-DOF frame with its last posture
 # about 400; anything much larger is a batch sent to the wrong route, or not worth the lane.
 MAX_BODY = 4096
 _COMPUTE_PATH = re.compile(r"/v1/models/([^/]+/[^/]+)/(solve|candidates|refine)")
 _JSON = b"application/json"
-# Per route: the hand check of its body and the compute function the route calls.
+# Per route: the schema of its body and the compute function the route calls.
 _ROUTES = {
-    "solve": (lane_bodies.solve, compute.solve),
-    "candidates": (lane_bodies.candidates, compute.candidates),
-    "refine": (lane_bodies.refine, compute.refine),
+    "solve": (SolveRequest, compute.solve),
+    "candidates": (CandidatesRequest, compute.candidates),
+    "refine": (RefineRequest, compute.refine),
 }
 
 
@@ -94,17 +96,17 @@ class ComputeLane:
             data = codec.loads(message.get("body", b""))
         except codec.JSONDecodeError:
             return False
-        check, operation = _ROUTES[route]
+        schema, operation = _ROUTES[route]
         req = _plain_solve(data) if route == "solve" else None  # the most frequent body first
-        if req is None:
-            if not self.registry.warming.done:  # the warm-up gate decides: it may hold the request
-                return False
-            req = check(data)
-            if req is None or compute.work_of(req) > self.max_work:
-                return False
         try:
+            if req is None:
+                if not self.registry.warming.done:  # the warm-up gate decides: it may hold the request
+                    return False
+                req = validate(schema, data)
+                if compute.work_of(req) > self.max_work:
+                    return False
             body, seconds = compute.encoded_timed(operation, entry, req)
-        except Exception:  # noqa: BLE001 - the route answers (and logs) whatever went wrong, in its own words
+        except Exception:  # noqa: BLE001 - a refusal (or a fault): the route answers, and logs, it in its own words
             return False
         metrics.answered(route, entry.id, seconds)
         await send({"type": "http.response.start", "status": 200, "headers": [

@@ -1,18 +1,15 @@
-"""The compute lane (service/lane.py) answers solve, candidates and refine bodies it checks by
-hand (service/lane_bodies.py) exactly as the routes answer them, and leaves every other body
-to the routes.
+"""The compute lane (service/lane.py) answers light solve, candidates and refine bodies exactly
+as the routes answer them, and leaves every other body to the routes.
 
-Three layers, each over many variants of every field (valid ones, and the invalid ones the
-schemas refuse: wrong types, bounds, lengths, nulls, unknown and missing fields):
+Over many variants of every field (valid ones, and the invalid ones the schemas refuse: wrong
+types, bounds, lengths, nulls, unknown and missing fields, bad JSON):
 
-* the hand checks against the schemas themselves: a body is taken only when pydantic accepts
-  it, and then with the very values (types included) pydantic gives, and the same work;
 * the whole application in process (``with_lane(create_app(...))``): each body sent whole with
   a Content-Length (the lane's form) and in two chunks without one (the lane never reads those,
-  so the route answers): the same status, headers and bytes; the lane's answers are checked to
-  be its own (a recording application behind it never sees them), and what it must leave (heavy
-  work, over the budget, during the warm-up, over the body limit) reaches the application;
-* the real server over loopback: the same pairs, the metrics, the warm-up gate.
+  so the route answers): the same status, headers and bytes; and behind the lane alone, a
+  recording application sees exactly the bodies the lane must leave (every error, heavy work,
+  over the budget, during the warm-up, over the body limit) and none of the others;
+* the real server over loopback: the same pairs, the metrics.
 """
 from __future__ import annotations
 
@@ -24,9 +21,8 @@ import re
 
 import httpx
 import pytest
-from pydantic import ValidationError
-
-from service import compute, lane_bodies
+from service import compute
+from service.bodies import validate
 from service.lane import MAX_BODY, ComputeLane
 from service.schemas import CandidatesRequest, RefineRequest, SolveRequest
 
@@ -37,7 +33,6 @@ NORM = math.sqrt(sum(v * v for v in UNIT))
 HINT = [0.6, -6.8, 6.0]
 DOFS = [26.3, -0.6, -20.4, -4.1, -12.3, 36.7, -0.7, 3.4, -14.0]
 SCHEMAS = {"solve": SolveRequest, "candidates": CandidatesRequest, "refine": RefineRequest}
-CHECKS = {"solve": lane_bodies.solve, "candidates": lane_bodies.candidates, "refine": lane_bodies.refine}
 BASE = {"solve": {"target": TARGET}, "candidates": {"target": TARGET}, "refine": {"target": TARGET, "dofs": DOFS}}
 
 # Values to try, per kind of field: what the schema accepts and what it refuses.
@@ -62,7 +57,7 @@ KINDS = {
     "max_iterations": ITERATIONS, "max_candidates": COUNTS, "limb_length": LENGTHS, "previous": POSTURES,
     "dofs": POSTURES,
 }
-# Bodies an engine sends: the lane must take every one of them.
+# Bodies an engine sends: the lane must answer every one of them itself.
 ENGINE_BODIES = [
     ("solve", {"target": TARGET, "refine": True}),
     ("solve", {"target": TARGET, "refine": True, "tolerance": 0.005, "max_iterations": 50}),
@@ -114,59 +109,6 @@ def mixed_variants(route: str, count: int, seed: int) -> list[dict]:
             body[name] = values[rng.randrange(4)] if rng.random() < 0.75 else rng.choice(values)
         out.append(body)
     return out
-
-
-def typed(value):
-    """``value`` with every leaf tagged by its type and repr: 50 is not 50.0, -0.0 is not 0.0."""
-    if isinstance(value, dict):
-        return {k: typed(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [typed(v) for v in value]
-    return type(value).__name__, repr(value)
-
-
-# --- the hand checks against the schemas ------------------------------------------------------
-
-@pytest.mark.parametrize("route", list(SCHEMAS))
-def test_the_checks_cover_exactly_the_schemas_fields(route):
-    fields = {"solve": lane_bodies.SOLVE_FIELDS, "candidates": lane_bodies.CANDIDATES_FIELDS,
-              "refine": lane_bodies.REFINE_FIELDS}[route]
-    assert set(fields) == set(SCHEMAS[route].model_fields)
-
-
-@pytest.mark.parametrize("route", list(SCHEMAS))
-def test_a_body_is_taken_only_as_the_schema_takes_it(route):
-    schema, check = SCHEMAS[route], CHECKS[route]
-    bodies = field_variants(route) + mixed_variants(route, 3000, seed=len(route))
-    taken = 0
-    for body in bodies:
-        try:
-            validated = schema.model_validate(body)
-        except ValidationError:
-            validated = None
-        got = check(body)
-        if got is None:
-            continue
-        assert validated is not None, f"taken, but the schema refuses it: {body!r}"
-        assert typed(got.model_dump()) == typed(validated.model_dump()), body
-        assert compute.work_of(got) == compute.work_of(validated), body
-        taken += 1
-    # Not a vacuous pass: every body the schema accepts is taken (and there are many).
-    accepted = sum(1 for body in bodies if _accepts(schema, body))
-    assert taken == accepted and accepted > 1000, (taken, accepted)
-
-
-def _accepts(schema, body) -> bool:
-    try:
-        schema.model_validate(body)
-    except ValidationError:
-        return False
-    return True
-
-
-@pytest.mark.parametrize("route, body", ENGINE_BODIES, ids=repr)
-def test_what_engines_send_is_taken(route, body):
-    assert CHECKS[route](body) is not None
 
 
 # --- the application in process ------------------------------------------------------------------
@@ -263,24 +205,51 @@ def _same_answer(lane_form, route_form, what) -> None:
         assert set(json.loads(body)) == {"error"}, what
 
 
+OPERATIONS = {"solve": compute.solve, "candidates": compute.candidates, "refine": compute.refine}
+
+
+def _left(entry, route: str, raw: bytes) -> bool:
+    """Whether the lane must leave this body to the route: not JSON, refused by the validation
+    or by the compute function, or heavier than the lane computes."""
+    from service import codec
+
+    try:
+        req = validate(SCHEMAS[route], codec.loads(raw))
+        compute.guarded(OPERATIONS[route], entry, req)
+    except Exception:  # noqa: BLE001 - any refusal
+        return True
+    return compute.work_of(req) > compute.INLINE_WORK
+
+
 @pytest.mark.parametrize("route", list(SCHEMAS))
 def test_every_variant_is_answered_as_the_route_answers_it(registry, route):
     app = _application(registry)
+    inner = _Recorder()
+    lane = _lane(inner, registry)
     bodies = [_encoded(b) for b in field_variants(route) + mixed_variants(route, 300, seed=7)]
     bodies += [b"", b"   ", b"null", b"{", b"\xff\xfe", b'{"target": [1, 2, NaN]}', b'{"target": [1e400, 0, 0]}',
                b'{"target": [1, 2, 3], "target": [1, 2]}', b'{"target": [1.5, -14, 2], "target": [1.5, -14, 2.5]}',
                b'{"target" : [ 1.5 , -14 , 2 ] }', b'{"target": [1.5, -14.0, 2.0]} x']
     statuses = set()
 
+    taken = 0
+
     async def run():
+        nonlocal taken
         for body in bodies:
             lane_form = await _post(app, route, body)
             route_form = await _post(app, route, body, whole=False)
             _same_answer(lane_form, route_form, body[:200])
             statuses.add(lane_form[0])
+            seen = len(inner.bodies)
+            await _post(lane, route, body)
+            left = len(inner.bodies) > seen
+            assert left is _left(registry.get(LEG), route, body), body[:200]
+            taken += not left
 
     asyncio.run(run())
     assert statuses == {200, 422}  # both kinds were exercised
+    assert taken > 100  # and the lane answered many itself
 
 
 def test_an_unknown_model_is_answered_by_the_route(registry):
