@@ -30,9 +30,9 @@ Measured:
   reference, a bare endpoint in the echo's process that parses, calls the core and encodes
   (what the answer costs without any of the service's code);
 * the server's CPU time per tracked WebSocket message (every thread's, from
-  ``/proc/PID/task/*/schedstat``), the service's tracked solve against the bare endpoint
-  calling the core for the same frames, every process (the bench's client too) pinned to one
-  CPU meanwhile so that neither side pays for waking an idle core: the difference is what the
+  ``/proc/PID/task/*/schedstat``): one process serves both the service's stream and the bare
+  endpoint calling the core for the same frames (the service's application with that endpoint
+  added), pinned with the bench's client to one CPU meanwhile; the difference is what the
   service's own code costs a frame;
 * batches: 1,000 targets as full JSON Solutions, as ``dofs`` only and as ``.npy``; a clip of
   100,000 targets, ``dofs`` only, as JSON and as ``.npy``: the ``Server-Timing`` solve time
@@ -124,9 +124,7 @@ def floor_ws_app():
     from fastapi import FastAPI, WebSocket, WebSocketDisconnect
 
     from iik_core.model_file import load_model
-    from iik_core.serialize import solution_to_dict
     from iik_core.solver import Solver
-    from service import codec
 
     skeleton, limb = MODEL.split("/")
     solver = Solver(load_model(PROJECT / "models" / skeleton / f"{limb}.iikm"))
@@ -141,6 +139,30 @@ def floor_ws_app():
                 await websocket.send_text(await websocket.receive_text())
         except WebSocketDisconnect:
             pass
+
+    _add_core_endpoints(app, solver)
+    return app
+
+
+def service_and_core_app():
+    """The service's application (default settings, the shipped models, behind its lane) with
+    the bare core endpoints added: in one process, the CPU time per message of its stream and
+    of the bare endpoint differ only by the service's own code (the process, its heap, its
+    settings and its stack are the same)."""
+    from service.app import create_app
+    from service.lane import with_lane
+    from service.settings import Settings
+
+    app = create_app(Settings(models_dir=PROJECT / "models"))
+    _add_core_endpoints(app, app.state.registry.get(MODEL).solver)
+    return with_lane(app)
+
+
+def _add_core_endpoints(app, solver) -> None:
+    from fastapi import WebSocket, WebSocketDisconnect
+
+    from iik_core.serialize import solution_to_dict
+    from service import codec
 
     @app.websocket("/core")
     async def core_only(websocket: WebSocket):
@@ -168,8 +190,6 @@ def floor_ws_app():
                 await websocket.send_text(codec.dumps({"id": request["id"], "result": result}).decode())
         except WebSocketDisconnect:
             pass
-
-    return app
 
 
 # --- processes -------------------------------------------------------------------------------
@@ -559,26 +579,46 @@ def _cpu_per_message(pid: int, url: str, messages: list[str], count: int, warm_u
     return used / count / 1000
 
 
-def ws_cpu(service: Process, echo: Process, count: int, runs: int) -> dict[str, list[float]]:
-    """The server's CPU time per tracked message (µs): the service's tracked solve and the bare
-    endpoint calling the core for the same frames (in the fast echo's process), ``runs`` pairs of
-    runs, with the two servers and this process on one CPU meanwhile."""
+def ws_cpu(work: Path, count: int, runs: int) -> dict[str, list[float]]:
+    """The server's CPU time per tracked message (µs), in one process serving both the
+    service's stream and the bare endpoint calling the core for the same frames
+    (:func:`service_and_core_app`, on the fast floors' stack): ``runs`` pairs of runs, with that
+    process and this one on one CPU meanwhile."""
     if not hasattr(os, "sched_setaffinity") or not Path("/proc/self/task").is_dir():
         return {}
-    tracked = tracked_messages()
-    cpu = max(os.sched_getaffinity(0))
-    pinned = _pin([service.popen.pid, echo.popen.pid, os.getpid()], cpu)
-    targets = {"service": (service.popen.pid, "ws" + service.url.removeprefix("http") + "/v1/stream"),
-               "core": (echo.popen.pid, "ws" + echo.url.removeprefix("http") + "/core-tracked")}
-    out: dict[str, list[float]] = {"service": [], "core": []}
+    server = start_floor("service-and-core", "service_and_core_app", "fast", work)
     try:
-        for run in range(runs):
-            # In turn, which goes first: a drift of the machine's speed then favours neither.
-            for name in ("service", "core") if run % 2 == 0 else ("core", "service"):
-                out[name].append(_cpu_per_message(*targets[name], tracked, count))
+        wait_listening(server)
+        _wait_ready(server)
+        tracked = tracked_messages()
+        base = "ws" + server.url.removeprefix("http")
+        targets = {"service": base + "/v1/stream", "core": base + "/core-tracked"}
+        out: dict[str, list[float]] = {"service": [], "core": []}
+        pinned = _pin([server.popen.pid, os.getpid()], max(os.sched_getaffinity(0)))
+        try:
+            for run in range(runs):
+                # In turn, which goes first: a drift of the machine's speed then favours neither.
+                for name in ("service", "core") if run % 2 == 0 else ("core", "service"):
+                    out[name].append(_cpu_per_message(server.popen.pid, targets[name], tracked, count))
+        finally:
+            _unpin(pinned)
+        return out
     finally:
-        _unpin(pinned)
-    return out
+        server.stop()
+
+
+def _wait_ready(process: Process) -> None:
+    """Until the service's /readyz lists nothing still warming up."""
+    deadline = time.monotonic() + START_TIMEOUT
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(f"{process.url}/readyz", timeout=10) as answer:
+                if "warming" not in json.loads(answer.read()):
+                    return
+        except (urllib.error.URLError, ConnectionError):
+            pass
+        time.sleep(0.2)
+    raise SystemExit(f"{process.name} was still warming up after {START_TIMEOUT:.0f} s")
 
 
 # --- batch of 1,000 ----------------------------------------------------------------------------
@@ -797,7 +837,7 @@ def ws_figures(ws: dict) -> list[str]:
     if cpu:
         service, core = statistics.median(cpu["service"]), statistics.median(cpu["core"])
         over = statistics.median(s - c for s, c in zip(cpu["service"], cpu["core"]))
-        lines.append(f"- server CPU per tracked WebSocket message, one CPU, median of {len(cpu['service'])} runs: "
+        lines.append(f"- server CPU per tracked WebSocket message, one process and one CPU, median of {len(cpu['service'])} runs: "
                      f"service {service:.1f} µs, bare core endpoint {core:.1f} µs; the service's own code "
                      f"(median of the runs' differences) {over:.1f} µs (target <= {TRACKED_CPU_OVER_CORE_US_MAX:.0f}): "
                      f"{verdict(over <= TRACKED_CPU_OVER_CORE_US_MAX)}; runs: service "
@@ -825,7 +865,7 @@ def ws_only(count: int, rounds: int, cpu_runs: int, machine: str) -> list[str]:
             # Without the HTTP section first, the background warm-up may still be running.
             _wait_log(service, "warm-up done", 1)
             ws = ws_rounds(echoes, service, count, rounds)
-            ws["cpu"] = ws_cpu(service, echoes["fast"], count, cpu_runs)
+            ws["cpu"] = ws_cpu(work, count, cpu_runs)
         finally:
             for process in processes:
                 process.stop()
@@ -901,7 +941,7 @@ def main(argv: list[str] | None = None) -> int:
             _wait_log(service, "warm-up done", 1)  # else the shapes that need it would wait for it
             http = {c: http_rounds(floors, service, c, args.seconds, args.rounds, work, shapes) for c in (1, 8)}
             ws = ws_rounds(echoes, service, args.round_trips, args.rounds)
-            ws["cpu"] = ws_cpu(service, echoes["fast"], args.round_trips, args.cpu_runs)
+            ws["cpu"] = ws_cpu(work, args.round_trips, args.cpu_runs)
             batch = batch_timings(service, args.batches)
         finally:
             for process in processes:
