@@ -21,6 +21,7 @@ import re
 
 import httpx
 import pytest
+
 from service import compute
 from service.bodies import validate
 from service.lane import MAX_BODY, ComputeLane
@@ -105,7 +106,7 @@ def mixed_variants(route: str, count: int, seed: int) -> list[dict]:
         body = dict(base)
         for name in rng.sample(names, rng.randint(1, len(names))):
             values = KINDS[name]
-            # The first few of each kind are valid: favour them.
+            # The first four values of each kind are nearly all valid ones: favour them.
             body[name] = values[rng.randrange(4)] if rng.random() < 0.75 else rng.choice(values)
         out.append(body)
     return out
@@ -230,9 +231,7 @@ def test_every_variant_is_answered_as_the_route_answers_it(registry, route):
     bodies += [b"", b"   ", b"null", b"{", b"\xff\xfe", b'{"target": [1, 2, NaN]}', b'{"target": [1e400, 0, 0]}',
                b'{"target": [1, 2, 3], "target": [1, 2]}', b'{"target": [1.5, -14, 2], "target": [1.5, -14, 2.5]}',
                b'{"target" : [ 1.5 , -14 , 2 ] }', b'{"target": [1.5, -14.0, 2.0]} x']
-    statuses = set()
-
-    taken = 0
+    statuses, taken = set(), 0
 
     async def run():
         nonlocal taken
