@@ -4,9 +4,16 @@
 is built by sampling postures inside the joint regions (plus the training postures),
 marking the voxel of each end effector, and growing the marks by one voxel so that the thin
 gaps left by sampling close. It answers in O(1) per target.
+
+It also tells a target given in the wrong unit (:meth:`Workspace.unit_ratio`): a limb's reach
+spans a shell around its first joint, so a target in metres sent to a model in centimetres lies
+far inside the shell's hollow (nearer than :attr:`Workspace.nearest_reach`), one in centimetres
+sent to a model in metres far outside it, and scaling it by the ratio of the two units puts it
+back in the grid.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba
@@ -19,6 +26,13 @@ from .skeleton import Limb
 
 CELL_FRACTION = 0.025  # voxel edge as a share of the limb length
 SAMPLES = 200_000
+# The unit ratios a target is most often off by: metres against centimetres (100), inches
+# against centimetres (2.54), each way. Reach spans far less than a factor of 100, so a target
+# out of reach that one of the first two brings into the grid is in the wrong unit; the inch
+# ratios are close enough to 1 that a target just out of reach may fit once scaled by them, so
+# they are only offered for a target already out of place (see unit_ratio).
+METRIC_RATIOS = (100.0, 0.01)
+INCH_RATIOS = (2.54, 1 / 2.54)
 
 
 @dataclass(frozen=True)
@@ -43,6 +57,27 @@ class Workspace:
         grid[index[:, 0], index[:, 1], index[:, 2]] = True
         grid = binary_dilation(grid, structure=np.ones((3, 3, 3), dtype=bool))
         return cls(origin, float(cell), grid)
+
+    @functools.cached_property
+    def nearest_reach(self) -> float:
+        """The distance from the limb's first joint (the origin) to the nearest reachable voxel:
+        no posture inside the joint regions puts the end effector nearer."""
+        lows = self.origin + np.argwhere(self.occupied) * self.cell
+        nearest = np.clip(0.0, lows, lows + self.cell)  # each voxel's point nearest the origin
+        return float(np.sqrt(np.min(np.einsum("ij,ij->i", nearest, nearest))))
+
+    def unit_ratio(self, point, out_of_place: bool = False) -> float | None:
+        """For a point outside the grid, the unit ratio that scales it into the grid, if one does:
+        a metric one (100 or 1/100) always, an inch one (2.54 or 1/2.54) only when the point is
+        ``out_of_place`` already (nearer than :attr:`nearest_reach`, or very far). None for a
+        point inside the grid, or one no ratio brings in."""
+        point = np.asarray(point, dtype=np.float64)
+        if self.contains_one(point):
+            return None
+        for ratio in METRIC_RATIOS + (INCH_RATIOS if out_of_place else ()):
+            if self.contains_one(point * ratio):
+                return ratio
+        return None
 
     def contains_one(self, point: np.ndarray) -> bool:
         """:meth:`contains` for a single point, without numpy's per-call overhead."""

@@ -60,8 +60,8 @@ def solve_tracked(entry: ModelEntry, req: SolveRequest, previous) -> tuple[dict,
     answer and the dofs to keep for the next frame."""
     if type(req) is PlainSolve and previous is not None:  # a rig's every frame: nothing to scale or weigh
         solution = entry.solver.track(req.target, previous)
-        return _warn_if_far(entry, IDENTITY, req.target, req.target, solution_to_dict(entry.limb, solution)), \
-            solution.dofs
+        return _warn_if_off(entry, IDENTITY, req.target, req.target, solution_to_dict(entry.limb, solution),
+                            solution.reachable), solution.dofs
     if req.previous is not None:  # the request's own previous wins over the track's
         previous = _posture(entry, "previous", req.previous)
     return _solved(entry, req, True, previous)
@@ -75,14 +75,18 @@ def _solved(entry: ModelEntry, req, refined: bool, previous) -> tuple[dict, obje
         orientation=req.orientation, orientation_weight=req.orientation_weight,
         hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight, previous=previous,
     )
-    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution)), solution.dofs
+    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution), solution.reachable), \
+        solution.dofs
 
 
 def _neuron_answer(entry: ModelEntry, target) -> dict:
-    answer = entry.neuron_answer(*entry.solver.lookup(target))
+    neuron, distance, reachable = entry.solver.lookup(target)
+    answer = entry.neuron_answer(neuron, distance, reachable)
     x, y, z = target
-    if x * x + y * y + z * z > entry.far_squared:  # one compare on the hot path
-        answer["warnings"] = [far_warning(entry, target, IDENTITY)]
+    if not reachable or x * x + y * y + z * z > entry.far_squared:  # a reachable target costs two compares
+        warning = target_warning(entry, target, target, IDENTITY, reachable)
+        if warning is not None:
+            answer["warnings"] = [warning]
     return answer
 
 
@@ -141,9 +145,8 @@ def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = No
         if req.fields is not None:  # in the order asked, as the column path has them
             keep = list(dict.fromkeys(req.fields))
             solutions = [{k: s[k] for k in keep} for s in solutions]
-    far = np.flatnonzero(np.einsum("ij,ij->i", targets, targets) > entry.far_squared)
-    for i in far.tolist():
-        solutions[i]["warnings"] = [far_warning(entry, req.targets[i], scale)]
+    reachable = np.concatenate([batch.reachable for batch in batches])
+    _warn_each(entry, solutions, req.targets, targets, scale, reachable)
     return {"solutions": solutions}
 
 
@@ -153,9 +156,7 @@ def _neuron_answers(entry: ModelEntry, caller_targets, targets: np.ndarray) -> d
     neurons, distances, reachable = entry.solver.lookup_batch(targets)
     answer = entry.neuron_answer
     solutions = [answer(n, d, r) for n, d, r in zip(neurons.tolist(), distances.tolist(), reachable.tolist())]
-    far = np.flatnonzero(np.einsum("ij,ij->i", targets, targets) > entry.far_squared)
-    for i in far.tolist():
-        solutions[i]["warnings"] = [far_warning(entry, caller_targets[i], IDENTITY)]
+    _warn_each(entry, solutions, caller_targets, targets, IDENTITY, reachable)
     return {"solutions": solutions}
 
 
@@ -173,8 +174,26 @@ def candidates(entry: ModelEntry, req: CandidatesRequest) -> dict:
         orientation=req.orientation, orientation_weight=req.orientation_weight,
         hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight,
     )
-    answer = {"candidates": scale.answers([solution_to_dict(entry.limb, s) for s in found])}
-    return _warn_if_far(entry, scale, target, req.target, answer)
+    if scale.to_caller is None:  # nothing to scale back: the neurons' ready-encoded postures serve
+        answers = [_candidate(entry, s) for s in found]
+    else:
+        answers = scale.answers([solution_to_dict(entry.limb, s) for s in found])
+    return _warn_if_off(entry, scale, target, req.target, {"candidates": answers},
+                        any(answer["reachable"] for answer in answers))
+
+
+def _candidate(entry: ModelEntry, solution) -> dict:
+    """One candidate, as ``solution_to_dict`` gives it (the same keys in the same order, the same
+    JSON). The core's candidates are neurons' postures, unrefined: their dofs, joints, positions
+    and orientation come from the neuron's ready-encoded fields (see ModelEntry.neuron_answer),
+    which saves building and formatting some 60 floats per candidate, eight a request."""
+    if solution.refined or solution.neuron is None:
+        return solution_to_dict(entry.limb, solution)
+    dofs, joints, positions, end_effector, orientation = entry.neuron_json[solution.neuron]
+    return {"dofs": dofs, "joints": joints, "positions": positions, "end_effector": end_effector,
+            "error": float(solution.error), "reachable": bool(solution.reachable), "neuron": solution.neuron,
+            "refined": False, "iterations": int(solution.iterations), "end_effector_orientation_wxyz": orientation,
+            "orientation_error_deg": solution.orientation_error_deg, "tracked": solution.tracked}
 
 
 def refine(entry: ModelEntry, req: RefineRequest) -> dict:
@@ -186,7 +205,7 @@ def refine(entry: ModelEntry, req: RefineRequest) -> dict:
         orientation=req.orientation, orientation_weight=req.orientation_weight,
         hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight,
     )
-    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution))
+    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution), solution.reachable)
 
 
 OPERATIONS: dict[str, tuple[type, Callable[[ModelEntry, object], dict]]] = {
@@ -265,29 +284,71 @@ class Scale:
 IDENTITY = Scale(1.0, None)
 
 
-def far_warning(entry: ModelEntry, caller_target, scale: Scale) -> str:
-    """Why a target far outside the limb's reach is probably in another space or unit."""
-    model_length = entry.limb.limb_length
-    distance = math.sqrt(sum(v * v for v in caller_target))
-    if scale.caller_length is None:
-        return (f"the target is {distance:.4g} from the limb's first joint, {distance / model_length:.1f} times "
-                f"the model's limb length of {model_length:.4g}: far outside the limb's reach. Is it in limb space "
-                "(the first joint at the origin) and in the model's units?")
-    return (f"the target is {distance:.4g} from the limb's first joint, {distance / scale.caller_length:.1f} times "
-            f"the limb_length of {scale.caller_length:.4g} you gave: far outside the limb's reach. Is it in limb "
-            f"space (the first joint at the origin) and in the same units as limb_length? (The model's own limb "
-            f"length is {model_length:.4g} in its units.)")
+# Unit ratios named in a warning, as the conversion each is most often (the model's units may be
+# any: what matters is the factor).
+_RATIO_WORDS = {100.0: "100 (as from metres to centimetres)", 0.01: "1/100 (as from centimetres to metres)",
+                2.54: "2.54 (as from inches to centimetres)", 1 / 2.54: "1/2.54 (as from centimetres to inches)"}
 
 
-def _finish(entry: ModelEntry, scale: Scale, model_target, caller_target, solution: dict) -> dict:
-    return _warn_if_far(entry, scale, model_target, caller_target, scale.answer(solution))
+def target_warning(entry: ModelEntry, model_target, caller_target, scale: Scale, reachable: bool) -> str | None:
+    """Why a target is probably in another space or unit, or None when nothing suggests it.
 
-
-def _warn_if_far(entry: ModelEntry, scale: Scale, model_target, caller_target, answer: dict) -> dict:
+    Suspect are a target far outside the limb's reach (over FAR_FACTOR limb lengths), one nearer
+    the first joint than any posture inside the joint limits puts the end effector (a target in
+    metres sent to a model in centimetres), and one out of reach that a unit ratio brings within
+    it (see Workspace.unit_ratio, which decides; this function only words it)."""
     x, y, z = model_target
-    if x * x + y * y + z * z > entry.far_squared:
-        answer["warnings"] = [far_warning(entry, caller_target, scale)]
+    squared = x * x + y * y + z * z
+    far = squared > entry.far_squared
+    if reachable and not far:
+        return None
+    workspace = entry.model.workspace
+    nearest = workspace.nearest_reach
+    near = squared < nearest * nearest
+    ratio = workspace.unit_ratio(model_target, out_of_place=far or near)
+    if not (far or near or ratio):
+        return None
+    distance = math.sqrt(sum(v * v for v in caller_target))
+    caller_length = scale.caller_length
+    length = entry.limb.limb_length if caller_length is None else caller_length
+    units = "the model's units" if caller_length is None else "the same units as limb_length"
+    where = f"the target is {distance:.4g} from the limb's first joint, "
+    if far:
+        message = where + f"{distance / length:.1f} times the "
+        message += ("model's limb length of " if caller_length is None else "limb_length you gave, ") + f"{length:.4g}: "
+        message += f"far outside the limb's reach. Is it in limb space (the first joint at the origin) and in {units}?"
+    elif near:
+        nearest_caller = nearest if scale.to_caller is None else nearest * scale.to_caller
+        message = where + (f"nearer than any posture inside the joint limits brings the end effector "
+                           f"({nearest_caller:.4g}; the limb is {length:.4g} long). Is it in {units}?")
+    else:
+        message = where + f"out of the limb's reach (it is {length:.4g} long)."
+    if ratio:
+        message += f" Scaled by {_RATIO_WORDS[ratio]} it would be within reach."
+    if caller_length is not None:
+        message += f" (The model's own limb length is {entry.limb.limb_length:.4g} in its units.)"
+    return message
+
+
+def _finish(entry: ModelEntry, scale: Scale, model_target, caller_target, solution: dict, reachable: bool) -> dict:
+    return _warn_if_off(entry, scale, model_target, caller_target, scale.answer(solution), reachable)
+
+
+def _warn_if_off(entry: ModelEntry, scale: Scale, model_target, caller_target, answer: dict, reachable: bool) -> dict:
+    warning = target_warning(entry, model_target, caller_target, scale, reachable)
+    if warning is not None:
+        answer["warnings"] = [warning]
     return answer
+
+
+def _warn_each(entry: ModelEntry, solutions: list, caller_targets, targets: np.ndarray, scale: Scale,
+               reachable: np.ndarray) -> None:
+    """:func:`target_warning` for a batch: only the targets out of reach or far are looked at."""
+    suspect = ~np.asarray(reachable, dtype=bool) | (np.einsum("ij,ij->i", targets, targets) > entry.far_squared)
+    for i in np.flatnonzero(suspect).tolist():
+        warning = target_warning(entry, targets[i].tolist(), caller_targets[i], scale, bool(reachable[i]))
+        if warning is not None:
+            solutions[i]["warnings"] = [warning]
 
 
 # --- checks that need the model or the whole body -----------------------------------------------

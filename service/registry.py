@@ -364,13 +364,13 @@ def _warm_candidates(s: Solver, p: _Probe) -> None:
 
 
 # The background warm-up, in order (refinement first: tracking and 6-DOF reuse most of its
-# kernels). With an empty cache, measured on 2 cores: refine 17 s, 6-DOF 9 s, tracking 9 s,
-# candidates 1 s; the first model compiles, the others reuse its kernels (milliseconds each).
+# kernels). With an empty cache, measured on 2 busy cores: refine 27 s, 6-DOF 13 s, tracking 25 s,
+# candidates 2 s; the first model compiles, the others reuse its kernels (milliseconds each).
 WARM_UP_STEPS = {"refine": _warm_refine, "6-DOF": _warm_six_dof, "tracking": _warm_tracking,
                  "candidates": _warm_candidates}
 # The same steps' durations measured with an empty cache on 2 cores (above): what a request
 # that arrives during the warm-up is told to expect (scaled by this machine's pace so far).
-WARM_UP_REFERENCE_SECONDS = {"refine": 17.0, "6-DOF": 9.0, "tracking": 9.0, "candidates": 1.0}
+WARM_UP_REFERENCE_SECONDS = {"refine": 27.0, "6-DOF": 13.0, "tracking": 25.0, "candidates": 2.0}
 WARM_UP_NICE = 10  # as the heavy-work threads: the event loop gets the cores first
 _WARM_UP_LOCK = threading.Lock()
 

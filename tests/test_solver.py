@@ -67,6 +67,33 @@ def test_reachable_flag_of_lookups(cmu_model, cmu_solver, heldout):
         assert cmu_solver.solve(far).reachable is False
 
 
+def test_nearest_reach_bounds_every_posture_inside_the_limits(cmu_model, fk_ends, ref_fk):
+    """No posture inside the joint regions (the map's neurons, random ones) puts the end effector
+    nearer the first joint than ``nearest_reach``, and some come close to it."""
+    ws, limb, space = cmu_model.workspace, cmu_model.limb, cmu_model.limb.space
+    nearest = ws.nearest_reach
+    sampled = cmu_model.limits.sample(space, 20_000, np.random.default_rng(3))
+    ends = ref_fk(limb.offsets, limb.end_offset, limb.axes, space.to_channels(sampled))[:, -1]
+    reaches = np.concatenate([np.linalg.norm(fk_ends[:, -1], axis=1), np.linalg.norm(ends, axis=1)])
+    assert reaches.min() >= nearest - 1e-9
+    assert reaches.min() < nearest + 4 * ws.cell  # a bound that holds, not one far below every posture
+    assert 0 < nearest < 0.5 * limb.limb_length  # a leg folds its toe well inside its length
+
+
+def test_a_unit_ratio_is_found_for_a_reachable_target_in_another_unit(cmu_model, heldout):
+    ws = cmu_model.workspace
+    toes = heldout.targets[::40]
+    assert all(ws.unit_ratio(t) is None for t in toes)  # inside the grid: nothing to suggest
+    assert [ws.unit_ratio(t / 100) for t in toes] == [100.0] * len(toes)  # "metres" sent to the model
+    assert [ws.unit_ratio(t * 100) for t in toes] == [0.01] * len(toes)
+    # The inch ratios only for a target already out of place (too near or far): a target just out
+    # of reach may fit after a small factor by chance.
+    inches = toes * 2.54
+    found = [ws.unit_ratio(t, out_of_place=True) for t in inches if not ws.contains_one(t)]
+    assert found and all(ratio == pytest.approx(1 / 2.54) for ratio in found)
+    assert all(ws.unit_ratio(t) is None for t in inches if not ws.contains_one(t))
+
+
 def test_k_nearest_neurons_are_the_brute_force_k_nearest(cmu_solver, targets, fk_ends):
     index = cmu_solver._index
     for t in targets[::7]:

@@ -1,9 +1,9 @@
-"""The plain-solve lane (service/lane.py) answers ``{"target": [x, y, z]}`` with the same bytes,
+"""The lane (service/lane.py) answers a bare ``{"target": [x, y, z]}`` with the same bytes,
 headers and metrics as the route, and hands everything else to the route untouched.
 
-A body the lane answers is compared with the same request sent in a form the lane leaves to
-the route: with ``"refine": false`` (the default, so the same answer) or in two chunks with no
-Content-Length.
+A body the lane answers is compared with the same request sent in two chunks with no
+Content-Length, which only the route reads, and with ``"refine": false`` (the default, so the
+same answer), which the lane takes through its check of the options rather than as a bare target.
 """
 from __future__ import annotations
 
@@ -14,6 +14,8 @@ from urllib.parse import urlsplit
 
 import httpx
 import pytest
+
+import wire
 
 LEG = "cmu/right_leg"
 TARGETS = ([1.5, -14.0, 2.0], [0.0, -8.0, 3.0], [40.0, 0.0, 0.0], [0, 0, 0])
@@ -116,24 +118,6 @@ def test_lane_answers_are_counted_in_the_metrics(server):
 
 # --- the lane itself, around an application that records what reaches it ----------------------
 
-class _Recorder:
-    """An ASGI application that records each request's body and answers 204."""
-
-    def __init__(self) -> None:
-        self.bodies: list[bytes] = []
-
-    async def __call__(self, scope, receive, send) -> None:
-        body = b""
-        while True:
-            message = await receive()
-            body += message.get("body", b"")
-            if not message.get("more_body", False):
-                break
-        self.bodies.append(body)
-        await send({"type": "http.response.start", "status": 204, "headers": []})
-        await send({"type": "http.response.body", "body": b""})
-
-
 def _call(lane, body: bytes, path: str = f"/v1/models/{LEG}/solve", method: str = "POST",
           length: bool = True, parts: int = 1) -> list[dict]:
     import asyncio
@@ -157,6 +141,15 @@ def _call(lane, body: bytes, path: str = f"/v1/models/{LEG}/solve", method: str 
     return sent
 
 
+def _lane(app, registry):
+    """The lane around ``app`` with the default settings' body limit and work budget."""
+    from service.lane import ComputeLane
+    from service.settings import Settings
+
+    settings = Settings()
+    return ComputeLane(app, registry, settings.max_body_bytes, settings.work_budget)
+
+
 @pytest.fixture(scope="module")
 def registry():
     from service.registry import ModelRegistry
@@ -166,10 +159,8 @@ def registry():
 
 
 def test_the_lane_answers_a_plain_solve_itself(registry):
-    from service.lane import PlainSolveLane
-
-    inner = _Recorder()
-    sent = _call(PlainSolveLane(inner, registry), b'{"target": [1.5, -14.0, 2.0]}')
+    inner = wire.Recorder()
+    sent = _call(_lane(inner, registry), b'{"target": [1.5, -14.0, 2.0]}')
     assert inner.bodies == []  # the application never saw it
     assert sent[0]["status"] == 200
     answer = json.loads(sent[1]["body"])
@@ -177,7 +168,7 @@ def test_the_lane_answers_a_plain_solve_itself(registry):
 
 
 @pytest.mark.parametrize("body, kwargs", [
-    (b'{"target": [1.5, -14.0, 2.0], "refine": true}', {}),
+    (b'{"target": [1.5, -14.0, 2.0], "refine": true}', {}),  # this registry has not warmed up: only a bare target is taken (test_compute_lane.py)
     (b'{"target": [1.5, -14.0, NaN]}', {}),
     (b'{"target": [1.5, -14.0]}', {}),
     (b'not json', {}),
@@ -186,12 +177,10 @@ def test_the_lane_answers_a_plain_solve_itself(registry):
     (b'{"target": [1.5, -14.0, 2.0]}', {"path": "/v1/models/cmu/no_such_limb/solve"}),
     (b'{"target": [1.5, -14.0, 2.0]}', {"path": f"/v1/models/{LEG}/solve/batch"}),
     (b'{"target": [1.5, -14.0, 2.0]}', {"method": "PUT"}),
-    (b'{"target": [1.5, -14.0, 2.0]' + b" " * 600 + b"}", {}),  # larger than a plain solve
+    (b'{"target": [1.5, -14.0, 2.0]' + b" " * 4096 + b"}", {}),  # larger than the lane reads
 ])
 def test_everything_else_reaches_the_application_whole(registry, body, kwargs):
-    from service.lane import PlainSolveLane
-
-    inner = _Recorder()
-    sent = _call(PlainSolveLane(inner, registry), body, **kwargs)
+    inner = wire.Recorder()
+    sent = _call(_lane(inner, registry), body, **kwargs)
     assert inner.bodies == [body]  # the body the lane read is replayed, none of it lost
     assert sent[0]["status"] == 204

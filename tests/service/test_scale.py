@@ -172,6 +172,32 @@ def test_a_far_target_gets_a_warning(http, solvers, model_id):
     assert "warnings" not in post(http, model_id, "candidates", {"target": near})
 
 
+@pytest.mark.parametrize("model_id", MODELS)
+def test_a_target_nearer_than_the_limb_reaches_gets_a_warning(http, solvers, model_id):
+    """A target in metres sent to a model in centimetre-like units lands inside the hollow of the
+    limb's reach: warned about, with the nearest reach; a hundredth of a reachable target also
+    names the ratio that brings it back."""
+    solver = solvers[model_id]
+    nearest = solver.model.workspace.nearest_reach
+    reachable = solver.model.fk_table.end_effectors[0].tolist()
+    assert "warnings" not in post(http, model_id, "solve", {"target": reachable})
+    hollow = [0.0, -0.5 * nearest, 0.0]
+    for options in ({}, {"refine": True}):
+        answer = post(http, model_id, "solve", {"target": hollow, **options})
+        assert answer["reachable"] is False
+        (warning,) = answer["warnings"]
+        assert "nearer than any posture" in warning and f"{nearest:.4g}" in warning and "units" in warning
+    assert "warnings" in post(http, model_id, "candidates", {"target": hollow})
+    hundredth = [v / 100 for v in reachable]
+    (warning,) = post(http, model_id, "solve", {"target": hundredth})["warnings"]
+    assert "Scaled by 100" in warning
+    hundredfold = [v * 100 for v in reachable]
+    (warning,) = post(http, model_id, "solve", {"target": hundredfold})["warnings"]
+    assert "far outside" in warning and "Scaled by 1/100" in warning
+    batch = post(http, model_id, "solve/batch", {"targets": [reachable, hollow, hundredth]})["solutions"]
+    assert ["warnings" in s for s in batch] == [False, True, True]
+
+
 def test_warnings_in_a_batch_are_per_target(http, solvers):
     length = model_length(solvers, LEG)
     targets = [[1.5, -14.0, 2.0], [100.0, 100.0, 100.0], [0.0, -1.49 * length, 0.0], [-1.51 * length, 0.0, 0.0]]

@@ -1,6 +1,7 @@
 """Raw bytes on a socket, for tests that must send what no well-behaved client library sends:
 WebSocket frames of any kind (pings, pongs, fragments, invalid UTF-8), header blocks of any
-size. Plus the server process's resident memory, read from /proc.
+size. Plus the server process's resident memory, read from /proc, and an ASGI application that
+records what reaches it (behind the lane).
 
 Imported by the test modules of this folder (``import wire``): pytest puts the folder on the
 path, as for tests/clients/support.py.
@@ -134,3 +135,21 @@ def closed_by_server(sock: socket.socket, timeout: float = 30) -> bool:
     except TimeoutError:
         return False
     return True
+
+
+class Recorder:
+    """An ASGI application that records each request's body and answers 204."""
+
+    def __init__(self) -> None:
+        self.bodies: list[bytes] = []
+
+    async def __call__(self, scope, receive, send) -> None:
+        body = b""
+        while True:
+            message = await receive()
+            body += message.get("body", b"")
+            if not message.get("more_body", False):
+                break
+        self.bodies.append(body)
+        await send({"type": "http.response.start", "status": 204, "headers": []})
+        await send({"type": "http.response.body", "body": b""})
