@@ -47,7 +47,7 @@ def register(subparsers) -> None:
         "eval", help="score a model on held-out motion against CCD, FABRIK and ikpy",
         description="Score a model on held-out BVH clips of its skeleton: for each frame the true "
                     "end-effector position is the target; every method is compared on end-effector "
-                    "and inner-joint error, DOFs outside the range table and time per solve.",
+                    "and inner-joint error, joints outside their limits and time per solve.",
     )
     p.add_argument("model", metavar="S/L")
     p.add_argument("heldout", nargs="+", type=Path, metavar="HELDOUT.bvh")
