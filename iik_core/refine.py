@@ -642,18 +642,25 @@ def refine_dls_in(kin, q, t, goal, weight, hint, hint_weight, tolerance, orient_
         # Position wins: from the compromise, reach the target and let orientation and hint give
         # (half of what is left, the rest for a search from the start should this one fail).
         left = max_iterations - iterations
+        settings[0] = max(stall, POLISH_STALL)  # out of reach, its last steps only slide the limb
         iterations += _dls_phase(kin, q, t, goal, 0.0, hint, 0.0, tolerance, orient_tolerance,
                                  max(1, left // 2) if everyone else left, scale, free, scratch)
+        settings[0] = stall
         if everyone and distance(positions[n], t) > tolerance and iterations < max_iterations:
-            # the compromise led where the position cannot be met: CCD and damped steps from the start
-            reached = q.copy()
-            error = distance(positions[n], t)
-            set1(q, start)
-            iterations += _refine(kin, q, t, tolerance, max_iterations - iterations, HALVINGS, True, scale,
+            # The position is not met: CCD and damped steps from where the compromise led (out of
+            # reach, they find the nearest end far sooner than damped steps sliding there), and
+            # from the start (the compromise may have led where a reachable target cannot be met).
+            iterations += _refine(kin, q, t, tolerance, (max_iterations - iterations) // 2, HALVINGS, True, scale,
                                   scratch)[1]
-            if distance(positions[n], t) >= error:
-                set1(q, reached)
-                _position_of(kin, q, scratch)
+            error = distance(positions[n], t)
+            if error > tolerance and iterations < max_iterations:
+                reached = q.copy()
+                set1(q, start)
+                iterations += _refine(kin, q, t, tolerance, max_iterations - iterations, HALVINGS, True, scale,
+                                      scratch)[1]
+                if distance(positions[n], t) >= error:
+                    set1(q, reached)
+                    _position_of(kin, q, scratch)
     return distance(positions[n], t), iterations
 
 

@@ -163,6 +163,25 @@ def test_bad_orientations_are_refused_by_name(cmu_solver, clip, orientation, mes
         cmu_solver.solve(clip.targets[0], orientation=orientation)
 
 
+def test_a_hint_beside_a_target_out_of_reach_ends_near_its_nearest_end_soon(cmu_solver, cmu_model):
+    """Out of reach, the hint's compromise only leads somewhere to start from: CCD and damped steps
+    from there find the nearest end about as near as an unhinted refine does, in tens of
+    iterations rather than hundreds of damped steps sliding along the nearest postures."""
+    L = cmu_model.limb.limb_length
+    rng = np.random.default_rng(5)
+    targets, hints = rng.uniform(-L, L, (60, 3)), rng.uniform(-L, L, (60, 3))
+    pairs = [(cmu_solver.solve(t, True, 0.0, 10_000, hint=h), cmu_solver.solve(t, True, 0.0, 10_000))
+             for t, h in zip(targets, hints)]
+    far = [(hinted, alone) for hinted, alone in pairs if not alone.reachable]
+    assert len(far) >= 40
+    gaps = np.array([(hinted.error - alone.error) / L for hinted, alone in far])
+    iterations = np.median([hinted.iterations for hinted, _ in far])
+    # (A hint can lead to another family of the nearest postures: one target ends 18 % of the
+    # limb farther than unhinted, as it did before this rule.)
+    assert gaps.mean() < 0.01 and gaps.max() < 0.25
+    assert iterations < 150
+
+
 def test_bad_weights_and_hints_are_refused_by_name(cmu_solver, clip):
     q = [1.0, 0.0, 0.0, 0.0]
     with pytest.raises(ValueError, match="orientation_weight"):
