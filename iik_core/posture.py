@@ -443,6 +443,71 @@ def distance2_below(p, q, kinds, cstart, bound):
     return distance2(p, q, kinds, cstart)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")  # in the scan loops: a call per row costs more than the row
+def within(p, q, kinds, cstart, r2):
+    """Whether the squared posture distance from ``p`` to ``q`` is at most ``r2`` (degrees²).
+    A ball's angle θ lies between ``2 sin(θ/2)`` and ``2 tan(θ/2)``, both free of arctangents
+    and within 0.5 % of θ below 10°: the exact angles are only needed between the bounds."""
+    low = 0.0
+    high = 0.0
+    for j in range(kinds.shape[0]):
+        a, b = cstart[j], cstart[j + 1]
+        if kinds[j] == BALL:
+            dot = abs(p[a] * q[a] + p[a + 1] * q[a + 1] + p[a + 2] * q[a + 2] + p[a + 3] * q[a + 3])
+            sine2 = max(0.0, 1.0 - dot * dot)
+            low += 4.0 * sine2 * _DEG * _DEG
+            high += 4.0 * sine2 / max(dot * dot, 1e-300) * _DEG * _DEG
+        else:
+            for c in range(a, b):
+                d = wrap180(q[c] - p[c])
+                low += d * d
+                high += d * d
+        if low > r2:
+            return False
+    if high <= r2:
+        return True
+    return distance2(p, q, kinds, cstart) <= r2
+
+
+@numba.njit(cache=True, nogil=True, inline="always")  # in the scan loops: a call per row costs more than the row
+def lower2_row(p, rows, i, kinds, cstart):
+    """A lower bound of the squared posture distance from ``p`` to row ``i`` of ``rows``, free of
+    arctangents: ``2 sin(θ/2)`` for a ball's angle θ (within 0.5 % of θ below 10°), a hinge's
+    exact angle."""
+    low = 0.0
+    for j in range(kinds.shape[0]):
+        a, b = cstart[j], cstart[j + 1]
+        if kinds[j] == BALL:
+            dot = p[a] * rows[i, a] + p[a + 1] * rows[i, a + 1] + p[a + 2] * rows[i, a + 2] + p[a + 3] * rows[i, a + 3]
+            low += 4.0 * max(0.0, 1.0 - dot * dot) * _DEG * _DEG
+        else:
+            for c in range(a, b):
+                d = wrap180(rows[i, c] - p[c])
+                low += d * d
+    return low
+
+
+@numba.njit(cache=True, nogil=True, inline="always")  # in the scan loops: a call per row costs more than the row
+def distance2_below_row(p, rows, i, kinds, cstart, bound):
+    """:func:`distance2_below` against row ``i`` of ``rows``, read in place: a scan over a
+    table's rows that takes each as a view pays the view's reference counting, about 80 ns a
+    row against the bound's 10 (the map's training and the audits scan every neuron per
+    posture)."""
+    low = 0.0
+    for j in range(kinds.shape[0]):
+        a, b = cstart[j], cstart[j + 1]
+        if kinds[j] == BALL:
+            dot = p[a] * rows[i, a] + p[a + 1] * rows[i, a + 1] + p[a + 2] * rows[i, a + 2] + p[a + 3] * rows[i, a + 3]
+            low += 4.0 * max(0.0, 1.0 - dot * dot) * _DEG * _DEG
+        else:
+            for c in range(a, b):
+                d = wrap180(rows[i, c] - p[c])
+                low += d * d
+        if low >= bound:
+            return low
+    return distance2(p, rows[i], kinds, cstart)
+
+
 @numba.njit(cache=True, nogil=True)
 def toward(p, q, t, kinds, cstart, out):
     """``out`` ← the posture a share ``t`` of the way from ``p`` to ``q``, joint by joint along

@@ -47,7 +47,7 @@ from dataclasses import asdict, dataclass
 import numba
 import numpy as np
 
-from .posture import BALL, PostureSpace, distance2, distance2_below, qnormalise, wrap180
+from .posture import BALL, PostureSpace, distance2, distance2_below_row, lower2_row, qnormalise, within, wrap180
 
 MAX_DEGREE = 64  # links kept per neuron; further links are dropped (the graph stays connected)
 
@@ -152,15 +152,21 @@ def _train_pass(samples, order, weights, adjacency, degree, n, eta, reach, radiu
     moved = np.empty(samples.shape[1])
     for s in range(order.shape[0]):
         x = samples[order[s]]
+        # Lower bounds first (no arctangent), then the exact distance only where a bound is below
+        # the best exact one so far, starting from the least bound's: few neurons need it.
         winner = 0
-        best = np.inf
         for i in range(n):
-            # a lower bound, or the exact distance where it could win: most neurons cost no arctangent
-            acc = distance2_below(x, weights[i], kinds, cstart, best)
-            d2[i] = acc
-            if acc < best:
-                best = acc
+            d2[i] = lower2_row(x, weights, i, kinds, cstart)
+            if d2[i] < d2[winner]:
                 winner = i
+        best = distance2(x, weights[winner], kinds, cstart)
+        d2[winner] = best
+        for i in range(n):
+            if d2[i] < best and i != winner:
+                d2[i] = distance2(x, weights[i], kinds, cstart)
+                if d2[i] < best:
+                    best = d2[i]
+                    winner = i
         if best > r2 and n < cap:
             _give_birth(x, weights, adjacency, degree, d2, n, winner, r2, links, kinds, cstart)
             n += 1
@@ -250,7 +256,7 @@ def _update_neighbours(x, weights, adjacency, degree, winner, eta, reach, decay,
             queue[tail] = other
             tail += 1
             _moved_toward(weights[other], x, rate, kinds, cstart, moved)
-            if distance2(x, moved, kinds, cstart) <= r2:
+            if within(x, moved, kinds, cstart, r2):
                 for k in range(moved.shape[0]):
                     weights[other, k] = moved[k]
     for q in range(tail):
@@ -292,7 +298,7 @@ def _nearest_distances(points, data, kinds, cstart, out):
     for i in range(points.shape[0]):
         best = np.inf
         for k in range(data.shape[0]):
-            d = distance2_below(points[i], data[k], kinds, cstart, best)
+            d = distance2_below_row(points[i], data, k, kinds, cstart, best)
             if d < best:
                 best = d
         out[i] = best
