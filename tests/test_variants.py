@@ -7,21 +7,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import CMU_CHAIN, CMU_END, mocap_path
 from iik_core.evaluate import evaluate, load_heldout
 from iik_core.model import load_training_data, train_model
 from iik_core.solver import Solver
 
+CMU_CHAIN, CMU_END = ("RightHip", "RightKnee", "RightAnkle"), "RightToe"
 VARIANTS = ("131_02_branch", "131_02_order", "131_02_tall")
 STEP = 4  # every 4th frame of 131_03
 
 
 @pytest.fixture(scope="module")
-def variant_models(cmu_paths):
+def variant_models(cmu_paths, mocap_file):
     """A right-leg model per second clip (131_01 + the variant), trained as `iik train` does."""
     out = {}
     for name in VARIANTS:
-        data = load_training_data([cmu_paths["131_01"], mocap_path("variants", f"{name}.bvh")], list(CMU_CHAIN),
+        data = load_training_data([cmu_paths["131_01"], mocap_file("variants", f"{name}.bvh")], list(CMU_CHAIN),
                                   CMU_END)
         out[name] = train_model("cmu", f"right_leg_{name}", data, progress=False)
     return out
@@ -70,9 +70,9 @@ def test_another_actors_clip_trains_and_reports_its_bone_scale(variant_models, c
     assert abs(inner(tall_result) - inner(own_result)) <= 0.2
 
 
-def test_a_held_out_clip_in_the_other_branch_scores_as_the_clip(cmu_model, cmu_paths):
+def test_a_held_out_clip_in_the_other_branch_scores_as_the_clip(cmu_model, cmu_paths, mocap_file):
     [clip], _ = load_heldout(cmu_model, [cmu_paths["131_03"]])
-    [branch], _ = load_heldout(cmu_model, [mocap_path("variants", "131_03_branch.bvh")])
+    [branch], _ = load_heldout(cmu_model, [mocap_file("variants", "131_03_branch.bvh")])
     np.testing.assert_allclose(branch.positions, clip.positions, atol=1e-6 * cmu_model.limb.limb_length)
     frames = 120
     results = [evaluate(cmu_model, [c], frames=frames, ikpy_frames=0)[0] for c in (clip, branch)]
