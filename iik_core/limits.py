@@ -812,19 +812,6 @@ def boundary_normals(q, j, kinds, cstart, lkinds, lstart, ldata, slack, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _matrix(w, x, y, z, m):
-    m[0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    m[0, 1] = 2.0 * (x * y - w * z)
-    m[0, 2] = 2.0 * (x * z + w * y)
-    m[1, 0] = 2.0 * (x * y + w * z)
-    m[1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    m[1, 2] = 2.0 * (y * z - w * x)
-    m[2, 0] = 2.0 * (x * z - w * y)
-    m[2, 1] = 2.0 * (y * z + w * x)
-    m[2, 2] = 1.0 - 2.0 * (x * x + y * y)
-
-
-@numba.njit(cache=True, nogil=True)
 def hinge_pressed(q, j, c, kinds, cstart, lkinds, lstart, ldata, slack):
     """For channel ``c`` (0-based within the joint) of hinge joint ``j``: +1 when it rests on its
     arc's upper end, -1 on its lower end, 0 otherwise."""

@@ -423,26 +423,6 @@ def distance2(p, q, kinds, cstart):
     return acc
 
 
-@numba.njit(cache=True, nogil=True)
-def distance2_below(p, q, kinds, cstart, bound):
-    """:func:`distance2`, or any value ``>= bound`` as soon as the distance is known to reach it:
-    a ball's angle is bounded below by ``2 sqrt(1 - dot²)`` (no arctangent), so most far
-    postures of a search are dropped cheaply."""
-    low = 0.0
-    for j in range(kinds.shape[0]):
-        a, b = cstart[j], cstart[j + 1]
-        if kinds[j] == BALL:
-            dot = p[a] * q[a] + p[a + 1] * q[a + 1] + p[a + 2] * q[a + 2] + p[a + 3] * q[a + 3]
-            low += 4.0 * max(0.0, 1.0 - dot * dot) * _DEG * _DEG
-        else:
-            for c in range(a, b):
-                d = wrap180(q[c] - p[c])
-                low += d * d
-        if low >= bound:
-            return low
-    return distance2(p, q, kinds, cstart)
-
-
 @numba.njit(cache=True, nogil=True, inline="always")  # in the scan loops: a call per row costs more than the row
 def within(p, q, kinds, cstart, r2):
     """Whether the squared posture distance from ``p`` to ``q`` is at most ``r2`` (degrees²).
@@ -487,25 +467,27 @@ def lower2_row(p, rows, i, kinds, cstart):
     return low
 
 
-@numba.njit(cache=True, nogil=True, inline="always")  # in the scan loops: a call per row costs more than the row
-def distance2_below_row(p, rows, i, kinds, cstart, bound):
-    """:func:`distance2_below` against row ``i`` of ``rows``, read in place: a scan over a
-    table's rows that takes each as a view pays the view's reference counting, about 80 ns a
-    row against the bound's 10 (the map's training and the audits scan every neuron per
-    posture)."""
-    low = 0.0
-    for j in range(kinds.shape[0]):
-        a, b = cstart[j], cstart[j + 1]
-        if kinds[j] == BALL:
-            dot = p[a] * rows[i, a] + p[a + 1] * rows[i, a + 1] + p[a + 2] * rows[i, a + 2] + p[a + 3] * rows[i, a + 3]
-            low += 4.0 * max(0.0, 1.0 - dot * dot) * _DEG * _DEG
-        else:
-            for c in range(a, b):
-                d = wrap180(rows[i, c] - p[c])
-                low += d * d
-        if low >= bound:
-            return low
-    return distance2(p, rows[i], kinds, cstart)
+@numba.njit(cache=True, nogil=True)
+def nearest_row(p, rows, n, kinds, cstart, d2):
+    """The row of ``rows[:n]`` nearest posture ``p`` and its squared distance: ``(index, d²)``.
+    Every row's :func:`lower2_row` first (rows read in place: a view per row costs its reference
+    counting, about 80 ns against the bound's 10), then the exact distance only where a bound is
+    below the best exact one so far, starting from the least bound's: few rows need it. ``d2[i]``
+    is left holding row ``i``'s bound, or its exact distance where that was computed."""
+    nearest = 0
+    for i in range(n):
+        d2[i] = lower2_row(p, rows, i, kinds, cstart)
+        if d2[i] < d2[nearest]:
+            nearest = i
+    best = distance2(p, rows[nearest], kinds, cstart)
+    d2[nearest] = best
+    for i in range(n):
+        if d2[i] < best and i != nearest:
+            d2[i] = distance2(p, rows[i], kinds, cstart)
+            if d2[i] < best:
+                best = d2[i]
+                nearest = i
+    return nearest, best
 
 
 @numba.njit(cache=True, nogil=True)

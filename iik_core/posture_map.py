@@ -47,7 +47,7 @@ from dataclasses import asdict, dataclass
 import numba
 import numpy as np
 
-from .posture import BALL, PostureSpace, distance2, distance2_below_row, lower2_row, qnormalise, within, wrap180
+from .posture import BALL, PostureSpace, distance2, nearest_row, qnormalise, within, wrap180
 
 MAX_DEGREE = 64  # links kept per neuron; further links are dropped (the graph stays connected)
 
@@ -152,21 +152,7 @@ def _train_pass(samples, order, weights, adjacency, degree, n, eta, reach, radiu
     moved = np.empty(samples.shape[1])
     for s in range(order.shape[0]):
         x = samples[order[s]]
-        # Lower bounds first (no arctangent), then the exact distance only where a bound is below
-        # the best exact one so far, starting from the least bound's: few neurons need it.
-        winner = 0
-        for i in range(n):
-            d2[i] = lower2_row(x, weights, i, kinds, cstart)
-            if d2[i] < d2[winner]:
-                winner = i
-        best = distance2(x, weights[winner], kinds, cstart)
-        d2[winner] = best
-        for i in range(n):
-            if d2[i] < best and i != winner:
-                d2[i] = distance2(x, weights[i], kinds, cstart)
-                if d2[i] < best:
-                    best = d2[i]
-                    winner = i
+        winner, best = nearest_row(x, weights, n, kinds, cstart, d2)
         if best > r2 and n < cap:
             _give_birth(x, weights, adjacency, degree, d2, n, winner, r2, links, kinds, cstart)
             n += 1
@@ -295,13 +281,12 @@ def nearest_distances(points: np.ndarray, data: np.ndarray, space: PostureSpace)
 
 @numba.njit(cache=True)
 def _nearest_distances(points, data, kinds, cstart, out):
+    d2 = np.empty(data.shape[0])
     for i in range(points.shape[0]):
-        best = np.inf
-        for k in range(data.shape[0]):
-            d = distance2_below_row(points[i], data, k, kinds, cstart, best)
-            if d < best:
-                best = d
-        out[i] = best
+        if data.shape[0] == 0:
+            out[i] = np.inf
+            continue
+        out[i] = nearest_row(points[i], data, data.shape[0], kinds, cstart, d2)[1]
 
 
 class _Progress:

@@ -290,6 +290,32 @@ class Reconnected:
     resent: tuple  # ids of the requests sent again (they had no answer when the connection was lost)
 
 
+def _why_not_reconnect(backoff: Backoff | None, code: int | None) -> str | None:
+    """Why a stream whose connection ended with ``code`` must not reconnect (None: it may)."""
+    if backoff is None:
+        return "reconnect is off"
+    if code in FINAL_CLOSE_CODES:
+        return "not reconnected: the server refused a message"
+    return None
+
+
+def _attempts(backoff: Backoff):
+    """``(attempt, wait)`` before each reconnect attempt (from 1), until waiting once more would
+    pass ``give_up_after``: the sync and async streams sleep their own way between them."""
+    started, attempt = time.monotonic(), 0
+    while True:
+        wait = backoff.delay(attempt)
+        if backoff.give_up_after is not None and time.monotonic() + wait - started > backoff.give_up_after:
+            return
+        attempt += 1
+        yield attempt, wait
+
+
+def _gave_up_error(url: str, reason: str, unanswered: int, backoff: Backoff, attempts: int, last) -> ServiceError:
+    return _lost_error(url, reason, unanswered, f"no connection again within {backoff.give_up_after:g} s, "
+                                                f"{attempts} attempt(s): {last}")
+
+
 def _reconnect_policy(reconnect: "bool | Backoff") -> Backoff | None:
     if isinstance(reconnect, Backoff):
         return reconnect
@@ -629,18 +655,11 @@ class Stream:
         if self._failure is not None:  # closed by the caller meanwhile
             raise self._failure
         left = len(self._session.unanswered)
-        if self.backoff is None:
-            self._fail(_lost_error(self.url, reason, left, "reconnect is off"))
-        if code in FINAL_CLOSE_CODES:
-            self._fail(_lost_error(self.url, reason, left, "not reconnected: the server refused a message"))
-        started, attempt, last = time.monotonic(), 0, reason
-        give_up = self.backoff.give_up_after
-        while True:
-            wait = self.backoff.delay(attempt)
-            attempt += 1
-            if give_up is not None and time.monotonic() + wait - started > give_up:
-                self._fail(_lost_error(self.url, reason, left, f"no connection again within {give_up:g} s, "
-                                                               f"{attempt - 1} attempt(s): {last}"))
+        why = _why_not_reconnect(self.backoff, code)
+        if why is not None:
+            self._fail(_lost_error(self.url, reason, left, why))
+        attempt, last = 0, reason
+        for attempt, wait in _attempts(self.backoff):
             time.sleep(wait)
             ws, last = self._open()
             if ws is None:
@@ -654,6 +673,7 @@ class Stream:
                 continue  # lost again at once: keep trying
             self._ws = ws
             return Reconnected(self.url, attempt, code, reason, self._session.unanswered_ids())
+        self._fail(_gave_up_error(self.url, reason, left, self.backoff, attempt, last))
 
     def _report(self, event: Reconnected | None) -> None:
         # Outside the lock: the callback may use the stream, from this thread or another.
@@ -969,18 +989,11 @@ class AsyncStream:
     async def _reconnect(self, err: BaseException) -> Reconnected:
         code, reason = _close_of(err)
         left = len(self._session.unanswered)
-        if self.backoff is None:
-            self._fail(_lost_error(self.url, reason, left, "reconnect is off"))
-        if code in FINAL_CLOSE_CODES:
-            self._fail(_lost_error(self.url, reason, left, "not reconnected: the server refused a message"))
-        started, attempt, last = time.monotonic(), 0, reason
-        give_up = self.backoff.give_up_after
-        while True:
-            wait = self.backoff.delay(attempt)
-            attempt += 1
-            if give_up is not None and time.monotonic() + wait - started > give_up:
-                self._fail(_lost_error(self.url, reason, left, f"no connection again within {give_up:g} s, "
-                                                               f"{attempt - 1} attempt(s): {last}"))
+        why = _why_not_reconnect(self.backoff, code)
+        if why is not None:
+            self._fail(_lost_error(self.url, reason, left, why))
+        attempt, last = 0, reason
+        for attempt, wait in _attempts(self.backoff):
             await asyncio.sleep(wait)
             if self._failure is not None:  # closed meanwhile
                 raise self._failure
@@ -996,6 +1009,7 @@ class AsyncStream:
                 continue  # lost again at once: keep trying
             self._ws = ws
             return Reconnected(self.url, attempt, code, reason, self._session.unanswered_ids())
+        self._fail(_gave_up_error(self.url, reason, left, self.backoff, attempt, last))
 
     def _fail(self, error: ServiceError):
         self._failure = error
