@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .bvh import BVHError, read_bvh
+from .expected import neuron_density
 from .limits import DofRanges, JointLimits, bone_axes
 from .posture import PostureSpace
 from .posture_map import PostureMap, UPMParams, audit, train_upm
@@ -181,6 +182,12 @@ class IKModel:
     audit: dict = field(default_factory=dict)
     motion: MotionRates | None = None
     source: DataSource = DataSource()
+    # Per neuron, how many training postures it stands for (:func:`~.expected.neuron_density`);
+    # None for a file written before densities were kept (every neuron then counts as one).
+    density: np.ndarray | None = None
+    # The training postures themselves (coordinates, float32), for ``iik eval``'s database peers;
+    # None when the file holds none.
+    training_postures: np.ndarray | None = None
 
     @property
     def motion_rates(self) -> MotionRates:
@@ -297,6 +304,8 @@ def train_model(
         audit=audit(posture_map, data.coords, space),
         motion=MotionRates.of(limb, space, data.coords, [c.frames for c in data.clips]),
         source=source.check(),
+        density=neuron_density(posture_map.weights, data.coords, space.kinds, space.coord_start),
+        training_postures=np.ascontiguousarray(data.coords, dtype=np.float32),
     )
 
 

@@ -211,6 +211,8 @@ def _arrays_of(model: IKModel) -> dict[str, np.ndarray]:
         "workspace_origin": model.workspace.origin,
         "workspace_bits": np.packbits(model.workspace.occupied.ravel()),
         "workspace_shape": np.array(model.workspace.occupied.shape, dtype=np.int64),
+        **({} if model.density is None else {"neuron_density": model.density}),
+        **({} if model.training_postures is None else {"training_postures": model.training_postures}),
     }
 
 
@@ -246,6 +248,8 @@ def _model_of(meta: dict, a: dict[str, np.ndarray]) -> IKModel:
         audit=meta["audit"],
         motion=_motion(limb, a),
         source=DataSource.from_dict(meta.get("source") or {}),
+        density=_density(a, n),
+        training_postures=_training_postures(space, a),
     )
 
 
@@ -273,3 +277,21 @@ def _motion(limb: Limb, a: dict[str, np.ndarray]) -> MotionRates | None:
     if a["motion_joint_step"].shape != (limb.n_joints,) or a["motion_steps"].shape != (2,):
         raise ModelFileError("array shapes do not match the limb")
     return MotionRates(a["motion_joint_step"], float(a["motion_steps"][0]), float(a["motion_steps"][1]))
+
+
+def _density(a: dict[str, np.ndarray], neurons: int) -> np.ndarray | None:
+    if "neuron_density" not in a:
+        return None
+    density = a["neuron_density"]
+    if density.shape != (neurons,) or density.dtype.kind != "f" or np.any(density <= 0):
+        raise ModelFileError("neuron_density must hold one positive number per neuron")
+    return density.astype(np.float64)
+
+
+def _training_postures(space, a: dict[str, np.ndarray]) -> np.ndarray | None:
+    if "training_postures" not in a:
+        return None
+    postures = a["training_postures"]
+    if postures.ndim != 2 or postures.shape[1] != space.size or postures.dtype.kind != "f":
+        raise ModelFileError("training_postures must hold one row of posture coordinates per training frame")
+    return postures

@@ -1,18 +1,22 @@
 """Answering targets from a trained model: solve, candidates and refine.
 
-* **solve**: the neuron whose precomputed end effector is nearest the target (a KD-tree over
-  the FK table, so large maps stay fast), optionally refined onto the target.
-* **candidates**: every neuron whose end effector lies within ``max_distance`` of the target,
-  grouped into posture families. Best first (by end-effector distance), a neuron starts a new
-  family only when its posture differs from every family already chosen by more than
-  ``separation`` degrees (the posture distance of :mod:`.posture`: each joint's rotation angle;
-  default twice the map radius, i.e. the two postures' radius-R cells do not touch). Knee-in and knee-out postures differ by tens of
-  degrees at the hip and come out as separate candidates; neighbouring neurons of one family
-  do not.
+* **solve**: the *expected posture* for the target (:mod:`.expected`): a density-weighted,
+  local-linear regression over the map neurons whose end effectors lie near the target, the
+  posture that is wrong by the least on average where many postures reach the same point; the
+  plain answer (``refine=False``) is that estimate, a refined one starts from it.
+* **candidates**: the distinct postures near the target, as modes of the map. Every neuron whose
+  end effector lies within ``max_distance`` of the target is weighed by its density and by the
+  kernel of its distance (:mod:`.expected`); by decreasing weight, a neuron joins the first mode
+  whose seed lies within ``separation`` degrees of it (the posture distance of :mod:`.posture`;
+  default twice the map radius, i.e. the two postures' radius-R cells do not touch), else it
+  seeds a new one. Each mode answers with the expected posture of its own members, and the
+  modes come best first by their summed weight: knee-in and knee-out postures differ by tens of
+  degrees at the hip and come out as separate candidates, the commoner first.
 * **refine**: limited CCD (see :mod:`.refine`) from a given posture, in any channel encoding.
 
 Answers report channel values (:mod:`.posture`): the encoding nearest the model's reference
-posture, or for a tracked answer the one nearest the previous answer's channels.
+posture, or for a tracked answer the one nearest the previous answer's channels. ``neuron`` is
+the map neuron of largest weight in the estimate the answer started from.
 
 ``reachable``: for a refined answer, whether the end effector came within the tolerance; for
 an unrefined one, whether the target lies in the limb's reach grid (:mod:`.workspace`).
@@ -20,35 +24,38 @@ an unrefined one, whether the target lies in the limb's reach grid (:mod:`.works
 **6-DOF targets and hints.** Every operation also takes an ``orientation`` for the end-effector
 frame (a unit quaternion ``w, x, y, z``, limb space; the frame is the last chain joint's
 rotation) and a ``hint``, a point toward which the first inner joint (knee, elbow) should lie,
-each with a weight in [0, 1]. With either, the neuron is chosen by one combined cost over the
-whole map (:func:`goal_costs`): end-effector distance in units of ``POSITION_SCALE`` limb
-lengths, plus the orientation's angle in units of ``ORIENTATION_SCALE_DEG``, plus the hint's
-angle about the first joint → target axis in units of ``HINT_SCALE_DEG``, each squared and
-weighted. Refinement is then damped least squares (:func:`~iik_core.refine.refine_dls`), which
-meets position and orientation together inside the table and moves the chosen posture as little
-as it can, so the knee stays on the hint's side; where both cannot be met, position wins and the
+each with a weight in [0, 1] (:mod:`.goal`). With either, the neurons are weighed by one
+combined cost over the whole map (:func:`~.costs.goal_costs`): end-effector distance in units of
+``POSITION_SCALE`` limb lengths, plus the orientation's angle in units of
+``ORIENTATION_SCALE_DEG``, plus the hint's angle about the first joint → target axis in units of
+``HINT_SCALE_DEG``, each squared and weighted; the estimate's neighbours and kernel follow that
+cost. Refinement is then damped least squares (:func:`~iik_core.refine.refine_dls`), which
+meets position and orientation together inside the table and moves the estimate as little as
+it can, so the knee stays on the hint's side; where both cannot be met, position wins and the
 answer reports both errors (``error``, ``orientation_error_deg``).
 
 **Tracking.** ``solve(..., previous=dofs)`` answers one frame of a moving target from the
-caller's last answer; see :mod:`.tracking`.
+caller's last answer; see :mod:`.tracking`, which reads the map through :attr:`Solver.arrays`.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
 import numba
 
-from .costs import goal_costs, least_cost
-from .kinematics import Kinematics, _frame_quaternion, joint_quaternions_into, quaternion_frame
+from . import flat as fx
+from .costs import goal_costs
+from .expected import NEIGHBOURS, RIDGE, estimate_by_cost, estimate_near, expected_posture
+from .flat import Flat
+from .goal import NO_GOAL, Goal, orientation_error, vector3
+from .kinematics import Kinematics, _frame_quaternion, forward, joint_quaternions_into, set1
 from .limits import project
 from .model import IKModel
-from .nearest import NearestIndex, nearest_in
+from .nearest import NearestIndex
 from .posture import distance2, from_channels, to_channels
-from .refine import refine_ccd_posed, refine_dls
+from .refine import HALVINGS, _dls_scratch, _refine, refine_dls
 from .tracking import track_step
 from .workspace import contains_in
 
@@ -56,9 +63,6 @@ DEFAULT_MAX_ITERATIONS = 100
 POSITION_SCALE = 0.05  # limb lengths: the candidates' default radius
 ORIENTATION_SCALE_DEG = 10.0
 HINT_SCALE_DEG = 20.0
-UNIT_QUATERNION_SLACK = 1e-3
-_ZERO3 = np.zeros(3)
-_ZERO4 = np.zeros(4)
 
 
 # Not frozen: a frozen dataclass's __init__ sets each field through object.__setattr__, about
@@ -82,38 +86,6 @@ class Solution:
         return self.positions[-1]
 
 
-@dataclass(frozen=True)
-class Goal:
-    """What one target asks for besides its position (all optional)."""
-
-    quaternion: np.ndarray | None = None  # (4,) wanted end-effector orientation, w x y z
-    orientation_weight: float = 1.0
-    hint: np.ndarray | None = None  # (3,)
-    hint_weight: float = 1.0
-
-    @cached_property
-    def frame(self) -> np.ndarray | None:
-        """The wanted end-effector frame as a 3×3 matrix (computed when a refinement needs it)."""
-        return None if self.quaternion is None else quaternion_frame(self.quaternion)
-
-    @property
-    def plain(self) -> bool:
-        """Nothing but the position shapes the answer (a weight of 0 asks for nothing)."""
-        return (self.quaternion is None or self.orientation_weight == 0.0) and \
-            (self.hint is None or self.hint_weight == 0.0)
-
-    @classmethod
-    def of(cls, orientation=None, orientation_weight=1.0, hint=None, hint_weight=1.0,
-           name: str = "orientation", hint_name: str = "hint") -> "Goal":
-        return cls(
-            None if orientation is None else unit_quaternion(orientation, name),
-            _weight(orientation_weight, f"{name}_weight"),
-            None if hint is None else _vector3(hint, hint_name),
-            _weight(hint_weight, f"{hint_name}_weight"),
-        )
-
-
-NO_GOAL = Goal()
 
 
 @dataclass(frozen=True)
@@ -170,20 +142,19 @@ class Solver:
         self.limb = model.limb
         self.space = model.space
         self.kinematics = Kinematics.of(model.limb, model.space, model.limits)
-        self._table = model.fk_table
-        self._weights = np.ascontiguousarray(model.posture_map.weights)
-        self._neuron_dofs = np.ascontiguousarray(model.neuron_dofs)
         self._reference = self.space.reference
-        self._index = NearestIndex(self._table.end_effectors)
-        ws = model.workspace
-        # One compiled call answers a single target: search and reach test together.
-        self._lookup_args = (*self._index.arrays, self._index.order, ws.origin, ws.cell, ws.occupied)
-        self._scan_args = (
-            np.ascontiguousarray(self._table.end_effectors), np.ascontiguousarray(self._table.orientations),
-            np.ascontiguousarray(self._table.positions[:, min(1, self.limb.n_joints), :]),
-        )
-        self._cost_scales = (POSITION_SCALE * self.limb.limb_length, float(np.radians(ORIENTATION_SCALE_DEG)),
-                             float(np.radians(HINT_SCALE_DEG)))
+        self._index = NearestIndex(model.fk_table.end_effectors)
+        self._workspace = (model.workspace.origin, model.workspace.cell, model.workspace.occupied)
+        self.flat = _flat(self)
+        #: the map's arrays the kernels read (the end effectors, orientations and first inner
+        #: joints of goal_costs, the neuron postures and densities), as views of :attr:`flat`
+        self.end_effectors = self.flat.float_slot(fx.F_END_EFFECTORS)
+        self.orientations = self.flat.float_slot(fx.F_ORIENTATIONS)
+        self.inner = self.flat.float_slot(fx.F_INNER)
+        self.weights = self.flat.float_slot(fx.F_WEIGHTS)
+        self.density = self.flat.float_slot(fx.F_DENSITY)
+        self.cost_scales = (POSITION_SCALE * self.limb.limb_length, float(np.radians(ORIENTATION_SCALE_DEG)),
+                            float(np.radians(HINT_SCALE_DEG)))
 
     # --- channels <-> coordinates ------------------------------------------------------
     def coords_of(self, dofs: np.ndarray) -> np.ndarray:
@@ -200,12 +171,25 @@ class Solver:
         to_channels(coords, self._reference if near is None else near, *self.space.layout, out)
         return out
 
+    # --- the expected posture ----------------------------------------------------------
+    def expected(self, target, goal: Goal = NO_GOAL) -> tuple[np.ndarray, int]:
+        """The expected posture for ``target`` (and ``goal``) as coordinates, inside the joint
+        regions, and the neuron of largest weight in it (see :mod:`.expected`)."""
+        target = vector3(target)
+        out = np.empty(self.space.size)
+        fl, it = self.flat.floats, self.flat.ints
+        if goal.plain:
+            neuron = _estimate(fl, it, target, out)
+        else:
+            neuron = _estimate_by_cost(fl, it, self.costs(target, goal), target, out)
+        return out, int(neuron)
+
     # --- solve -------------------------------------------------------------------------
     def solve(
         self, target, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
         *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0, previous=None,
     ) -> Solution:
-        target = _vector3(target)
+        target = vector3(target)
         goal = NO_GOAL if orientation is None and hint is None else \
             Goal.of(orientation, orientation_weight, hint, hint_weight)
         if previous is not None:
@@ -213,22 +197,60 @@ class Solver:
         return self._solve(target, goal, refine, tolerance, max_iterations)
 
     def _solve(self, target: np.ndarray, goal: Goal, refine: bool, tolerance, max_iterations) -> Solution:
-        neuron, distance, reachable = self._lookup(target) if goal.plain else self.best(target, goal)
-        if refine:  # from the neuron's posture (moved into the regions by the refinement itself)
-            return self._refined(self._weights[neuron], target, goal, tolerance, max_iterations, neuron)
-        return self._neuron_solution(neuron, distance, reachable, goal)
+        if goal.plain:
+            return self._refined_plain(target, tolerance, max_iterations) if refine else self._plain(target)
+        start, neuron = self.expected(target, goal)
+        if refine:
+            return self._refined(start, target, goal, tolerance, max_iterations, neuron)
+        return self._posed(start, target, goal, neuron)
+
+    def _plain(self, target: np.ndarray) -> Solution:
+        """The unrefined answer to a plain target, from one compiled call."""
+        n = self.limb.n_joints
+        dofs, positions = np.empty(self.limb.dof), np.empty((n + 1, 3))
+        quaternions, orientation = np.empty((n, 4)), np.empty(4)
+        neuron, error, reachable = _plain_answer(self.flat.floats, self.flat.ints, target, dofs, positions,
+                                                 quaternions, orientation)
+        return Solution(dofs, positions, quaternions, error, reachable, neuron, False, 0, orientation, None)
+
+    def _refined_plain(self, target: np.ndarray, tolerance, max_iterations, start: np.ndarray | None = None,
+                       neuron: int | None = None) -> Solution:
+        """A plain target refined from ``start`` (default: its expected posture), from one
+        compiled call."""
+        tolerance, max_iterations = self._limits(tolerance, max_iterations)
+        n = self.limb.n_joints
+        dofs, positions = np.empty(self.limb.dof), np.empty((n + 1, 3))
+        quaternions, orientation = np.empty((n, 4)), np.empty(4)
+        coords = np.empty(self.space.size) if start is None else np.array(start, dtype=np.float64)
+        found, error, iterations = _refined_answer(self.flat.floats, self.flat.ints, target, start is None, coords,
+                                                   tolerance, max_iterations, dofs, positions, quaternions,
+                                                   orientation)
+        return Solution(dofs, positions, quaternions, error, error <= tolerance, found if start is None else neuron,
+                        True, iterations, orientation, None)
+
+    def _posed(self, coords: np.ndarray, target: np.ndarray, goal: Goal, neuron: int) -> Solution:
+        """An unrefined answer from a posture's coordinates."""
+        n = self.limb.n_joints
+        positions, parents, frame = np.empty((n + 1, 3)), np.empty((n, 3, 3)), np.empty((3, 3))
+        forward(self.kinematics.arrays, coords, positions, parents, frame)
+        quaternions = np.empty((n, 4))
+        joint_quaternions_into(self.kinematics.arrays, coords, quaternions)
+        orientation = _frame_quaternion(frame)
+        error = float(np.linalg.norm(positions[-1] - target))
+        return Solution(self.channels_of(coords), positions, quaternions, error, self.reachable(target), neuron,
+                        False, 0, orientation, orientation_error(goal, orientation))
+
+    def reachable(self, target: np.ndarray) -> bool:
+        """Whether the target lies in the limb's reach grid (:mod:`.workspace`)."""
+        return bool(contains_in(*self._workspace, target))
 
     def lookup(self, target) -> tuple[int, float, bool]:
-        """The unrefined answer in brief: ``(neuron, end-effector distance, reachable)``.
-
-        For callers that keep each neuron's answer ready-made (a service caching its encoded
-        JSON, say): the rest of the answer is the neuron's FK-table row and
-        :attr:`IKModel.neuron_dofs` row.
-        """
-        return self._lookup(_vector3(target))
-
-    def _lookup(self, target: np.ndarray) -> tuple[int, float, bool]:
-        return _lookup_kernel(*self._lookup_args, target)
+        """The nearest neuron in brief: ``(neuron, end-effector distance, reachable)``. Not an
+        answer (answers start from the expected posture, :meth:`expected`); for callers that
+        inspect the map."""
+        target = vector3(target)
+        d, i = self._index.query(target)
+        return i, d, self.reachable(target)
 
     def lookup_batch(self, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`lookup` for ``(n, 3)`` finite targets: ``(neurons, distances, reachable)``."""
@@ -240,19 +262,11 @@ class Solver:
         hint = _ZERO3 if goal.hint is None else goal.hint
         w_o = 0.0 if goal.quaternion is None else goal.orientation_weight
         w_h = 0.0 if goal.hint is None or self.limb.n_joints < 2 else goal.hint_weight
-        return (*self._scan_args, target, goal_q, w_o, hint, w_h, *self._cost_scales)
+        return (self.end_effectors, self.orientations, self.inner, target, goal_q, w_o, hint, w_h, *self.cost_scales)
 
     def costs(self, target: np.ndarray, goal: Goal) -> np.ndarray:
         """Every neuron's combined cost for ``target`` and ``goal`` (see the module notes)."""
         return goal_costs(*self._cost_args(target, goal))
-
-    def best(self, target: np.ndarray, goal: Goal) -> tuple[int, float, bool]:
-        """``(neuron, end-effector distance, reachable)`` for the least combined cost."""
-        ws = self.model.workspace
-        return best_of(*self._cost_args(target, goal), ws.origin, ws.cell, ws.occupied)
-
-    def best_neuron(self, target: np.ndarray, goal: Goal) -> int:
-        return self.best(target, goal)[0]
 
     def solve_batch(
         self, targets, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
@@ -269,16 +283,20 @@ class Solver:
             return self._sequence(targets, goals, tolerance, max_iterations,
                                   None if previous is None else self.check_dofs(previous, "previous"))
         if goals is None and not refine:
-            neurons, distances, reachable = self.lookup_batch(targets)
-            return BatchSolution(
-                self._neuron_dofs[neurons], self._table.positions[neurons], self._table.quaternions[neurons],
-                distances, reachable, neurons,
-                False, np.zeros(len(neurons), dtype=np.int64), self._table.orientations[neurons],
-                np.full(len(neurons), np.nan),
-            )
+            return self._plain_batch(np.ascontiguousarray(targets))
         goals = goals or [NO_GOAL] * len(targets)
         solved = [self._solve(t, g, refine, tolerance, max_iterations) for t, g in zip(targets, goals)]
         return BatchSolution.stack(solved, self.limb.dof, self.limb.n_joints, refine, False)
+
+    def _plain_batch(self, targets: np.ndarray) -> BatchSolution:
+        count, n = len(targets), self.limb.n_joints
+        dofs, positions = np.empty((count, self.limb.dof)), np.empty((count, n + 1, 3))
+        quaternions, orientations = np.empty((count, n, 4)), np.empty((count, 4))
+        neurons, errors, reachable = np.empty(count, dtype=np.int64), np.empty(count), np.empty(count, dtype=bool)
+        _plain_answers(self.flat.floats, self.flat.ints, targets, dofs, positions, quaternions, orientations, neurons,
+                       errors, reachable)
+        return BatchSolution(dofs, positions, quaternions, errors, reachable, neurons, False,
+                             np.zeros(count, dtype=np.int64), orientations, np.full(count, np.nan))
 
     def _sequence(self, targets, goals, tolerance, max_iterations, previous) -> BatchSolution:
         """Consecutive frames of one motion, answered as one track."""
@@ -310,7 +328,7 @@ class Solver:
         """One frame of a track: ``target`` answered from the caller's last answer ``previous``
         (its ``dofs``, in any encoding: an array of them, as a Solution holds, skips the
         conversion). The answer's channels are the encoding nearest ``previous``."""
-        return self._track(_vector3(target), previous, goal, tolerance, max_iterations)
+        return self._track(vector3(target), previous, goal, tolerance, max_iterations)
 
     def _track(self, target: np.ndarray, previous, goal: Goal, tolerance, max_iterations) -> Solution:
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
@@ -340,42 +358,46 @@ class Solver:
         self, target, max_candidates: int = 8, max_distance: float | None = None, separation: float | None = None,
         *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0,
     ) -> list[Solution]:
-        target = _vector3(target)
+        target = vector3(target)
         if max_candidates < 1:
             raise ValueError("max_candidates must be at least 1")
         goal = NO_GOAL if orientation is None and hint is None else \
             Goal.of(orientation, orientation_weight, hint, hint_weight)
         radius = self.model.default_max_distance if max_distance is None else float(max_distance)
         separation = 2.0 * self.model.posture_map.params.radius if separation is None else float(separation)
-        nearest, _, reachable = self._lookup(target)
         near = self._index.query_radius(target, radius)
-        if near.size == 0:
-            near = np.array([nearest if goal.plain else self.best_neuron(target, goal)])
-        distance = np.linalg.norm(self._table.end_effectors[near] - target, axis=1)
-        rank = distance if goal.plain else self.costs(target, goal)[near]
-        chosen = _distinct(self._weights, near, np.lexsort((near, rank)), separation * separation, max_candidates,
-                           *self.space.layout[:2])
-        return [self._neuron_solution(int(near[i]), float(distance[i]), reachable, goal) for i in chosen]
+        if near.size == 0:  # nothing within the radius: the one expected posture
+            start, neuron = self.expected(target, goal)
+            return [self._posed(start, target, goal, neuron)]
+        if goal.plain:
+            d2 = np.sum((self.end_effectors[near] - target) ** 2, axis=1)
+            u = d2 / max(radius * radius, 1e-300)
+        else:  # the goal's cost, relative to the radius's position cost
+            u = self.costs(target, goal)[near] / max((radius / self.cost_scales[0]) ** 2, 1e-300)
+        modes = _modes(self.weights, self.density, near, np.ascontiguousarray(u), separation * separation,
+                       max_candidates, *self.space.layout[:2])
+        answers = []
+        for members in modes:
+            rows, weights_u = near[members], np.minimum(u[members], 1.0 - 1e-9)
+            coords = np.empty(self.space.size)
+            neuron = expected_posture(self.weights, self.density, self.end_effectors, rows, weights_u, len(rows),
+                                      target, radius, RIDGE, *self.space.layout[:2], coords)
+            project(coords, *self.space.layout, *self.model.limits.arrays)
+            answers.append(self._posed(coords, target, goal, int(neuron)))
+        return answers
 
     # --- refine ------------------------------------------------------------------------
     def refine(
         self, target, dofs, tolerance: float | None = None, max_iterations: int | None = None,
         *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0,
     ) -> Solution:
-        target = _vector3(target)
+        target = vector3(target)
         dofs = self.check_dofs(dofs)
         goal = NO_GOAL if orientation is None and hint is None else \
             Goal.of(orientation, orientation_weight, hint, hint_weight)
         return self._refined(self.coords_of(dofs), target, goal, tolerance, max_iterations, None)
 
     # --- helpers -----------------------------------------------------------------------
-    def _neuron_solution(self, neuron: int, distance: float, reachable: bool, goal: Goal = NO_GOAL) -> Solution:
-        orientation = self._table.orientations[neuron]
-        return Solution(
-            self._neuron_dofs[neuron], self._table.positions[neuron], self._table.quaternions[neuron],
-            distance, reachable, neuron, False, 0, orientation, orientation_error(goal, orientation),
-        )
-
     def _limits(self, tolerance, max_iterations) -> tuple[float, int]:
         tolerance = self.model.default_tolerance if tolerance is None else float(tolerance)
         max_iterations = DEFAULT_MAX_ITERATIONS if max_iterations is None else int(max_iterations)
@@ -386,10 +408,7 @@ class Solver:
     def _refined(self, start, target, goal: Goal, tolerance, max_iterations, neuron) -> Solution:
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
         if goal.plain:
-            dofs, _, positions, quaternions, orientation, error, iterations = refine_ccd_posed(
-                self.kinematics, start, target, tolerance, max_iterations, self._reference, self.limb.limb_length)
-            return Solution(dofs, positions, quaternions, error, error <= tolerance, neuron, True, iterations,
-                            orientation, orientation_error(goal, orientation))
+            return self._refined_plain(target, tolerance, max_iterations, start, neuron)
         start = np.array(start, dtype=np.float64)
         project(start, *self.space.layout, *self.model.limits.arrays)
         result = refine_dls(self.kinematics, start, target, tolerance, max_iterations, self.limb.limb_length,
@@ -410,117 +429,151 @@ class Solver:
         )
 
 
+_ZERO3 = np.zeros(3)
+_ZERO4 = np.zeros(4)
+
+
+def _flat(solver: Solver) -> Flat:
+    """The solver's arrays in the two buffers of :mod:`.flat`."""
+    model, index, kin = solver.model, solver._index, solver.kinematics.arrays
+    table, limb = model.fk_table, solver.limb
+    density = model.density if model.density is not None else np.ones(model.posture_map.n_neurons)
+    points, dim, split, left, right, start, end = index.arrays
+    floats = {
+        "offsets": kin[0], "end_offset": kin[1], "limit_data": kin[9],
+        "end_effectors": table.end_effectors, "orientations": table.orientations,
+        "inner": table.positions[:, min(1, limb.n_joints), :], "weights": model.posture_map.weights,
+        "density": density, "tree_points": points, "tree_split": split,
+        "workspace_origin": model.workspace.origin, "reference": solver.space.reference,
+        "joint_step": model.motion_rates.joint_step, "centers": model.limits.centers,
+    }
+    ints = {
+        "kinds": kin[2], "coord_start": kin[3], "channel_start": kin[4], "channel_axis": kin[5],
+        "column_start": kin[6], "limit_kinds": kin[7], "limit_start": kin[8], "tree_dim": dim, "tree_left": left,
+        "tree_right": right, "tree_start": start, "tree_end": end, "tree_order": index.order,
+        "occupied": model.workspace.occupied.astype(np.int64),
+    }
+    rates = model.motion_rates
+    scalars = {
+        "limb_length": limb.limb_length, "neighbours": NEIGHBOURS, "ridge": RIDGE,
+        "position_scale": POSITION_SCALE * limb.limb_length, "orientation_scale": np.radians(ORIENTATION_SCALE_DEG),
+        "hint_scale": np.radians(HINT_SCALE_DEG), "workspace_cell": model.workspace.cell,
+        "end_effector_step": rates.end_effector_step, "inner_step": rates.inner_step,
+    }
+    return Flat(floats, ints, scalars)
+
+
 @numba.njit(cache=True, nogil=True)
-def _distinct(weights, near, order, separation2, limit, kinds, cstart):
-    """Positions in ``near`` (visited in ``order``, best first) of neurons whose postures differ
-    from every one chosen before by more than the separation (squared, degrees²)."""
-    chosen = np.empty(min(limit, order.shape[0]), dtype=np.int64)
-    count = 0
+def _estimate(fl, it, target, out):
+    """The expected posture for a plain target (:mod:`.expected`), projected into the joint
+    regions, into ``out``; returns the neuron of largest weight."""
+    kin = fx.kinematics(fl, it)
+    neuron = estimate_near(fx.tree(fl, it), fx.f2(fl, it, fx.F_END_EFFECTORS), fx.f2(fl, it, fx.F_WEIGHTS),
+                           fx.f1(fl, it, fx.F_DENSITY), int(fx.scalar(fl, it, fx.S_NEIGHBOURS)),
+                           fx.scalar(fl, it, fx.S_RIDGE), kin[2], kin[3], target, out)
+    project(out, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
+    return neuron
+
+
+@numba.njit(cache=True, nogil=True)
+def _estimate_by_cost(fl, it, costs, target, out):
+    """:func:`_estimate` with the neighbours and kernel of a combined cost per neuron."""
+    kin = fx.kinematics(fl, it)
+    neuron = estimate_by_cost(costs, fx.f2(fl, it, fx.F_END_EFFECTORS), fx.f2(fl, it, fx.F_WEIGHTS),
+                              fx.f1(fl, it, fx.F_DENSITY), int(fx.scalar(fl, it, fx.S_NEIGHBOURS)),
+                              fx.scalar(fl, it, fx.S_RIDGE), kin[2], kin[3], target, out)
+    project(out, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
+    return neuron
+
+
+@numba.njit(cache=True, nogil=True)
+def _pose(fl, it, coords, positions, frame, dofs, quaternions, orientation):
+    """What an answer reports of a posture whose positions and end frame are known: the joint
+    quaternions, the end-effector orientation and the channels nearest the reference."""
+    kin = fx.kinematics(fl, it)
+    joint_quaternions_into(kin, coords, quaternions)
+    set1(orientation, _frame_quaternion(frame))
+    to_channels(coords, fx.f1(fl, it, fx.F_REFERENCE), kin[2], kin[3], kin[4], kin[5], dofs)
+
+
+@numba.njit(cache=True, nogil=True)
+def _plain_answer(fl, it, target, dofs, positions, quaternions, orientation):
+    """The unrefined answer to one plain target, assembled: the expected posture inside the
+    regions, its positions, joint quaternions, end-effector orientation and channels (the
+    encoding nearest the reference); returns ``(neuron, error, reachable)``."""
+    kin = fx.kinematics(fl, it)
+    n = kin[2].shape[0]
+    coords = np.empty(fx.f2(fl, it, fx.F_WEIGHTS).shape[1])
+    neuron = _estimate(fl, it, target, coords)
+    parents, frame = np.empty((n, 3, 3)), np.empty((3, 3))
+    forward(kin, coords, positions, parents, frame)
+    _pose(fl, it, coords, positions, frame, dofs, quaternions, orientation)
+    error = np.sqrt((positions[n, 0] - target[0]) ** 2 + (positions[n, 1] - target[1]) ** 2
+                    + (positions[n, 2] - target[2]) ** 2)
+    return neuron, error, fx.in_reach_grid(fl, it, target)
+
+
+@numba.njit(cache=True, nogil=True)
+def _plain_answers(fl, it, targets, dofs, positions, quaternions, orientations, neurons, errors, reachable):
+    """:func:`_plain_answer` for every row of ``targets``, into the rows of the ``out`` arrays."""
+    for i in range(targets.shape[0]):
+        neurons[i], errors[i], reachable[i] = _plain_answer(fl, it, targets[i], dofs[i], positions[i],
+                                                            quaternions[i], orientations[i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _refined_answer(fl, it, target, estimate, coords, tolerance, max_iterations, dofs, positions, quaternions,
+                    orientation):
+    """A plain target refined by limited CCD (:mod:`.refine`) from ``coords``, or with
+    ``estimate`` from its expected posture (written into ``coords``), assembled as
+    :func:`_plain_answer`; returns ``(neuron, error, iterations)`` (neuron -1 without
+    ``estimate``)."""
+    kin = fx.kinematics(fl, it)
+    neuron = _estimate(fl, it, target, coords) if estimate else -1
+    scratch = _dls_scratch(kin, 0.0)
+    error, iterations = _refine(kin, coords, target, tolerance, max_iterations, HALVINGS, True,
+                                fx.scalar(fl, it, fx.S_LIMB_LENGTH), scratch)
+    for j in range(positions.shape[0]):
+        for k in range(3):
+            positions[j, k] = scratch[0][j, k]
+    _pose(fl, it, coords, positions, scratch[4], dofs, quaternions, orientation)
+    return neuron, error, iterations
+
+
+@numba.njit(cache=True, nogil=True)
+def _modes(weights, density, near, u, separation2, limit, kinds, cstart):
+    """The candidates' modes (see the module notes): per mode, the positions in ``near`` of its
+    members, best mode first. A neuron's weight is its density times ``(1 - u)²``."""
+    count = near.shape[0]
+    w = np.empty(count)
+    for i in range(count):
+        a = max(0.0, 1.0 - u[i])
+        w[i] = density[near[i]] * max(a * a, 1e-12)  # within the radius every neuron counts a little
+    order = np.argsort(-w)
+    seeds = np.empty(count, dtype=np.int64)
+    label = np.empty(count, dtype=np.int64)
+    totals = np.zeros(count)
+    modes = 0
     for i in order:
-        distinct = True
-        for c in range(count):
-            if distance2(weights[near[i]], weights[near[chosen[c]]], kinds, cstart) <= separation2:
-                distinct = False
+        found = -1
+        for m in range(modes):
+            if distance2(weights[near[i]], weights[near[seeds[m]]], kinds, cstart) <= separation2:
+                found = m
                 break
-        if distinct:
-            chosen[count] = i
-            count += 1
-            if count == limit:
-                break
-    return chosen[:count]
-
-
-def orientation_error(goal: Goal, orientation: np.ndarray) -> float | None:
-    """Degrees between the wanted and the given end-effector orientation (None: none wanted)."""
-    if goal.quaternion is None:
-        return None
-    (aw, ax, ay, az), (bw, bx, by, bz) = goal.quaternion.tolist(), orientation.tolist()
-    # The relative rotation conj(a)·b; atan2 of its parts keeps small angles exact (acos of a
-    # dot product near 1 does not).
-    w = aw * bw + ax * bx + ay * by + az * bz
-    x = aw * bx - ax * bw - ay * bz + az * by
-    y = aw * by + ax * bz - ay * bw - az * bx
-    z = aw * bz - ax * by + ay * bx - az * bw
-    return math.degrees(2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), abs(w)))
-
-
-def unit_quaternion(value, name: str = "orientation") -> np.ndarray:
-    """A checked unit quaternion ``(w, x, y, z)``, renormalised; ValueError naming ``name``."""
-    if type(value) is np.ndarray and value.shape == (4,):
-        value = value.tolist()
-    if type(value) in (list, tuple) and len(value) == 4 and all(type(v) in (float, int) for v in value):
-        # Plain Python for the frequent case, as for targets: cheaper than numpy's checks.
-        norm = math.sqrt(sum(v * v for v in value))
-        if not math.isfinite(norm):
-            raise ValueError(f"{name} must hold finite numbers")
-        if abs(norm - 1.0) > UNIT_QUATERNION_SLACK:
-            raise ValueError(f"{name} must be a unit quaternion (its norm is {norm:.6g})")
-        return np.array(value, dtype=np.float64) / norm
-    try:
-        q = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be 4 numbers [w, x, y, z]") from None
-    if q.shape != (4,):
-        raise ValueError(f"{name} must be 4 numbers [w, x, y, z], got shape {q.shape}")
-    if not np.isfinite(q).all():
-        raise ValueError(f"{name} must hold finite numbers")
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > UNIT_QUATERNION_SLACK:
-        raise ValueError(f"{name} must be a unit quaternion (its norm is {norm:.6g})")
-    return q / norm
-
-
-def _weight(value, name: str) -> float:
-    if value == 1.0 and type(value) in (float, int):  # the default: no conversion to make
-        return 1.0
-    try:
-        weight = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number in [0, 1]") from None
-    if not (0.0 <= weight <= 1.0):
-        raise ValueError(f"{name} must lie in [0, 1], got {weight:g}")
-    return weight
-
-
-@numba.njit(cache=True, nogil=True)
-def _lookup_kernel(points, dim, split, left, right, start, end, order, origin, cell, occupied, target):
-    d2, i = nearest_in(points, dim, split, left, right, start, end, target)
-    return order[i], np.sqrt(d2), contains_in(origin, cell, occupied, target)
-
-
-@numba.njit(cache=True, nogil=True)
-def best_of(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale, hint_scale,
-            origin, cell, occupied):
-    """The least-cost neuron of :func:`goal_costs`, its end-effector distance and the target's
-    reach test, in one compiled call."""
-    best = least_cost(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale,
-                      hint_scale)
-    d = np.sqrt((ee[best, 0] - target[0]) ** 2 + (ee[best, 1] - target[1]) ** 2 + (ee[best, 2] - target[2]) ** 2)
-    return best, d, contains_in(origin, cell, occupied, target)
-
-
-def _vector3(value, name: str = "a target") -> np.ndarray:
-    if type(value) is np.ndarray and value.shape == (3,) and value.dtype == np.float64:
-        x, y, z = value.tolist()  # Python floats: cheaper checks than numpy's for three numbers
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            raise ValueError(f"{name} must hold finite numbers")
-        return value
-    if type(value) in (list, tuple) and len(value) == 3:
-        # Plain Python checks: for a 3-list they cost a fraction of numpy's per-call overhead,
-        # and this runs on every single-target request.
-        try:
-            finite = math.isfinite(value[0]) and math.isfinite(value[1]) and math.isfinite(value[2])
-        except TypeError:
-            raise ValueError(f"{name} must hold 3 numbers") from None
-        if not finite:
-            raise ValueError(f"{name} must hold finite numbers")
-        return np.array(value, dtype=np.float64)
-    try:
-        target = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must hold 3 numbers") from None
-    if target.shape != (3,):
-        raise ValueError(f"{name} needs 3 coordinates, got shape {target.shape}")
-    if not np.isfinite(target).all():
-        raise ValueError(f"{name} must hold finite numbers")
-    return target
+        if found < 0:
+            found = modes
+            seeds[modes] = i
+            modes += 1
+        label[i] = found
+        totals[found] += w[i]
+    ranked = np.argsort(-totals[:modes], kind="mergesort")[:limit]
+    out = []
+    for m in ranked:
+        members = np.empty(count, dtype=np.int64)
+        k = 0
+        for i in order:  # by decreasing weight: the mode's seed first
+            if label[i] == m:
+                members[k] = i
+                k += 1
+        out.append(members[:k])
+    return out

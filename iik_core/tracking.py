@@ -8,20 +8,16 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
 1. **Re-seed on a jump.** When the target lies farther than ``TELEPORT`` limb lengths from the
    previous answer's end effector (a teleport, a tracker coming back), the frame gets the
    stateless answer: crawling toward it from a posture that no longer applies would be worse.
-2. **The natural goal.** The ``BLEND`` neurons of least cost for the target (end-effector
-   distance, plus the orientation and hint when given), each weighted by ``(1 - cost / cost of
-   the next one)²`` and averaged as rotations (:func:`~.posture.blend`: per joint a weighted
-   quaternion mean), then refined exactly onto the target (and orientation) by damped least
-   squares. A blend of the nearest neurons estimates the posture a
-   target comes from better than any one of them does (k-nearest-neighbour regression: on the
-   CMU leg's held-out clip, each frame alone, the blend of the 16 nearest refined puts the
-   inner joints 5.0 % of the limb from the capture's, the nearest neuron refined 6.1 %). Since a
-   neuron enters and leaves the blend with a weight of zero, the goal moves continuously with
+2. **The natural goal.** The expected posture for the target (:mod:`.expected`: a
+   density-weighted local-linear regression over the neurons whose end effectors lie near it,
+   with the orientation and hint in its weights when given), the same estimate a stateless
+   answer starts from. It estimates the posture a target comes from better than any one neuron
+   does (on the CMU leg's held-out clip, each frame alone and refined, it puts the inner joints
+   4.8 % of the limb from the capture's, the nearest neuron refined 6.2 %), and since a neuron
+   enters and leaves its neighbourhood with a weight of zero, the goal moves continuously with
    the target instead of jumping between neurons. The previous answer plays no part in the
    goal: a goal held near it would hold on to a family of postures after the family stops
-   fitting the motion; continuity is step 3's job. For a plain target the cost is the
-   end-effector distance alone, so the neurons come from the solver's KD-tree (a few leaves)
-   rather than from a scan of the whole map's costs (about 3 µs less a frame on a map of 1,043).
+   fitting the motion; continuity is step 3's job.
 3. **A rate-limited step toward it.** From the previous answer, every joint turns a share
    ``PULL`` of the way to the goal (along the shortest rotation), but by no more than its rate
    cap: the training motion's 99th-percentile rotation angle per frame
@@ -64,9 +60,11 @@ prefers goals with the knee or elbow toward it and step 4 keeps it there.
 A track holds no state here: the caller (or the service's WebSocket track) passes the previous
 answer's channel values with each frame, in any encoding; the answer's channels are the
 encoding nearest them (:func:`~.posture.to_channels`), so a track never jumps by a turn or
-switches branch. The whole frame is one compiled call (:func:`_track`): at
-tens of frames per second per limb and per client, the Python glue between the steps would
-cost more than the steps.
+switches branch. The whole frame is one compiled call (:func:`_track`) on the solver's two
+buffers (:attr:`~.solver.Solver.flat`): at tens of frames per second per limb and per client, the
+Python glue between the steps, or the dispatch of thirty arrays, would cost more than the steps.
+What a frame asks (tolerance, orientation, hint) travels in one array whose entries the
+``ASK_*`` constants name.
 """
 from __future__ import annotations
 
@@ -75,16 +73,18 @@ from typing import TYPE_CHECKING, NamedTuple
 import numba
 import numpy as np
 
+from . import flat as fx
 from .costs import goal_costs
+from .expected import estimate_by_cost, estimate_near
 from .kinematics import _frame_quaternion, distance, forward, joint_quaternions_into, set1, set2
 from .limits import ARC, SWING_TWIST, boundary_normals, hinge_pressed, on_boundary, project
-from .nearest import k_nearest_in
-from .posture import blend, from_channels, step_toward, to_channels, toward
+from .posture import from_channels, step_toward, to_channels, toward
 from .refine import HALVINGS, HINT_SCALE, ORIENTATION_SCALE, _ORIENTATION_TOLERANCE, _dls_scratch, _refine, \
     refine_dls_in
 
 if TYPE_CHECKING:  # the solver imports this module
-    from .solver import Goal, Solver
+    from .goal import Goal
+    from .solver import Solver
 
 TELEPORT = 0.4  # limb lengths between the previous end effector and the target
 PULL = 0.25  # share of the way to the natural goal taken per frame, before the rate cap
@@ -92,7 +92,6 @@ INNER_TRAVEL = 1.2  # an inner joint may travel this many times the target's tra
 REROUTE = 2.0  # ... and a frame counts as a re-route only when it asks for this many times more
 UNPIN = 0.2  # share of the way to its region's middle a joint stuck on a bound is moved when walled off
 RATE_FLOOR = 1.0  # the rate caps never fall below this many training frames' worth
-BLEND = 32  # neurons of least cost blended into the natural goal
 UNREACHED_SLACK = 0.001  # limb lengths: out of reach, the search from the previous answer wins within this
 STALL = 1e-6  # a refinement ends after three steps in a row that each gain less than this share of its cost
 WAY_OUT = (0.125, 0.25, 0.5)  # shares of the way to the natural goal tried when a region walls a frame off
@@ -112,6 +111,24 @@ class TrackStep(NamedTuple):
     iterations: int
 
 
+# What a frame asks, packed in one array (``asked``): a compiled call's cost grows with its
+# argument count. Named by these offsets.
+ASK_ORIENTATION_WEIGHT = 0  # the orientation's weight, 0 for none
+ASK_ORIENTATION_PULL = 1  # its weight in the damped steps' residual
+ASK_HINT_WEIGHT = 2
+ASK_HINT_PULL = 3
+ASK_TOLERANCE = 4
+ASK_MAX_ITERATIONS = 5
+ASK_ORIENTATION = 6  # 4 numbers: the wanted end-effector orientation, w x y z
+ASK_FRAME = 10  # 9 numbers: the same as a 3×3 matrix, row by row
+ASK_HINT = 19  # 3 numbers
+ASK_SIZE = 22
+
+# The fixed constants of the steps above, one array read as a constant by the compiled frame.
+(FIX_TELEPORT, FIX_PULL, FIX_INNER_TRAVEL, FIX_REROUTE, FIX_UNPIN, FIX_ORIENT_TOLERANCE, FIX_RATE_FLOOR, FIX_STALL,
+ FIX_UNREACHED_SLACK) = range(9)
+_FIXED = np.array([TELEPORT, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE, RATE_FLOOR, STALL,
+                   UNREACHED_SLACK])
 _WAY_OUT = np.array(WAY_OUT)
 
 
@@ -120,30 +137,30 @@ def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal:
     """One tracked frame (see the module notes) from the previous answer's channel values
     ``previous``; None when the target jumped (re-seed). ValueError when ``previous`` holds a
     NaN or an infinity."""
-    static = solver.__dict__.get("_track_static") or _static(solver)
     limb = solver.limb
     oriented = goal.quaternion is not None and goal.orientation_weight > 0.0
     hinted = goal.hint is not None and goal.hint_weight > 0.0 and limb.n_joints >= 2
-    # What this frame asks, in one array: a compiled call's cost grows with its argument count.
     if oriented or hinted:
-        asked = np.array([
-            goal.orientation_weight if oriented else 0.0,
-            (ORIENTATION_SCALE * goal.orientation_weight) ** 2 if oriented else 0.0,
-            goal.hint_weight if hinted else 0.0,
-            (HINT_SCALE * goal.hint_weight) ** 2 if hinted else 0.0,
-            float(tolerance), float(max_iterations),
-            *(goal.quaternion.tolist() if oriented else _ZERO4),
-            *(goal.frame.ravel().tolist() if oriented else _EYE_LIST),
-            *(goal.hint.tolist() if hinted else _ZERO3),
-        ])
+        asked = np.zeros(ASK_SIZE)
+        asked[ASK_TOLERANCE], asked[ASK_MAX_ITERATIONS] = tolerance, max_iterations
+        asked[ASK_FRAME:ASK_FRAME + 9] = _EYE_LIST
+        if oriented:
+            asked[ASK_ORIENTATION_WEIGHT] = goal.orientation_weight
+            asked[ASK_ORIENTATION_PULL] = (ORIENTATION_SCALE * goal.orientation_weight) ** 2
+            asked[ASK_ORIENTATION:ASK_ORIENTATION + 4] = goal.quaternion
+            asked[ASK_FRAME:ASK_FRAME + 9] = goal.frame.ravel()
+        if hinted:
+            asked[ASK_HINT_WEIGHT] = goal.hint_weight
+            asked[ASK_HINT_PULL] = (HINT_SCALE * goal.hint_weight) ** 2
+            asked[ASK_HINT:ASK_HINT + 3] = goal.hint
     else:  # the frame-rate case: only the limits change
         asked = _PLAIN_ASKED.copy()
-        asked[4], asked[5] = tolerance, max_iterations
+        asked[ASK_TOLERANCE], asked[ASK_MAX_ITERATIONS] = tolerance, max_iterations
     n = limb.n_joints
     dofs, coords, positions = np.empty(limb.dof), np.empty(solver.space.size), np.empty((n + 1, 3))
     quaternions, orientation = np.empty((n, 4)), np.empty(4)
-    neuron, iterations, status, error = _track(*static, asked, target, previous, dofs, coords, positions,
-                                               quaternions, orientation)
+    neuron, iterations, status, error = _track(solver.flat.floats, solver.flat.ints, asked, target, previous, dofs,
+                                               coords, positions, quaternions, orientation)
     if status == 1:
         return None
     if status == 2:
@@ -151,26 +168,13 @@ def track_step(solver: "Solver", target: np.ndarray, previous: np.ndarray, goal:
     return TrackStep(dofs, coords, positions, quaternions, orientation, float(error), int(neuron), int(iterations))
 
 
-_ZERO3, _ZERO4 = [0.0] * 3, [0.0] * 4
 _EYE_LIST = np.eye(3).ravel().tolist()
-_PLAIN_ASKED = np.array([0.0] * 6 + _ZERO4 + _EYE_LIST + _ZERO3)
-
-
-def _static(solver: "Solver") -> tuple:
-    """The arrays and constants every frame of this solver's tracks passes (kept on the solver)."""
-    kin, rates = solver.kinematics, solver.model.motion_rates
-    fixed = np.array([*solver._cost_scales, rates.end_effector_step, rates.inner_step, solver.limb.limb_length,
-                      TELEPORT, PULL, INNER_TRAVEL, REROUTE, UNPIN, _ORIENTATION_TOLERANCE, RATE_FLOOR, BLEND,
-                      STALL, UNREACHED_SLACK])
-    static = (kin.arrays, *solver._scan_args, solver._weights, (*solver._index.arrays, solver._index.order),
-              np.ascontiguousarray(rates.joint_step, dtype=np.float64), fixed, _WAY_OUT, kin.limits.centers)
-    solver.__dict__["_track_static"] = static
-    return static
+_PLAIN_ASKED = np.zeros(ASK_SIZE)
+_PLAIN_ASKED[ASK_FRAME:ASK_FRAME + 9] = _EYE_LIST
 
 
 @numba.njit(cache=True, nogil=True)
-def _track(kin, ee, orientations, inner, weights, tree, joint_step, fixed, way_out, centers, asked, target,
-           previous, out_dofs, out_coords, out_positions, out_quaternions, out_orientation):
+def _track(fl, it, asked, target, previous, out_dofs, out_coords, out_positions, out_quaternions, out_orientation):
     """One tracked frame, assembled: ``(neuron, iterations, status, error)``, status 0 with the
     answer in the ``out_`` arrays, 1 for a jump (re-seed), 2 for a non-finite ``previous``.
     The channels, joint quaternions and end-effector orientation are computed here too: one
@@ -178,10 +182,9 @@ def _track(kin, ee, orientations, inner, weights, tree, joint_step, fixed, way_o
     for c in range(previous.shape[0]):
         if not np.isfinite(previous[c]):
             return -1, 0, 2, np.nan
+    kin = fx.kinematics(fl, it)
     frame = np.empty((3, 3))
-    neuron, iterations, status = _track_frame(kin, ee, orientations, inner, weights, tree, joint_step, fixed,
-                                              way_out, centers, asked, target, previous, out_coords, out_positions,
-                                              frame)
+    neuron, iterations, status = _track_frame(fl, it, kin, asked, target, previous, out_coords, out_positions, frame)
     if status != 0:
         return neuron, iterations, status, np.nan
     joint_quaternions_into(kin, out_coords, out_quaternions)
@@ -191,25 +194,45 @@ def _track(kin, ee, orientations, inner, weights, tree, joint_step, fixed, way_o
 
 
 @numba.njit(cache=True, nogil=True)
-def _track_frame(kin, ee, orientations, inner, weights, tree, joint_step, fixed, way_out, centers, asked, target,
-                 previous, out_q, out_positions, out_frame):
+def _natural_goal(fl, it, kin, asked, target, out):
+    """Step 2: the expected posture for the target (and its orientation and hint) into ``out``,
+    inside the regions; returns the neuron of largest weight."""
+    w_o, w_h = asked[ASK_ORIENTATION_WEIGHT], asked[ASK_HINT_WEIGHT]
+    ee, weights, density = fx.f2(fl, it, fx.F_END_EFFECTORS), fx.f2(fl, it, fx.F_WEIGHTS), fx.f1(fl, it, fx.F_DENSITY)
+    k, ridge = int(fx.scalar(fl, it, fx.S_NEIGHBOURS)), fx.scalar(fl, it, fx.S_RIDGE)
+    if w_o > 0.0 or w_h > 0.0:
+        costs = goal_costs(ee, fx.f2(fl, it, fx.F_ORIENTATIONS), fx.f2(fl, it, fx.F_INNER), target,
+                           asked[ASK_ORIENTATION:ASK_ORIENTATION + 4], w_o, asked[ASK_HINT:ASK_HINT + 3], w_h,
+                           fx.scalar(fl, it, fx.S_POSITION_SCALE), fx.scalar(fl, it, fx.S_ORIENTATION_SCALE),
+                           fx.scalar(fl, it, fx.S_HINT_SCALE))
+        neuron = estimate_by_cost(costs, ee, weights, density, k, ridge, kin[2], kin[3], target, out)
+    else:  # the cost is the end-effector distance alone: the tree finds the neighbours without a scan
+        neuron = estimate_near(fx.tree(fl, it), ee, weights, density, k, ridge, kin[2], kin[3], target, out)
+    project(out, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
+    return neuron
+
+
+@numba.njit(cache=True, nogil=True)
+def _track_frame(fl, it, kin, asked, target, previous, out_q, out_positions, out_frame):
     """Steps 1 to 6 of the module notes; returns ``(neuron, iterations, status)``, status 1 for
     a jump (re-seed), else 0, the answer in the ``out_`` arrays."""
     kinds, cstart, chstart, axes, lkinds, lstart, ldata = kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9]
-    position_scale, orientation_scale, hint_scale = fixed[0], fixed[1], fixed[2]
-    ee_step, inner_step, length = fixed[3], fixed[4], fixed[5]
-    teleport, pull, inner_travel, reroute, unpin = fixed[6], fixed[7], fixed[8], fixed[9], fixed[10]
-    orient_tolerance, rate_floor, blend_count, stall = fixed[11], fixed[12], int(fixed[13]), fixed[14]
-    unreached_slack = fixed[15]
-    w_o, dls_weight, w_h, hint_pull, tolerance = asked[0], asked[1], asked[2], asked[3], asked[4]
-    max_iterations = int(asked[5])
-    goal_q, goal_frame, hint = np.empty(4), np.empty((3, 3)), np.empty(3)
-    for i in range(4):
-        goal_q[i] = asked[6 + i]
+    fixed, way_out = _FIXED, _WAY_OUT
+    weights, joint_step, centers = fx.f2(fl, it, fx.F_WEIGHTS), fx.f1(fl, it, fx.F_JOINT_STEP), \
+        fx.f1(fl, it, fx.F_CENTERS)
+    ee_step, inner_step = fx.scalar(fl, it, fx.S_END_EFFECTOR_STEP), fx.scalar(fl, it, fx.S_INNER_STEP)
+    length = fx.scalar(fl, it, fx.S_LIMB_LENGTH)
+    teleport, pull, inner_travel = fixed[FIX_TELEPORT], fixed[FIX_PULL], fixed[FIX_INNER_TRAVEL]
+    reroute, unpin, orient_tolerance = fixed[FIX_REROUTE], fixed[FIX_UNPIN], fixed[FIX_ORIENT_TOLERANCE]
+    rate_floor, stall, unreached_slack = fixed[FIX_RATE_FLOOR], fixed[FIX_STALL], fixed[FIX_UNREACHED_SLACK]
+    w_o, dls_weight = asked[ASK_ORIENTATION_WEIGHT], asked[ASK_ORIENTATION_PULL]
+    w_h, hint_pull = asked[ASK_HINT_WEIGHT], asked[ASK_HINT_PULL]
+    tolerance, max_iterations = asked[ASK_TOLERANCE], int(asked[ASK_MAX_ITERATIONS])
+    goal_frame, hint = np.empty((3, 3)), np.empty(3)
     for i in range(9):
-        goal_frame[i // 3, i % 3] = asked[10 + i]
+        goal_frame[i // 3, i % 3] = asked[ASK_FRAME + i]
     for i in range(3):
-        hint[i] = asked[19 + i]
+        hint[i] = asked[ASK_HINT + i]
     n = kin[0].shape[0]
     size = cstart[-1]
     last = np.empty(size)
@@ -229,13 +252,7 @@ def _track_frame(kin, ee, orientations, inner, weights, tree, joint_step, fixed,
 
     # step 2: the natural goal
     natural = np.empty(size)
-    if w_o > 0.0 or w_h > 0.0:
-        costs = goal_costs(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale,
-                           orientation_scale, hint_scale)
-        neuron = _blend(costs, weights, blend_count, kinds, cstart, natural)
-    else:  # the cost is the end-effector distance alone: the tree finds the least without a scan
-        neuron = _blend_nearest(tree, target, weights, blend_count, kinds, cstart, natural)
-    project(natural, kinds, cstart, chstart, axes, lkinds, lstart, ldata)
+    neuron = _natural_goal(fl, it, kin, asked, target, natural)
     used = 0
     # step 3: a rate-limited step toward it
     scale = max(rate_floor, travel / ee_step)
@@ -337,58 +354,6 @@ def _unpin(q, centers, share, kin, out):
         if pressed:
             for c in range(cstart[j], cstart[j + 1]):
                 out[c] = moved[c]
-
-
-@numba.njit(cache=True, nogil=True)
-def _blend(costs, weights, k, kinds, cstart, out):
-    """The blend of the ``k`` neurons of least cost into ``out`` (see :func:`_weighted_blend`);
-    returns the least-cost neuron."""
-    n = costs.shape[0]
-    k = min(k, n - 1)
-    best = np.empty(k + 1, dtype=np.int64)
-    count = 0
-    for i in range(n):  # the k+1 least, kept sorted by insertion
-        c = costs[i]
-        if count == k + 1 and c >= costs[best[k]]:
-            continue
-        j = min(count, k)
-        while j > 0 and costs[best[j - 1]] > c:
-            if j <= k:
-                best[j] = best[j - 1]
-            j -= 1
-        best[j] = i
-        count = min(count + 1, k + 1)
-    _weighted_blend(best, costs[best], weights, kinds, cstart, out)
-    return best[0]
-
-
-@numba.njit(cache=True, nogil=True)
-def _blend_nearest(tree, target, weights, k, kinds, cstart, out):
-    """:func:`_blend` where the cost is the squared end-effector distance alone (its scale
-    cancels in the weights): the ``k + 1`` nearest come from the KD-tree, a few leaves rather
-    than the whole map."""
-    points, dim, split, left, right, start, end, order = tree
-    k = min(k, points.shape[0] - 1)
-    d2 = np.empty(k + 1)
-    found = np.empty(k + 1, dtype=np.int64)
-    k_nearest_in(points, dim, split, left, right, start, end, target, d2, found)
-    neurons = order[found]
-    _weighted_blend(neurons, d2, weights, kinds, cstart, out)
-    return neurons[0]
-
-
-@numba.njit(cache=True, nogil=True)
-def _weighted_blend(neurons, costs, weights, kinds, cstart, out):
-    """``out`` ← the rotation mean of the first ``k`` of ``neurons`` (``k + 1`` of them, by
-    increasing ``costs``), each weighted by ``(1 - cost / cost of the (k+1)-th)²``: a neuron
-    enters and leaves the blend with a weight of zero, so the blend moves continuously with the
-    target."""
-    k = max(neurons.shape[0] - 1, 1)
-    edge = max(costs[neurons.shape[0] - 1], 1e-300)
-    w = np.empty(k)
-    for a in range(k):
-        w[a] = (1.0 - costs[a] / edge) ** 2 if neurons.shape[0] > 1 else 1.0
-    blend(weights, neurons[:k], w, kinds, cstart, out)
 
 
 @numba.njit(cache=True, nogil=True)
