@@ -1,6 +1,6 @@
 """The combined cost of a posture-map neuron for a target with an orientation and a hint (see
 :mod:`.solver`'s notes): one compiled scan over the whole map, used by
-the solver's lookups and by tracking.
+the solver's estimates, its candidates and tracking.
 """
 from __future__ import annotations
 
@@ -17,26 +17,74 @@ def goal_costs(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position
     angle."""
     out = np.empty(ee.shape[0])
     _scan(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale, hint_scale,
-          out, False)
+          out, np.empty(0, dtype=np.int64))
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def least_cost(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale,
-               hint_scale):
-    """The neuron of least :func:`goal_costs` (the first of equals), without computing every
-    cost whole: the terms are never negative, so a neuron is dropped as soon as its partial sum
-    reaches the best so far. For most of the map the end-effector distance alone rules it out."""
-    return _scan(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale,
-                 hint_scale, np.empty(0), True)
+def least_costs(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale,
+                hint_scale, rows, costs):
+    """The ``m = rows.shape[0]`` neurons of least :func:`goal_costs` into ``rows`` and their
+    costs into ``costs``, least first; returns how many (fewer on a smaller map). Every cost is
+    computed (a scan the compiler vectorises; pruning against the m-th least so far, as a
+    search for the single least can, gains little, since that cost admits most of the
+    neighbourhood), then the m least are kept in a max-heap and sorted."""
+    every = goal_costs(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale,
+                       hint_scale)
+    return smallest(every, rows, costs)
+
+
+@numba.njit(cache=True, nogil=True)
+def smallest(values, rows, out):
+    """The ``m = rows.shape[0]`` least ``values`` (indices into ``rows``, values into ``out``),
+    least first, equal values in index order; returns ``min(m, len(values))``."""
+    n, m = values.shape[0], min(rows.shape[0], values.shape[0])
+    count = 0
+    for i in range(n):  # a max-heap of the m least so far, keyed (value, index)
+        v = values[i]
+        if count < m:
+            j = count
+            count += 1
+            while j > 0:
+                p = (j - 1) >> 1
+                if out[p] > v or (out[p] == v and rows[p] > i):
+                    break
+                out[j], rows[j] = out[p], rows[p]
+                j = p
+            out[j], rows[j] = v, i
+        elif v < out[0]:
+            _sift_down(out, rows, m, v, i)
+    for e in range(count - 1, 0, -1):  # heap sort: the largest to the end
+        v, i = out[e], rows[e]
+        out[e], rows[e] = out[0], rows[0]
+        _sift_down(out, rows, e, v, i)
+    return count
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sift_down(out, rows, size, v, i):
+    """Put (v, i) at the root of the max-heap ``out[:size]`` and sift it down."""
+    j = 0
+    while True:
+        c = 2 * j + 1
+        if c >= size:
+            break
+        if c + 1 < size and (out[c + 1] > out[c] or (out[c + 1] == out[c] and rows[c + 1] > rows[c])):
+            c += 1
+        if out[c] < v or (out[c] == v and rows[c] < i):
+            break
+        out[j], rows[j] = out[c], rows[c]
+        j = c
+    out[j], rows[j] = v, i
 
 
 @numba.njit(cache=True, nogil=True)
 def _scan(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scale, orientation_scale, hint_scale,
-          out, prune):
-    """Every neuron's cost into ``out``; or with ``prune``, only the least one's index (each
-    neuron's sum is cut short once it reaches the best so far). One loop body for both, written
-    inline: a compiled call per neuron would cost more than the neuron's arithmetic."""
+          out, keep):
+    """Every neuron's cost into ``out``; or with ``keep`` not empty, the ``keep.shape[0]`` least
+    into ``keep`` (neurons) and ``out`` (their costs), sorted, returning their count. One loop
+    body for both, written inline: a compiled call per neuron would cost more than the neuron's
+    arithmetic."""
     n = ee.shape[0]
     # The hint is judged about the axis from the first joint (the origin) to the target.
     axis_norm = np.sqrt(target[0] ** 2 + target[1] ** 2 + target[2] ** 2)
@@ -46,7 +94,9 @@ def _scan(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scal
     h_norm = np.sqrt(h[0] ** 2 + h[1] ** 2 + h[2] ** 2)
     use_hint = use_hint and h_norm > 1e-12
     hint_distance2 = max(hint[0] ** 2 + hint[1] ** 2 + hint[2] ** 2, 1e-300)
-    best, bound = 0, np.inf
+    m = keep.shape[0]
+    prune = m > 0
+    count, bound = 0, np.inf
     for i in range(n):
         d2 = (ee[i, 0] - target[0]) ** 2 + (ee[i, 1] - target[1]) ** 2 + (ee[i, 2] - target[2]) ** 2
         cost = d2 / (position_scale * position_scale)
@@ -72,9 +122,17 @@ def _scan(ee, orientations, inner, target, goal_q, w_o, hint, w_h, position_scal
             r2 = ((inner[i, 0] - hint[0]) ** 2 + (inner[i, 1] - hint[1]) ** 2
                   + (inner[i, 2] - hint[2]) ** 2) / hint_distance2
             cost += w_h * r2 / (HINT_DISTANCE_SCALE * HINT_DISTANCE_SCALE)
-        if prune:
-            if cost < bound:
-                best, bound = i, cost
-        else:
+        if not prune:
             out[i] = cost
-    return best
+            continue
+        if cost >= bound:
+            continue
+        j = min(count, m - 1)  # insertion into the sorted m least
+        while j > 0 and out[j - 1] > cost:
+            out[j], keep[j] = out[j - 1], keep[j - 1]
+            j -= 1
+        out[j], keep[j] = cost, i
+        count = min(count + 1, m)
+        if count == m:
+            bound = out[m - 1]
+    return count

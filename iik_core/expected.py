@@ -38,6 +38,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from . import flat as fx
+from .costs import least_costs
+from .limits import project
 from .nearest import k_nearest_in
 from .posture import BALL, blend, nearest_row, qmul, qnormalise, wrap180
 
@@ -82,31 +85,6 @@ def nearest_neighbours(tree, target, k, rows, u):
         rows[i] = order[found[i]]
         u[i] = d2[i] / h2
     return m, np.sqrt(h2)
-
-
-@numba.njit(cache=True, nogil=True)
-def least_cost_neighbours(costs, k, rows, u):
-    """:func:`nearest_neighbours` by a combined cost (:func:`~.costs.goal_costs`, which is a
-    squared, scaled distance): the ``k + 1`` least, ``u = cost / (k+1)-th cost``. Returns the
-    count."""
-    n = costs.shape[0]
-    m = min(k + 1, n)
-    count = 0
-    for i in range(n):  # the m least, kept sorted by insertion
-        c = costs[i]
-        if count == m and c >= costs[rows[m - 1]]:
-            continue
-        j = min(count, m - 1)
-        while j > 0 and costs[rows[j - 1]] > c:
-            if j < m:
-                rows[j] = rows[j - 1]
-            j -= 1
-        rows[j] = i
-        count = min(count + 1, m)
-    edge = max(costs[rows[m - 1]], _TINY)
-    for i in range(m):
-        u[i] = costs[rows[i]] / edge
-    return m
 
 
 @numba.njit(cache=True, nogil=True)
@@ -242,7 +220,7 @@ def _first_row_of_solution(gram, rhs, dims):
     return out
 
 
-# --- whole answers ------------------------------------------------------------------------------
+# --- whole estimates ---------------------------------------------------------------------------
 
 @numba.njit(cache=True, nogil=True)
 def estimate_near(tree, ee, weights, density, k, ridge, kinds, cstart, target, out):
@@ -254,14 +232,45 @@ def estimate_near(tree, ee, weights, density, k, ridge, kinds, cstart, target, o
 
 
 @numba.njit(cache=True, nogil=True)
-def estimate_by_cost(costs, ee, weights, density, k, ridge, kinds, cstart, target, out):
-    """The expected posture for a target with an orientation or hint into ``out``: neighbours and
-    kernel by the combined cost ``costs`` (one per neuron), the affine term over end-effector
-    offsets scaled by the farthest neighbour's; returns the neuron of largest weight."""
-    rows, u = np.empty(k + 1, dtype=np.int64), np.empty(k + 1)
-    m = least_cost_neighbours(costs, k, rows, u)
+def estimate_by_cost(rows, costs, m, ee, weights, density, ridge, kinds, cstart, target, out):
+    """The expected posture for a target with an orientation or hint into ``out``, from its
+    ``m`` neighbours of least combined cost (:func:`~.costs.least_costs`: ``rows[:m]``, their
+    ``costs``, least first): the kernel argument is the cost over the last one's, the affine
+    term's offsets are scaled by the farthest neighbour's end-effector distance. Returns the
+    neuron of largest weight."""
+    u = np.empty(m)
+    edge = max(costs[m - 1], _TINY)
     h2 = 0.0
     for i in range(m):
+        u[i] = costs[i] / edge
         r = rows[i]
         h2 = max(h2, (ee[r, 0] - target[0]) ** 2 + (ee[r, 1] - target[1]) ** 2 + (ee[r, 2] - target[2]) ** 2)
     return expected_posture(weights, density, ee, rows, u, m, target, np.sqrt(h2), ridge, kinds, cstart, out)
+
+
+@numba.njit(cache=True, nogil=True)
+def estimate(fl, it, kin, target, out):
+    """The expected posture of a plain target from a solver's buffers (:mod:`.flat`; ``kin``
+    their kinematics), projected into the joint regions, into ``out``; returns the neuron of
+    largest weight."""
+    neuron = estimate_near(fx.tree(fl, it), fx.f2(fl, it, fx.F_END_EFFECTORS), fx.f2(fl, it, fx.F_WEIGHTS),
+                           fx.f1(fl, it, fx.F_DENSITY), int(fx.scalar(fl, it, fx.S_NEIGHBOURS)),
+                           fx.scalar(fl, it, fx.S_RIDGE), kin[2], kin[3], target, out)
+    project(out, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
+    return neuron
+
+
+@numba.njit(cache=True, nogil=True)
+def estimate_for_goal(fl, it, kin, target, goal_q, w_o, hint, w_h, out):
+    """:func:`estimate` for a target with an orientation (``goal_q``, weight ``w_o``) and/or a
+    hint (weight ``w_h``): the neighbours and kernel of the combined cost (:mod:`.costs`)."""
+    k = int(fx.scalar(fl, it, fx.S_NEIGHBOURS))
+    rows, costs = np.empty(k + 1, dtype=np.int64), np.empty(k + 1)
+    ee = fx.f2(fl, it, fx.F_END_EFFECTORS)
+    m = least_costs(ee, fx.f2(fl, it, fx.F_ORIENTATIONS), fx.f2(fl, it, fx.F_INNER), target, goal_q, w_o, hint, w_h,
+                    fx.scalar(fl, it, fx.S_POSITION_SCALE), fx.scalar(fl, it, fx.S_ORIENTATION_SCALE),
+                    fx.scalar(fl, it, fx.S_HINT_SCALE), rows, costs)
+    neuron = estimate_by_cost(rows, costs, m, ee, fx.f2(fl, it, fx.F_WEIGHTS), fx.f1(fl, it, fx.F_DENSITY),
+                              fx.scalar(fl, it, fx.S_RIDGE), kin[2], kin[3], target, out)
+    project(out, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
+    return neuron

@@ -9,8 +9,8 @@
   kernel of its distance (:mod:`.expected`); by decreasing weight, a neuron joins the first mode
   whose seed lies within ``separation`` degrees of it (the posture distance of :mod:`.posture`;
   default twice the map radius, i.e. the two postures' radius-R cells do not touch), else it
-  seeds a new one. Each mode answers with the expected posture of its own members, and the
-  modes come best first by their summed weight: knee-in and knee-out postures differ by tens of
+  seeds a new one. Each mode answers with the expected posture of its own members (``neuron``:
+  the mode's seed), and the modes come best first by their summed weight: knee-in and knee-out postures differ by tens of
   degrees at the hip and come out as separate candidates, the commoner first.
 * **refine**: limited CCD (see :mod:`.refine`) from a given posture, in any channel encoding.
 
@@ -47,7 +47,7 @@ import numba
 
 from . import flat as fx
 from .costs import goal_costs
-from .expected import NEIGHBOURS, RIDGE, estimate_by_cost, estimate_near, expected_posture
+from .expected import NEIGHBOURS, RIDGE, estimate, estimate_for_goal, expected_posture
 from .flat import Flat
 from .goal import NO_GOAL, Goal, orientation_error, vector3
 from .kinematics import Kinematics, _frame_quaternion, forward, joint_quaternions_into, set1
@@ -177,11 +177,7 @@ class Solver:
         regions, and the neuron of largest weight in it (see :mod:`.expected`)."""
         target = vector3(target)
         out = np.empty(self.space.size)
-        fl, it = self.flat.floats, self.flat.ints
-        if goal.plain:
-            neuron = _estimate(fl, it, target, out)
-        else:
-            neuron = _estimate_by_cost(fl, it, self.costs(target, goal), target, out)
+        neuron = _expected(self.flat.floats, self.flat.ints, target, *self._goal_args(goal), out)
         return out, int(neuron)
 
     # --- solve -------------------------------------------------------------------------
@@ -190,25 +186,32 @@ class Solver:
         *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0, previous=None,
     ) -> Solution:
         target = vector3(target)
-        goal = NO_GOAL if orientation is None and hint is None else \
-            Goal.of(orientation, orientation_weight, hint, hint_weight)
+        if orientation is None and hint is None:
+            if previous is not None:
+                return self._track(target, previous, NO_GOAL, tolerance, max_iterations)  # it checks previous
+            return self._refined_plain(target, tolerance, max_iterations) if refine else self._plain(target)
+        goal = Goal.of(orientation, orientation_weight, hint, hint_weight)
         if previous is not None:
-            return self._track(target, previous, goal, tolerance, max_iterations)  # it checks previous
+            return self._track(target, previous, goal, tolerance, max_iterations)
         return self._solve(target, goal, refine, tolerance, max_iterations)
 
     def _solve(self, target: np.ndarray, goal: Goal, refine: bool, tolerance, max_iterations) -> Solution:
-        if goal.plain:
-            return self._refined_plain(target, tolerance, max_iterations) if refine else self._plain(target)
-        start, neuron = self.expected(target, goal)
+        if goal.plain:  # an orientation or hint of weight 0: asks for nothing, but its error is reported
+            answer = self._refined_plain(target, tolerance, max_iterations) if refine else self._plain(target)
+            answer.orientation_error_deg = orientation_error(goal, answer.orientation)
+            return answer
         if refine:
+            start, neuron = self.expected(target, goal)
             return self._refined(start, target, goal, tolerance, max_iterations, neuron)
-        return self._posed(start, target, goal, neuron)
+        dofs, positions, quaternions, orientation = self._outputs()
+        neuron, error, reachable = _goal_answer(self.flat.floats, self.flat.ints, target, *self._goal_args(goal),
+                                                dofs, positions, quaternions, orientation)
+        return Solution(dofs, positions, quaternions, error, reachable, neuron, False, 0, orientation,
+                        orientation_error(goal, orientation))
 
     def _plain(self, target: np.ndarray) -> Solution:
         """The unrefined answer to a plain target, from one compiled call."""
-        n = self.limb.n_joints
-        dofs, positions = np.empty(self.limb.dof), np.empty((n + 1, 3))
-        quaternions, orientation = np.empty((n, 4)), np.empty(4)
+        dofs, positions, quaternions, orientation = self._outputs()
         neuron, error, reachable = _plain_answer(self.flat.floats, self.flat.ints, target, dofs, positions,
                                                  quaternions, orientation)
         return Solution(dofs, positions, quaternions, error, reachable, neuron, False, 0, orientation, None)
@@ -230,15 +233,16 @@ class Solver:
 
     def _posed(self, coords: np.ndarray, target: np.ndarray, goal: Goal, neuron: int) -> Solution:
         """An unrefined answer from a posture's coordinates."""
+        dofs, positions, quaternions, orientation = self._outputs()
+        error, reachable = _posed_answer(self.flat.floats, self.flat.ints, coords, target, dofs, positions,
+                                         quaternions, orientation)
+        return Solution(dofs, positions, quaternions, error, reachable, neuron, False, 0, orientation,
+                        orientation_error(goal, orientation))
+
+    def _outputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Fresh arrays for one answer: channels, positions, joint quaternions, orientation."""
         n = self.limb.n_joints
-        positions, parents, frame = np.empty((n + 1, 3)), np.empty((n, 3, 3)), np.empty((3, 3))
-        forward(self.kinematics.arrays, coords, positions, parents, frame)
-        quaternions = np.empty((n, 4))
-        joint_quaternions_into(self.kinematics.arrays, coords, quaternions)
-        orientation = _frame_quaternion(frame)
-        error = float(np.linalg.norm(positions[-1] - target))
-        return Solution(self.channels_of(coords), positions, quaternions, error, self.reachable(target), neuron,
-                        False, 0, orientation, orientation_error(goal, orientation))
+        return np.empty(self.limb.dof), np.empty((n + 1, 3)), np.empty((n, 4)), np.empty(4)
 
     def reachable(self, target: np.ndarray) -> bool:
         """Whether the target lies in the limb's reach grid (:mod:`.workspace`)."""
@@ -257,12 +261,16 @@ class Solver:
         distances, neurons = self._index.query_batch(targets)
         return neurons, np.asarray(distances, dtype=np.float64), self.model.workspace.contains(targets)
 
-    def _cost_args(self, target: np.ndarray, goal: Goal) -> tuple:
+    def _goal_args(self, goal: Goal) -> tuple:
+        """``(goal_q, w_o, hint, w_h)`` as the kernels take them: zero weights for what is not asked."""
         goal_q = _ZERO4 if goal.quaternion is None else goal.quaternion
         hint = _ZERO3 if goal.hint is None else goal.hint
         w_o = 0.0 if goal.quaternion is None else goal.orientation_weight
         w_h = 0.0 if goal.hint is None or self.limb.n_joints < 2 else goal.hint_weight
-        return (self.end_effectors, self.orientations, self.inner, target, goal_q, w_o, hint, w_h, *self.cost_scales)
+        return goal_q, w_o, hint, w_h
+
+    def _cost_args(self, target: np.ndarray, goal: Goal) -> tuple:
+        return (self.end_effectors, self.orientations, self.inner, target, *self._goal_args(goal), *self.cost_scales)
 
     def costs(self, target: np.ndarray, goal: Goal) -> np.ndarray:
         """Every neuron's combined cost for ``target`` and ``goal`` (see the module notes)."""
@@ -380,10 +388,10 @@ class Solver:
         for members in modes:
             rows, weights_u = near[members], np.minimum(u[members], 1.0 - 1e-9)
             coords = np.empty(self.space.size)
-            neuron = expected_posture(self.weights, self.density, self.end_effectors, rows, weights_u, len(rows),
-                                      target, radius, RIDGE, *self.space.layout[:2], coords)
+            expected_posture(self.weights, self.density, self.end_effectors, rows, weights_u, len(rows), target,
+                             radius, RIDGE, *self.space.layout[:2], coords)
             project(coords, *self.space.layout, *self.model.limits.arrays)
-            answers.append(self._posed(coords, target, goal, int(neuron)))
+            answers.append(self._posed(coords, target, goal, int(rows[0])))  # the mode's seed
         return answers
 
     # --- refine ------------------------------------------------------------------------
@@ -464,53 +472,62 @@ def _flat(solver: Solver) -> Flat:
 
 
 @numba.njit(cache=True, nogil=True)
-def _estimate(fl, it, target, out):
-    """The expected posture for a plain target (:mod:`.expected`), projected into the joint
-    regions, into ``out``; returns the neuron of largest weight."""
+def _expected(fl, it, target, goal_q, w_o, hint, w_h, out):
+    """The expected posture (:mod:`.expected`) into ``out``; returns the neuron of largest weight."""
     kin = fx.kinematics(fl, it)
-    neuron = estimate_near(fx.tree(fl, it), fx.f2(fl, it, fx.F_END_EFFECTORS), fx.f2(fl, it, fx.F_WEIGHTS),
-                           fx.f1(fl, it, fx.F_DENSITY), int(fx.scalar(fl, it, fx.S_NEIGHBOURS)),
-                           fx.scalar(fl, it, fx.S_RIDGE), kin[2], kin[3], target, out)
-    project(out, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
-    return neuron
+    if w_o > 0.0 or w_h > 0.0:
+        return estimate_for_goal(fl, it, kin, target, goal_q, w_o, hint, w_h, out)
+    return estimate(fl, it, kin, target, out)
 
 
 @numba.njit(cache=True, nogil=True)
-def _estimate_by_cost(fl, it, costs, target, out):
-    """:func:`_estimate` with the neighbours and kernel of a combined cost per neuron."""
-    kin = fx.kinematics(fl, it)
-    neuron = estimate_by_cost(costs, fx.f2(fl, it, fx.F_END_EFFECTORS), fx.f2(fl, it, fx.F_WEIGHTS),
-                              fx.f1(fl, it, fx.F_DENSITY), int(fx.scalar(fl, it, fx.S_NEIGHBOURS)),
-                              fx.scalar(fl, it, fx.S_RIDGE), kin[2], kin[3], target, out)
-    project(out, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
-    return neuron
-
-
-@numba.njit(cache=True, nogil=True)
-def _pose(fl, it, coords, positions, frame, dofs, quaternions, orientation):
+def _pose(fl, it, kin, coords, positions, frame, dofs, quaternions, orientation):
     """What an answer reports of a posture whose positions and end frame are known: the joint
     quaternions, the end-effector orientation and the channels nearest the reference."""
-    kin = fx.kinematics(fl, it)
     joint_quaternions_into(kin, coords, quaternions)
     set1(orientation, _frame_quaternion(frame))
     to_channels(coords, fx.f1(fl, it, fx.F_REFERENCE), kin[2], kin[3], kin[4], kin[5], dofs)
 
 
 @numba.njit(cache=True, nogil=True)
-def _plain_answer(fl, it, target, dofs, positions, quaternions, orientation):
-    """The unrefined answer to one plain target, assembled: the expected posture inside the
-    regions, its positions, joint quaternions, end-effector orientation and channels (the
-    encoding nearest the reference); returns ``(neuron, error, reachable)``."""
-    kin = fx.kinematics(fl, it)
+def _answer_of(fl, it, kin, coords, target, dofs, positions, quaternions, orientation):
+    """An unrefined answer assembled from a posture's coordinates: its positions, joint
+    quaternions, end-effector orientation and channels (the encoding nearest the reference);
+    returns ``(error, reachable)``."""
     n = kin[2].shape[0]
-    coords = np.empty(fx.f2(fl, it, fx.F_WEIGHTS).shape[1])
-    neuron = _estimate(fl, it, target, coords)
     parents, frame = np.empty((n, 3, 3)), np.empty((3, 3))
     forward(kin, coords, positions, parents, frame)
-    _pose(fl, it, coords, positions, frame, dofs, quaternions, orientation)
+    _pose(fl, it, kin, coords, positions, frame, dofs, quaternions, orientation)
     error = np.sqrt((positions[n, 0] - target[0]) ** 2 + (positions[n, 1] - target[1]) ** 2
                     + (positions[n, 2] - target[2]) ** 2)
-    return neuron, error, fx.in_reach_grid(fl, it, target)
+    return error, fx.in_reach_grid(fl, it, target)
+
+
+@numba.njit(cache=True, nogil=True)
+def _plain_answer(fl, it, target, dofs, positions, quaternions, orientation):
+    """The unrefined answer to one plain target: its expected posture inside the regions,
+    assembled (:func:`_answer_of`); returns ``(neuron, error, reachable)``."""
+    kin = fx.kinematics(fl, it)
+    coords = np.empty(fx.f2(fl, it, fx.F_WEIGHTS).shape[1])
+    neuron = estimate(fl, it, kin, target, coords)
+    error, reachable = _answer_of(fl, it, kin, coords, target, dofs, positions, quaternions, orientation)
+    return neuron, error, reachable
+
+
+@numba.njit(cache=True, nogil=True)
+def _goal_answer(fl, it, target, goal_q, w_o, hint, w_h, dofs, positions, quaternions, orientation):
+    """:func:`_plain_answer` for a target with an orientation or hint."""
+    kin = fx.kinematics(fl, it)
+    coords = np.empty(fx.f2(fl, it, fx.F_WEIGHTS).shape[1])
+    neuron = estimate_for_goal(fl, it, kin, target, goal_q, w_o, hint, w_h, coords)
+    error, reachable = _answer_of(fl, it, kin, coords, target, dofs, positions, quaternions, orientation)
+    return neuron, error, reachable
+
+
+@numba.njit(cache=True, nogil=True)
+def _posed_answer(fl, it, coords, target, dofs, positions, quaternions, orientation):
+    """:func:`_answer_of` from Python."""
+    return _answer_of(fl, it, fx.kinematics(fl, it), coords, target, dofs, positions, quaternions, orientation)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -522,21 +539,21 @@ def _plain_answers(fl, it, targets, dofs, positions, quaternions, orientations, 
 
 
 @numba.njit(cache=True, nogil=True)
-def _refined_answer(fl, it, target, estimate, coords, tolerance, max_iterations, dofs, positions, quaternions,
+def _refined_answer(fl, it, target, from_estimate, coords, tolerance, max_iterations, dofs, positions, quaternions,
                     orientation):
     """A plain target refined by limited CCD (:mod:`.refine`) from ``coords``, or with
     ``estimate`` from its expected posture (written into ``coords``), assembled as
     :func:`_plain_answer`; returns ``(neuron, error, iterations)`` (neuron -1 without
-    ``estimate``)."""
+    ``from_estimate``)."""
     kin = fx.kinematics(fl, it)
-    neuron = _estimate(fl, it, target, coords) if estimate else -1
+    neuron = estimate(fl, it, kin, target, coords) if from_estimate else -1
     scratch = _dls_scratch(kin, 0.0)
     error, iterations = _refine(kin, coords, target, tolerance, max_iterations, HALVINGS, True,
                                 fx.scalar(fl, it, fx.S_LIMB_LENGTH), scratch)
     for j in range(positions.shape[0]):
         for k in range(3):
             positions[j, k] = scratch[0][j, k]
-    _pose(fl, it, coords, positions, scratch[4], dofs, quaternions, orientation)
+    _pose(fl, it, kin, coords, positions, scratch[4], dofs, quaternions, orientation)
     return neuron, error, iterations
 
 

@@ -33,8 +33,8 @@ drifts: nothing pulls it back to the postures people take. A tracked frame does 
 5. **Walled off.** When a region keeps the stepped posture from the target (a straight knee
    stuck on its bound that must fold, say), the frame is solved from starts ever farther along
    the way to the natural goal (``WAY_OUT``) and takes the first that reaches, else the goal
-   itself, else the least-cost neuron refined (where a stateless answer starts): the smallest
-   change that reaches. Where none reaches, the target lies beyond what the regions let the limb
+   itself, else (plain targets) the goal refined by limited CCD, as a stateless answer is: the
+   smallest change that reaches. Where none reaches, the target lies beyond what the regions let the limb
    reach. Then the search from the previous answer itself, without the step toward the goal,
    is kept when it ends within ``UNREACHED_SLACK`` limb lengths as near the target: out of
    reach, that step only drags the limb into another family of the postures nearest the
@@ -74,8 +74,7 @@ import numba
 import numpy as np
 
 from . import flat as fx
-from .costs import goal_costs
-from .expected import estimate_by_cost, estimate_near
+from .expected import estimate, estimate_for_goal
 from .kinematics import _frame_quaternion, distance, forward, joint_quaternions_into, set1, set2
 from .limits import ARC, SWING_TWIST, boundary_normals, hinge_pressed, on_boundary, project
 from .posture import from_channels, step_toward, to_channels, toward
@@ -198,18 +197,10 @@ def _natural_goal(fl, it, kin, asked, target, out):
     """Step 2: the expected posture for the target (and its orientation and hint) into ``out``,
     inside the regions; returns the neuron of largest weight."""
     w_o, w_h = asked[ASK_ORIENTATION_WEIGHT], asked[ASK_HINT_WEIGHT]
-    ee, weights, density = fx.f2(fl, it, fx.F_END_EFFECTORS), fx.f2(fl, it, fx.F_WEIGHTS), fx.f1(fl, it, fx.F_DENSITY)
-    k, ridge = int(fx.scalar(fl, it, fx.S_NEIGHBOURS)), fx.scalar(fl, it, fx.S_RIDGE)
     if w_o > 0.0 or w_h > 0.0:
-        costs = goal_costs(ee, fx.f2(fl, it, fx.F_ORIENTATIONS), fx.f2(fl, it, fx.F_INNER), target,
-                           asked[ASK_ORIENTATION:ASK_ORIENTATION + 4], w_o, asked[ASK_HINT:ASK_HINT + 3], w_h,
-                           fx.scalar(fl, it, fx.S_POSITION_SCALE), fx.scalar(fl, it, fx.S_ORIENTATION_SCALE),
-                           fx.scalar(fl, it, fx.S_HINT_SCALE))
-        neuron = estimate_by_cost(costs, ee, weights, density, k, ridge, kin[2], kin[3], target, out)
-    else:  # the cost is the end-effector distance alone: the tree finds the neighbours without a scan
-        neuron = estimate_near(fx.tree(fl, it), ee, weights, density, k, ridge, kin[2], kin[3], target, out)
-    project(out, kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9])
-    return neuron
+        return estimate_for_goal(fl, it, kin, target, asked[ASK_ORIENTATION:ASK_ORIENTATION + 4], w_o,
+                                 asked[ASK_HINT:ASK_HINT + 3], w_h, out)
+    return estimate(fl, it, kin, target, out)  # the tree finds the neighbours without a scan
 
 
 @numba.njit(cache=True, nogil=True)
@@ -218,8 +209,7 @@ def _track_frame(fl, it, kin, asked, target, previous, out_q, out_positions, out
     a jump (re-seed), else 0, the answer in the ``out_`` arrays."""
     kinds, cstart, chstart, axes, lkinds, lstart, ldata = kin[2], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9]
     fixed, way_out = _FIXED, _WAY_OUT
-    weights, joint_step, centers = fx.f2(fl, it, fx.F_WEIGHTS), fx.f1(fl, it, fx.F_JOINT_STEP), \
-        fx.f1(fl, it, fx.F_CENTERS)
+    joint_step, centers = fx.f1(fl, it, fx.F_JOINT_STEP), fx.f1(fl, it, fx.F_CENTERS)
     ee_step, inner_step = fx.scalar(fl, it, fx.S_END_EFFECTOR_STEP), fx.scalar(fl, it, fx.S_INNER_STEP)
     length = fx.scalar(fl, it, fx.S_LIMB_LENGTH)
     teleport, pull, inner_travel = fixed[FIX_TELEPORT], fixed[FIX_PULL], fixed[FIX_INNER_TRAVEL]
@@ -284,22 +274,22 @@ def _track_frame(fl, it, kin, asked, target, previous, out_q, out_positions, out
         if tried <= tolerance:
             _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
             return neuron, used, 0
-        # the least-cost neuron alone (the blend's first), refined as a stateless answer is
-        set1(trial, weights[neuron])
-        if w_o > 0.0 or w_h > 0.0:
-            tried, more = _onto(goals, trial, free, trial, trial_positions, trial_frame)
-        else:
+        if tried < error:
+            _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
+            error = tried
+        if w_o == 0.0 and w_h == 0.0:  # the natural goal refined as a stateless answer is (limited CCD)
+            set1(trial, natural)
             scratch = goals[10]
             tried, more = _refine(kin, trial, target, tolerance, max_iterations, HALVINGS, True, length, scratch)
             set2(trial_positions, scratch[0])
             set2(trial_frame, scratch[4])
-        used += more
-        if tried <= tolerance:
-            _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
-            return neuron, used, 0
-        if tried < error:  # out of reach: the nearest end found so far
-            _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
-            error = tried
+            used += more
+            if tried <= tolerance:
+                _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
+                return neuron, used, 0
+            if tried < error:  # out of reach: the nearest end found so far
+                _copy_answer(trial, trial_positions, trial_frame, out_q, out_positions, out_frame)
+                error = tried
         # Out of reach: the search from the previous answer itself, kept when it ends as near
         # the target as the nearest other (the pull toward the goal only drags the limb into
         # another family of the postures nearest the target).

@@ -34,17 +34,31 @@ def test_fk_table_holds_every_neurons_positions_and_quaternions(cmu_model, fk_en
                                    atol=1e-9)
 
 
-def test_solve_returns_the_neuron_with_the_nearest_end_effector(cmu_model, cmu_solver, targets, fk_ends):
-    weights = cmu_model.neuron_dofs
+def test_plain_answers_are_expected_postures_inside_the_regions(cmu_model, cmu_solver, targets, fk_ends,
+                                                                inside_limits):
+    """An unrefined answer is the expected posture of the target (tests/test_expected.py checks
+    the estimate itself): inside the joint regions, its end effector where its channels put it,
+    and its neuron among the map's nearest to the target."""
+    space = cmu_model.space
     for target in targets:
-        distances = np.linalg.norm(fk_ends[:, -1] - target, axis=1)
         s = cmu_solver.solve(target)
-        assert s.error == pytest.approx(distances.min(), abs=1e-9)
-        assert distances[s.neuron] <= distances.min() + 1e-9  # ties may pick either
-        np.testing.assert_array_equal(s.dofs, weights[s.neuron])
-        np.testing.assert_allclose(s.positions, fk_ends[s.neuron], atol=1e-9)
+        distances = np.linalg.norm(fk_ends[:, -1] - target, axis=1)
+        assert distances[s.neuron] <= np.sort(distances)[min(32, len(distances) - 1)] + 1e-9
+        expected, neuron = cmu_solver.expected(target)
+        assert neuron == s.neuron and space.distance(space.from_channels(s.dofs), expected) < 1e-6
+        assert inside_limits(cmu_model, s.dofs[None]).all()
+        assert s.error == pytest.approx(np.linalg.norm(s.positions[-1] - target), abs=1e-9)
         assert s.refined is False and s.iterations == 0
         np.testing.assert_array_equal(s.end_effector, s.positions[-1])
+
+
+def test_plain_answers_are_nearer_the_target_than_the_nearest_neuron_on_held_out_motion(cmu_solver, heldout,
+                                                                                         fk_ends):
+    """The local-linear term puts the estimate's end effector nearer the target than a sample of
+    the map would be: the held-out mean error falls below the nearest neuron's."""
+    mine = [cmu_solver.solve(t).error for t in heldout.targets]
+    nearest = [np.min(np.linalg.norm(fk_ends[:, -1] - t, axis=1)) for t in heldout.targets]
+    assert np.mean(mine) < np.mean(nearest)
 
 
 def test_solution_positions_are_the_forward_kinematics_of_its_dofs(cmu_model, cmu_solver, heldout, ref_fk,
@@ -146,7 +160,6 @@ def test_empty_batch(cmu_solver):
 
 
 def test_candidates_are_distinct_sorted_and_start_with_the_solution(cmu_model, cmu_solver, heldout, fk_ends):
-    weights = cmu_model.neuron_dofs
     separation = 2 * cmu_model.posture_map.params.radius
     radius = cmu_model.default_max_distance
     assert radius == pytest.approx(0.05 * cmu_model.limb.limb_length)
@@ -155,18 +168,16 @@ def test_candidates_are_distinct_sorted_and_start_with_the_solution(cmu_model, c
         found = cmu_solver.candidates(target, max_candidates=8)
         assert 1 <= len(found) <= 8
         errors = [c.error for c in found]
-        assert errors == sorted(errors)
-        assert found[0].neuron == cmu_solver.solve(target).neuron
         distances = np.linalg.norm(fk_ends[:, -1] - target, axis=1)
-        for c in found:
-            assert c.error == pytest.approx(distances[c.neuron], abs=1e-9)
-            np.testing.assert_array_equal(c.dofs, weights[c.neuron])
+        for c in found:  # each mode answers with its expected posture; neuron is the mode's seed
+            assert c.error == pytest.approx(np.linalg.norm(c.positions[-1] - target), abs=1e-9)
+            np.testing.assert_allclose(c.positions, cmu_model.limb.forward(c.dofs), atol=1e-9)
             assert c.refined is False
         if len(found) > 1:
             several += 1
-            assert all(c.error <= radius + 1e-9 for c in found)
+            assert all(distances[c.neuron] <= radius + 1e-9 for c in found)
         space = cmu_model.space
-        postures = space.from_channels(np.array([c.dofs for c in found]))
+        postures = cmu_model.posture_map.weights[[c.neuron for c in found]]
         for a in range(len(found)):
             for b in range(a + 1, len(found)):  # distinct as rotations (each joint's angle), whatever the channels
                 assert space.distance(postures[a], postures[b]) > separation
@@ -184,11 +195,13 @@ def test_candidates_limits_and_options(cmu_model, cmu_solver, heldout):
     many = cmu_solver.candidates(target, max_candidates=50, max_distance=0.2 * cmu_model.limb.limb_length,
                                  separation=5.0)
     assert len(many) >= len(cmu_solver.candidates(target, max_candidates=50))
-    assert all(np.linalg.norm(a.dofs - b.dofs) > 5.0 for i, a in enumerate(many) for b in many[i + 1:])
+    seeds = cmu_model.posture_map.weights[[c.neuron for c in many]]
+    assert all(cmu_model.space.distance(a, b) > 5.0 for i, a in enumerate(seeds) for b in seeds[i + 1:])
     # Nothing within max_distance: the single nearest posture is still offered.
     far = [0.0, 5 * cmu_model.limb.limb_length, 0.0]
     lone = cmu_solver.candidates(far, max_candidates=4)
     assert len(lone) == 1 and lone[0].neuron == cmu_solver.solve(far).neuron and lone[0].reachable is False
+    np.testing.assert_array_equal(lone[0].dofs, cmu_solver.solve(far).dofs)
     with pytest.raises(ValueError):
         cmu_solver.candidates(target, max_candidates=0)
 
@@ -267,10 +280,10 @@ def test_model_summary_and_detail(cmu_model):
 
 def test_solver_on_a_second_skeleton(dm_model, dm_solver, ref_fk):
     limb = dm_model.limb
-    ends = ref_fk(limb.offsets, limb.end_offset, limb.axes, dm_model.neuron_dofs)[:, -1]
     rng = np.random.default_rng(4)
     for target in rng.uniform(-0.8, 0.8, (30, 3)):
         s = dm_solver.solve(target)
-        assert s.error == pytest.approx(np.min(np.linalg.norm(ends - target, axis=1)), abs=1e-12)
+        assert s.error == pytest.approx(np.linalg.norm(s.positions[-1] - target), abs=1e-12)
+        np.testing.assert_allclose(s.positions, limb.forward(s.dofs), atol=1e-9)
         assert s.quaternions.shape == (3, 4)
     assert isinstance(Solver(dm_model).solve([0, -0.5, 0]).neuron, int)

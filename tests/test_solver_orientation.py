@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from iik_core.evaluate import load_heldout
+from iik_core.goal import Goal
 from iik_core.model_file import decode_model, encode_model
 from iik_core.kinematics import frame_quaternion
 from iik_core.serialize import solution_to_dict
@@ -90,12 +91,17 @@ def test_orientation_makes_the_answer_more_natural(cmu_solver, cmu_model, clip):
 
 
 def test_lookup_searches_position_and_orientation_together(cmu_solver, cmu_model):
-    """A neuron's own end effector and orientation select that neuron."""
+    """At a neuron's own end effector, asking for its orientation draws the estimate toward it:
+    the neighbours are the neurons of least combined cost, the neuron itself among them, and
+    the answer's orientation is nearer the one asked for than the plain answer's."""
     table = cmu_model.fk_table
     for n in (3, 40, 200):
-        answer = cmu_solver.solve(table.end_effectors[n], orientation=table.orientations[n])
-        assert answer.neuron == n
-        assert answer.orientation_error_deg == pytest.approx(0.0, abs=1e-5)
+        target, wanted = table.end_effectors[n], table.orientations[n]
+        plain, oriented = cmu_solver.solve(target), cmu_solver.solve(target, orientation=wanted)
+        costs = cmu_solver.costs(target, Goal.of(wanted))
+        assert costs[n] == pytest.approx(0.0, abs=1e-9) and costs[oriented.neuron] <= np.sort(costs)[32]
+        assert oriented.orientation_error_deg < angle_deg(plain.orientation, wanted)
+        assert oriented.orientation_error_deg < 5.0
 
 
 def test_position_wins_when_the_orientation_cannot_be_met(cmu_solver, cmu_model, clip, inside_limits):

@@ -196,21 +196,26 @@ def test_tracking_composes_with_orientation(cmu_solver, cmu_model, clip, inside_
     assert inside_limits(cmu_model, np.array([a.dofs for a in answers])).all()
 
 
-def test_the_plain_natural_goal_from_the_tree_equals_the_blend_over_the_whole_map(cmu_solver, clip):
-    # A plain target's blend takes its neurons from the KD-tree; with an orientation or a hint it
-    # scans every neuron's cost. For a plain target both must give the same goal.
-    from iik_core.costs import goal_costs
-    from iik_core.tracking import BLEND, _blend, _blend_nearest, _static
+def test_the_natural_goal_is_the_solvers_expected_posture(cmu_solver, clip):
+    """Step 2's goal is the estimate every stateless answer starts from, with and without an
+    orientation (tests/test_expected.py checks the estimate itself)."""
+    from iik_core import flat as fx
+    from iik_core.goal import Goal
+    from iik_core.tracking import _PLAIN_ASKED, ASK_ORIENTATION, ASK_ORIENTATION_WEIGHT, _natural_goal
 
-    static = _static(cmu_solver)
-    ee, orientations, inner, weights, tree = static[1:6]
-    kinds, cstart = cmu_solver.space.kinds, cmu_solver.space.coord_start
+    fl, it = cmu_solver.flat.floats, cmu_solver.flat.ints
+    kin = fx.kinematics(fl, it)
+    space = cmu_solver.space
     for t in clip.targets[::25]:
-        costs = goal_costs(ee, orientations, inner, t, np.zeros(4), 0.0, np.zeros(3), 0.0, *cmu_solver._cost_scales)
-        scanned, from_tree = np.empty(weights.shape[1]), np.empty(weights.shape[1])
-        assert _blend(costs, weights, BLEND, kinds, cstart, scanned) == \
-            _blend_nearest(tree, t, weights, BLEND, kinds, cstart, from_tree)
-        np.testing.assert_allclose(from_tree, scanned, rtol=1e-9, atol=1e-9)
+        for wanted in (None, cmu_solver.orientations[7]):
+            asked = _PLAIN_ASKED.copy()
+            if wanted is not None:
+                asked[ASK_ORIENTATION_WEIGHT], asked[ASK_ORIENTATION:ASK_ORIENTATION + 4] = 1.0, wanted
+            goal = np.empty(space.size)
+            neuron = _natural_goal(fl, it, kin, asked, t, goal)
+            expected, best = cmu_solver.expected(t, Goal.of(wanted) if wanted is not None else Goal())
+            assert neuron == best
+            np.testing.assert_allclose(goal, expected, rtol=0, atol=1e-12)
 
 
 def test_an_out_of_reach_target_ends_the_search_once_steps_stop_gaining(cmu_solver, cmu_model, inside_limits):
@@ -222,7 +227,7 @@ def test_an_out_of_reach_target_ends_the_search_once_steps_stop_gaining(cmu_solv
     from iik_core.solver import DEFAULT_MAX_ITERATIONS
 
     length = cmu_model.limb.limb_length
-    ends = cmu_solver._table.end_effectors
+    ends = cmu_solver.end_effectors
     far = int(np.argmax(np.linalg.norm(ends, axis=1)))
     previous = cmu_model.neuron_dofs[far]
     for beyond in (0.1, 0.2, 0.3):  # limb lengths past that end effector, under the teleport distance
@@ -251,7 +256,7 @@ def test_a_target_moving_out_of_reach_keeps_the_limb_still_and_as_near_as_statel
     # the target as each frame alone gets, and the arm stays in the family of postures it is
     # in rather than being dragged toward each frame's natural goal.
     model, length = arm_solver.model, arm_solver.limb.limb_length
-    ends = arm_solver._table.end_effectors
+    ends = arm_solver.end_effectors
     far = int(np.argmax(np.linalg.norm(ends, axis=1)))
     axis = ends[far] / np.linalg.norm(ends[far])
     u = np.cross(axis, [0.0, 0.0, 1.0])
