@@ -99,7 +99,9 @@ def timed_each(fn, targets, repeat: int) -> float:
 
 def naturalness(cmu: list[Path]) -> None:
     """The table of ``iik eval`` (same scoring code), plus the plain nearest-training-frame lookup."""
-    from iik_core.evaluate import METHODS, MethodRun, evaluate, load_heldout, markdown_table, score
+    from iik_core.eval.heldout import load_heldout
+    from iik_core.eval.methods import METHODS, evaluate
+    from iik_core.eval.scores import MethodRun, markdown_table, score
 
     train, test = cmu[:2], cmu[2]
     data = load_training_data(train, *LEG)
@@ -150,7 +152,7 @@ class NearestFrame:
 
 def bench_goals_and_tracking(cmu: list[Path]) -> None:
     """6-DOF lookup and refine, hinted refine, and tracked frames, on the held-out hop."""
-    from iik_core.evaluate import load_heldout
+    from iik_core.eval.heldout import load_heldout
     from iik_core.kinematics import frame_quaternion
 
     print("## 6-DOF targets, hints and tracking (map trained on 131_01 + 131_02, streaming 131_03, in-process)")

@@ -28,10 +28,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from iik_core.evaluate import evaluate, load_heldout
+from iik_core.eval.heldout import load_heldout
+from iik_core.eval.methods import evaluate
 from iik_core.model import load_training_data, train_model
 from iik_core.solver import Solver
-from iik_core.streaming import evaluate_stream, rotation_changes
+from iik_core.eval.tracked import evaluate_stream
 
 LIMBS = {
     "right_arm": (["RightShoulder", "RightElbow"], "RightWrist"),
@@ -181,7 +182,7 @@ def held_still(cmu: Path) -> None:
             answer = solver.solve(target + rng.normal(0.0, NOISE * length, 3), previous=previous)
             previous = answer.dofs
             dofs.append(answer.dofs)
-        changes = rotation_changes(model.space, np.array(dofs)).max(axis=1)
+        changes = model.space.rotation_changes(np.array(dofs)).max(axis=1)
         print(f"{label} (neuron {neuron}): mean largest change {changes.mean():.2f}° a frame, "
               f"95th percentile {np.percentile(changes, 95):.2f}°, largest {changes.max():.2f}°")
 

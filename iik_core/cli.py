@@ -20,7 +20,7 @@ from pathlib import Path
 from .bvh import BVHError
 from .limits import RangeFileError
 from .model_file import EXTENSION, ModelFileError, load_model, model_path, read_metadata, save_model
-from .posture_map import UPMParams
+from .posture_map import NEURON_BOUND, UPMParams
 
 MODEL_PART = re.compile(r"^[a-z0-9_-]{1,64}$")
 END_SITE = "end-site"
@@ -142,7 +142,9 @@ def _add_train(sub) -> None:
     g.add_argument("--learning-rate-step", type=float, default=defaults.learning_rate_step)
     g.add_argument("--neighbourhood", type=int, default=defaults.neighbourhood)
     g.add_argument("--neighbourhood-step", type=int, default=defaults.neighbourhood_step)
-    g.add_argument("--max-neurons", type=int, default=defaults.max_neurons)
+    g.add_argument("--max-neurons", type=int, default=defaults.max_neurons,
+                   help=f"cap on the map's size (default: one neuron per training frame, at most {NEURON_BOUND:,}; "
+                        "see docs/training.md)")
     g.add_argument("--neighbour-decay", type=float, default=defaults.neighbour_decay)
     g.add_argument("--links-per-birth", type=int, default=defaults.links_per_birth)
     g.add_argument("--seed", type=int, default=defaults.seed)
@@ -193,6 +195,10 @@ def _train(args) -> int:
     audit = model.audit
     validity = "all within R of a training posture" if audit["valid"] else (
         f"{audit['neurons_beyond_radius']} farther than R from every training posture")
+    if audit.get("reached_cap"):
+        print(f"iik train: warning: the map reached its cap of {audit['cap']:,} neurons, so part of the data is "
+              f"covered more coarsely than --radius {params.radius:g} asks; pass a larger --max-neurons "
+              f"(e.g. --max-neurons {2 * audit['cap']}) or a larger --radius", file=sys.stderr)
     skeleton_file = Path(args.skeleton_from or args.files[0]).name
     scales = ", ".join(f"{c.name} {c.bone_scale:.3f}" for c in model.clips)
     print(

@@ -146,6 +146,12 @@ class PostureSpace:
         _joint_angles_batch(fa, fb, *self.layout, out)
         return out.reshape(shape + (self.n_joints,))
 
+    def rotation_changes(self, dofs: np.ndarray) -> np.ndarray:
+        """``(frames - 1, n_joints)``: each joint's rotation angle between consecutive frames of
+        channel values ``dofs`` (degrees; any encoding: the angle is the rotation's)."""
+        coords = self.from_channels(dofs)
+        return self.joint_angles(coords[:-1], coords[1:])
+
     def distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """The posture distance (degrees, see the module notes)."""
         return np.sqrt(np.sum(self.joint_angles(a, b) ** 2, axis=-1))

@@ -52,6 +52,14 @@ from .posture import BALL, PostureSpace, distance2, nearest_row, qnormalise, wit
 MAX_DEGREE = 64  # links kept per neuron; further links are dropped (the graph stays connected)
 
 
+# The default cap on a map's size. A neuron costs its posture, its FK table row, its density and
+# links: 0.5-1 kB in memory for the shipped limbs, so 20,000 neurons hold a model under 20 MB,
+# and a lookup stays in the microseconds (the search is a KD-tree). Training time grows with the
+# map (each training posture is matched against the neurons): a data set that reaches the bound
+# is one where the radius is small for its variety, and the training output says so.
+NEURON_BOUND = 20_000
+
+
 @dataclass(frozen=True)
 class UPMParams:
     """Training options; the defaults are the paper's."""
@@ -61,7 +69,8 @@ class UPMParams:
     learning_rate_step: float = 0.1
     neighbourhood: int = 5
     neighbourhood_step: int = 1
-    max_neurons: int = 1700
+    # None: sized from the data, one neuron per training posture at most, up to NEURON_BOUND.
+    max_neurons: int | None = None
     neighbour_decay: float = 0.5
     links_per_birth: int = 3
     seed: int = 0
@@ -73,13 +82,18 @@ class UPMParams:
             (self.learning_rate_step > 0, "learning_rate_step must be positive"),
             (self.neighbourhood >= 0, "neighbourhood must be >= 0"),
             (self.neighbourhood_step >= 0, "neighbourhood_step must be >= 0"),
-            (self.max_neurons >= 1, "max_neurons must be >= 1"),
+            (self.max_neurons is None or self.max_neurons >= 1, "max_neurons must be >= 1"),
             (0 <= self.neighbour_decay <= 1, "neighbour_decay must be in [0, 1]"),
             (1 <= self.links_per_birth <= MAX_DEGREE, f"links_per_birth must be in [1, {MAX_DEGREE}]"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+
+    def cap(self, samples: int) -> int:
+        """The most neurons the map may grow for ``samples`` training postures: ``max_neurons``,
+        or by default one per posture up to :data:`NEURON_BOUND`."""
+        return self.max_neurons if self.max_neurons is not None else max(1, min(samples, NEURON_BOUND))
 
     def schedule(self) -> list[tuple[float, int]]:
         """``(η, neighbourhood)`` per pass, ending before η reaches zero."""
@@ -122,7 +136,7 @@ def train_upm(samples: np.ndarray, space: PostureSpace, params: UPMParams = UPMP
     if not np.all(np.isfinite(samples)):
         raise ValueError("training postures contain NaN or infinite values")
     rng = np.random.default_rng(params.seed)
-    cap = params.max_neurons
+    cap = params.cap(samples.shape[0])
     weights = np.zeros((cap, samples.shape[1]))
     adjacency = np.full((cap, MAX_DEGREE), -1, dtype=np.int64)
     degree = np.zeros(cap, dtype=np.int64)
@@ -268,6 +282,8 @@ def audit(posture_map: PostureMap, samples: np.ndarray, space: PostureSpace) -> 
         "mean_distance_to_data": float(distance.mean()),
         "neurons_beyond_radius": int(np.count_nonzero(distance > radius * (1 + 1e-9))),
         "valid": bool(np.all(distance <= radius * (1 + 1e-9))),
+        "cap": int(posture_map.params.cap(samples.shape[0])),
+        "reached_cap": bool(posture_map.n_neurons >= posture_map.params.cap(samples.shape[0])),
     }
 
 

@@ -74,7 +74,7 @@ def model(models):
 
 @pytest.fixture(scope="module")
 def truth(model):
-    from iik_core.evaluate import evenly, load_heldout
+    from iik_core.eval.heldout import evenly, load_heldout
 
     clips, warnings = load_heldout(model, [HELDOUT])
     assert warnings == []
@@ -134,7 +134,7 @@ def test_iik_puts_the_inner_joints_nearer_the_truth_than_ccd(scores):
 
 
 def test_numbers_match_the_solvers_run_directly(scores, model, truth):
-    from iik_core.peers import ccd, free_kinematics
+    from iik_core.eval.peers import ccd, free_kinematics
     from iik_core.solver import Solver
 
     doc, _ = scores
@@ -256,7 +256,7 @@ def test_report_writes_readable_pngs(models, tmp_path):
 # --- peers --------------------------------------------------------------------------------------
 
 def test_fabrik_conversion_reproduces_its_points(model, truth):
-    from iik_core.peers import Fabrik
+    from iik_core.eval.peers import Fabrik
 
     limb = model.limb
     fabrik = Fabrik(limb)
@@ -271,7 +271,7 @@ def test_fabrik_conversion_reproduces_its_points(model, truth):
 def test_fabrik_on_a_hinge_knee():
     """DeepMimic knees have one channel: the rig's posture is fitted, and it is what gets scored."""
     from iik_core.bvh import read_bvh
-    from iik_core.peers import Fabrik
+    from iik_core.eval.peers import Fabrik
     from iik_core.skeleton import Limb
 
     motion = read_bvh(HINGE_LEG)
@@ -290,7 +290,7 @@ def test_fabrik_on_a_hinge_knee():
 
 def test_ikpy_chain_matches_the_limb(model):
     pytest.importorskip("ikpy")
-    from iik_core.peers import IkpyPeer
+    from iik_core.eval.peers import IkpyPeer
 
     peer = IkpyPeer(model.limb)
     rng = np.random.default_rng(1)
@@ -300,7 +300,7 @@ def test_ikpy_chain_matches_the_limb(model):
 
 
 def test_the_outside_share_forgives_notation(model):
-    from iik_core.evaluate import outside_limits_pct
+    from iik_core.eval.scores import outside_limits_pct
 
     inside = model.neuron_dofs[:20]
     other = inside.copy()

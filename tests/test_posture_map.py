@@ -50,8 +50,17 @@ def brute_force_distance_to_data(weights, samples, space=None):
 
 def test_defaults_are_the_papers():
     p = UPMParams()
-    assert (p.radius, p.learning_rate, p.learning_rate_step, p.neighbourhood, p.neighbourhood_step, p.max_neurons) == (
-        10.0, 0.7, 0.1, 5, 1, 1700)
+    assert (p.radius, p.learning_rate, p.learning_rate_step, p.neighbourhood, p.neighbourhood_step) == (
+        10.0, 0.7, 0.1, 5, 1)
+
+
+def test_the_default_cap_follows_the_data_within_the_bound():
+    from iik_core.posture_map import NEURON_BOUND
+
+    p = UPMParams()
+    assert p.max_neurons is None
+    assert p.cap(3_343) == 3_343 and p.cap(1) == 1 and p.cap(10 * NEURON_BOUND) == NEURON_BOUND
+    assert UPMParams(max_neurons=1700).cap(10 * NEURON_BOUND) == 1700
 
 
 def test_schedule_is_the_papers_seven_passes():
@@ -135,6 +144,11 @@ def test_cap_stops_growth():
     capped = train(samples, UPMParams(max_neurons=5))
     assert capped.n_neurons == 5
     assert capped.graph_indptr.shape == (6,)
+    from iik_core.posture_map import audit
+
+    space = hinges(samples.shape[1])
+    assert audit(capped, samples, space)["reached_cap"] is True
+    assert audit(train(samples, UPMParams()), samples, space)["reached_cap"] is False
     # A cap the map never reaches changes nothing.
     free = train(samples, UPMParams())
     roomy = train(samples, UPMParams(max_neurons=len(centres)))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from iik_core.evaluate import load_heldout
+from iik_core.eval.heldout import load_heldout
 from iik_core.goal import Goal
 from iik_core.model_file import decode_model, encode_model
 from iik_core.kinematics import frame_quaternion

@@ -9,11 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from iik_core.evaluate import load_heldout
+from iik_core.eval.heldout import load_heldout
 from iik_core.kinematics import forward_positions
 from iik_core.posture import toward
 from iik_core.refine import refine_dls
-from iik_core.streaming import rotation_changes
 from iik_core.tracking import UNREACHED_SLACK
 
 FRAMES = slice(300, 700)  # the hop itself: the fastest part of the clip
@@ -61,9 +60,9 @@ def test_tracked_answers_reach_the_targets_inside_the_regions(cmu_model, tracked
 
 def test_tracking_is_as_smooth_as_the_capture_and_stateless_is_not(cmu_model, tracked, stateless, clip):
     space = cmu_model.space
-    capture = rotation_changes(space, clip.dofs[FRAMES]).max()
-    ours = rotation_changes(space, np.array([a.dofs for a in tracked])).max()
-    alone = rotation_changes(space, np.array([a.dofs for a in stateless])).max()
+    capture = space.rotation_changes(clip.dofs[FRAMES]).max()
+    ours = space.rotation_changes(np.array([a.dofs for a in tracked])).max()
+    alone = space.rotation_changes(np.array([a.dofs for a in stateless])).max()
     assert ours <= 2.0 * capture, (ours, capture)
     assert alone > 2.0 * capture  # the pops tracking removes: if this fails the test shows nothing
     knee = lambda answers: np.linalg.norm(np.diff([a.positions[1] for a in answers], axis=0), axis=1).max()  # noqa: E731
@@ -89,7 +88,7 @@ def test_continuity_along_a_constructed_smooth_path(cmu_solver, cmu_model):
     answers = stream(cmu_solver, targets)
     assert max(x.error for x in answers) <= cmu_model.default_tolerance * (1 + 1e-9)
     step = space.joint_angles(path[:-1], path[1:]).max()
-    changes = rotation_changes(space, np.array([x.dofs for x in answers]))
+    changes = space.rotation_changes(np.array([x.dofs for x in answers]))
     assert changes.max() <= 10.0 * step + 2.0, (changes.max(), step)
 
 
@@ -137,9 +136,9 @@ def test_noise_is_not_amplified(cmu_solver, cmu_model, clip):
     targets = clip.targets[FRAMES]
     rng = np.random.default_rng(7)
     noisy = targets + rng.normal(0.0, 0.0025 * cmu_model.limb.limb_length, targets.shape)
-    clean = rotation_changes(cmu_model.space, np.array([a.dofs for a in stream(cmu_solver, targets)])).max(axis=1)
+    clean = cmu_model.space.rotation_changes(np.array([a.dofs for a in stream(cmu_solver, targets)])).max(axis=1)
     jittered = stream(cmu_solver, noisy)
-    shaky = rotation_changes(cmu_model.space, np.array([a.dofs for a in jittered])).max(axis=1)
+    shaky = cmu_model.space.rotation_changes(np.array([a.dofs for a in jittered])).max(axis=1)
     assert shaky.mean() <= 1.5 * clean.mean(), (shaky.mean(), clean.mean())
     assert max(a.error for a in jittered) <= cmu_model.default_tolerance * (1 + 1e-9)
 
@@ -156,7 +155,7 @@ def test_near_a_straight_knee_a_small_move_is_a_small_change(cmu_solver, cmu_mod
         answer = cmu_solver.solve(end + 0.001 * length * direction, previous=posture)
         if not answer.reachable:
             continue  # straight out of reach: nothing to follow
-        change = rotation_changes(cmu_model.space, np.array([posture, answer.dofs])).max()
+        change = cmu_model.space.rotation_changes(np.array([posture, answer.dofs])).max()
         assert change < 3.0, (direction, change)
 
 
@@ -178,7 +177,7 @@ def test_a_correction_is_spread_over_the_chain(cmu_solver, cmu_model, clip):
     alone = refine_dls(kin.unlimited(), coords, target, cmu_model.default_tolerance, 100, length,
                        free=np.array([0, 0, 1]))
     assert alone.error <= 0.05 * 0.01 * length  # the ankle alone makes (nearly all of) the correction
-    spread_change = rotation_changes(cmu_model.space, np.array([posture, spread.dofs])).max()
+    spread_change = cmu_model.space.rotation_changes(np.array([posture, spread.dofs])).max()
     alone_change = cmu_model.space.joint_angles(coords, alone.coords).max()
     assert spread_change < alone_change, (spread_change, alone_change)
 
@@ -273,8 +272,8 @@ def test_a_target_moving_out_of_reach_keeps_the_limb_still_and_as_near_as_statel
         answers.append(answer.dofs)
         last = arm_solver.refine(target, last).dofs  # the plain local search from the last answer
         local.append(last)
-    changes = rotation_changes(model.space, np.array(answers)).max(axis=1)
+    changes = model.space.rotation_changes(np.array(answers)).max(axis=1)
     # No more motion than the local search from the last answer itself makes (1.19 deg a frame
     # here, 1.21 tracked; dragged toward each frame's natural goal, it was 1.66).
-    assert changes.mean() <= 1.1 * rotation_changes(model.space, np.array(local)).max(axis=1).mean(), changes.mean()
+    assert changes.mean() <= 1.1 * model.space.rotation_changes(np.array(local)).max(axis=1).mean(), changes.mean()
     assert inside_limits(model, np.array(answers)).all()

@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from iik_core.evaluate import evaluate, load_heldout
+from iik_core.eval.heldout import load_heldout
+from iik_core.eval.methods import evaluate
 from iik_core.model import load_training_data, train_model
 from iik_core.solver import Solver
 

@@ -13,7 +13,6 @@ import pytest
 from websockets.sync.client import connect
 
 from iik_core.bvh import read_bvh
-from iik_core.streaming import rotation_changes
 from iik_core.serialize import solution_to_dict
 from service.client import Client, ServiceError
 
@@ -86,7 +85,7 @@ def alone(server, model, path) -> list[dict]:
 def steps(answers: list[dict], space) -> np.ndarray:
     """Per consecutive pair of answers, the largest rotation of any joint (degrees, whatever the
     channels' encoding)."""
-    return rotation_changes(space, np.array([a["dofs"] for a in answers])).max(axis=1)
+    return space.rotation_changes(np.array([a["dofs"] for a in answers])).max(axis=1)
 
 
 def without_tracked(answer: dict) -> dict:
@@ -125,7 +124,7 @@ def test_a_walk_tracked_at_60_and_120_hz_reaches_every_frame(ws, solvers, mocap_
 def test_tracked_answers_move_much_less_than_stateless_ones(ws, solvers, paths, captured, model_id):
     path, space = paths[model_id], solvers[model_id].space
     tracked, fresh = steps(follow(ws, model_id, "limb", path), space), steps(stateless(ws, model_id, path), space)
-    motion = rotation_changes(space, captured[model_id]).max(axis=1)
+    motion = space.rotation_changes(captured[model_id]).max(axis=1)
     # Each stateless answer starts from its own nearest neuron and pops between posture
     # families; the track moves on from its last answer, no faster than the captured motion.
     assert tracked.sum() <= 0.5 * fresh.sum(), (tracked.sum(), fresh.sum())

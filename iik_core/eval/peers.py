@@ -33,10 +33,10 @@ import dataclasses
 import numba
 import numpy as np
 
-from .kinematics import Kinematics
-from .refine import RefineResult, refine_ccd
-from .rotations import AXIS_INDEX
-from .skeleton import Limb
+from ..kinematics import Kinematics
+from ..refine import RefineResult, refine_ccd
+from ..rotations import AXIS_INDEX
+from ..skeleton import Limb
 
 
 # --- CCD ----------------------------------------------------------------------------------------

@@ -44,13 +44,6 @@ class Stream:
     targets: list[np.ndarray] | None = None  # what the method was given, when not the truth
 
 
-def rotation_changes(space, dofs: np.ndarray) -> np.ndarray:
-    """``(frames - 1, n_joints)``: each joint's rotation angle between consecutive frames
-    (degrees; channel values in any encoding: the angle is the rotation's)."""
-    coords = space.from_channels(dofs)
-    return space.joint_angles(coords[:-1], coords[1:])
-
-
 def _run(answer, targets_per_clip) -> Stream:
     """``answer(target, previous)`` → (dofs, positions) along each clip, timed per frame."""
     dofs, positions, micros = [], [], []
@@ -72,8 +65,8 @@ def _run(answer, targets_per_clip) -> Stream:
 def stream_methods(model, targets_per_clip, truth_dofs, truth_positions, max_iterations: int,
                    noisy_targets=None) -> dict[str, Stream]:
     from .peers import Fabrik, free_kinematics
-    from .refine import refine_ccd
-    from .solver import Solver
+    from ..refine import refine_ccd
+    from ..solver import Solver
 
     solver = Solver(model)
     limb, tolerance = model.limb, model.default_tolerance
@@ -134,11 +127,11 @@ def score_stream(model, run: Stream, targets_per_clip, truth_positions, timed: b
     ee = np.concatenate([np.linalg.norm(p[:, -1] - t, axis=-1) for p, t in zip(run.positions, given)])
     inner = np.concatenate([np.linalg.norm(p[:, 1:-1] - tp[:, 1:-1], axis=-1).ravel()
                             for p, tp in zip(run.positions, truth_positions)])
-    changes = [rotation_changes(model.space, d).max(axis=1) for d in run.dofs if len(d) > 1]
+    changes = [model.space.rotation_changes(d).max(axis=1) for d in run.dofs if len(d) > 1]
     changes = np.concatenate(changes) if changes else np.zeros(0)
     knee = [np.linalg.norm(np.diff(p[:, min(1, limb.n_joints)], axis=0), axis=1) for p in run.positions if len(p) > 1]
     knee = np.concatenate(knee) if knee else np.zeros(0)
-    from .evaluate import outside_limits_pct
+    from .scores import outside_limits_pct
 
     outside = outside_limits_pct(model, np.concatenate(run.dofs))
     return {

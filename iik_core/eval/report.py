@@ -126,7 +126,7 @@ def sweep_figure(model, path: Path, max_iterations: int):
     import matplotlib.pyplot as plt
     from matplotlib import cm
 
-    from .solver import Solver
+    from ..solver import Solver
 
     limb = model.limb
     axis, targets, step = sweep_line(model)
@@ -172,9 +172,8 @@ def sweep_figure(model, path: Path, max_iterations: int):
     fig.suptitle(f"Fig. 6 — {model.model_id}: one target swept through the reachable region", fontsize=13)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     _save(fig, path)
-    from .streaming import rotation_changes
 
-    jumps = rotation_changes(model.space, dofs).max() if len(dofs) > 1 else 0.0
+    jumps = model.space.rotation_changes(dofs).max() if len(dofs) > 1 else 0.0
     details = {
         "axis": AXIS_NAME[axis], "targets": int(len(targets)), "step": float(step),
         "from": float(targets[0, axis]), "to": float(targets[-1, axis]),
@@ -246,7 +245,7 @@ def ccd_vs_iik_figure(model, runs, truth, labels, path: Path, count: int = 3):
 
 def training_files(model, heldout_paths, train=None) -> tuple[list[Path], str | None]:
     """The postures' files: ``--train``, else the model's training clips found by name and sha256."""
-    from .model import file_sha256
+    from ..model import file_sha256
 
     if train:
         return [Path(p) for p in train], None
@@ -254,7 +253,7 @@ def training_files(model, heldout_paths, train=None) -> tuple[list[Path], str | 
     for p in heldout_paths:
         places.append(Path(p).resolve().parent)
     places.append((Path.cwd() / ".." / "shared" / "mocap").resolve())
-    places.append(Path(__file__).resolve().parents[1].parent / "shared" / "mocap")
+    places.append(Path(__file__).resolve().parents[2].parent / "shared" / "mocap")
     found, missing = [], []
     for clip in model.clips:
         hit = None
@@ -308,7 +307,7 @@ def train_som(postures: np.ndarray, grid: tuple[int, int], sigma: float, seed: i
 
 
 def _change(space, a: np.ndarray, b: np.ndarray) -> dict:
-    from .posture_map import nearest_distances
+    from ..posture_map import nearest_distances
 
     same = float(space.distance(a, b).mean()) if a.shape == b.shape else None
     nearest = 0.5 * (nearest_distances(a, b, space).mean() + nearest_distances(b, a, space).mean())
@@ -319,8 +318,8 @@ def _change(space, a: np.ndarray, b: np.ndarray) -> dict:
 def upm_vs_som_figure(model, paths, path: Path, given: bool):
     import matplotlib.pyplot as plt
 
-    from .model import load_training_data
-    from .posture_map import nearest_distances, train_upm
+    from ..model import load_training_data
+    from ..posture_map import nearest_distances, train_upm
 
     limb, space = model.limb, model.space
     data = load_training_data(paths, list(limb.joint_names), limb.end_effector)
@@ -445,9 +444,8 @@ def streaming_figure(model, clip, path: Path, max_iterations: int):
     import matplotlib.pyplot as plt
 
     from .peers import free_kinematics
-    from .refine import refine_ccd
-    from .solver import Solver
-    from .streaming import rotation_changes
+    from ..refine import refine_ccd
+    from ..solver import Solver
 
     limb, space = model.limb, model.space
     solver = Solver(model)
@@ -484,7 +482,7 @@ def streaming_figure(model, clip, path: Path, max_iterations: int):
     streamed = space.continuous(np.array(streamed))
 
     def worst(dofs):
-        jumps = rotation_changes(space, dofs)
+        jumps = space.rotation_changes(dofs)
         if jumps.size == 0:
             return {"deg": 0.0, "joint": None, "frame": None, "p99_deg": 0.0, "inner_joint_error_pct": None}
         frame, joint = np.unravel_index(int(np.argmax(jumps)), jumps.shape)
