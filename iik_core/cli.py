@@ -11,22 +11,22 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import sys
 import time
 from importlib.metadata import entry_points
 from pathlib import Path
 
+from . import folders
 from .bvh import BVHError
 from .limits import RangeFileError
 from .model_file import EXTENSION, ModelFileError, load_model, model_path, read_metadata, save_model
 from .posture_map import UPMParams
 
-MODEL_PART = re.compile(r"^[a-z0-9_-]{1,64}$")
+MODEL_PART = folders.MODEL_PART
 END_SITE = "end-site"
-# The models shipped with the project sit beside the packages (``<project>/models``).
-SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+SHIPPED_MODELS_DIR = folders.SHIPPED_MODELS_DIR
 MODELS_DIR_RULE = "$IIK_MODELS_DIR, else ./models if it exists, else the shipped models"
+MODELS_DIR_FORM = f"DIR, or several as DIR{folders.SEPARATOR}DIR (the first folder wins on equal model ids)"
 # A target this many limb lengths from the first joint is almost surely in the wrong space or units.
 FAR_TARGET = 1.5
 
@@ -35,10 +35,12 @@ class UsageError(ValueError):
     """A problem with what the user asked for; printed as one line."""
 
 
-def default_models_dir() -> Path:
+def default_models_dirs() -> list[Path]:
     """The one default every command (``iik serve`` included) uses: see ``MODELS_DIR_RULE``."""
-    env = os.environ.get("IIK_MODELS_DIR", "").strip()
-    return Path(env) if env else fallback_models_dir()
+    env = os.environ.get("IIK_MODELS_DIR", "")
+    if not env.replace(folders.SEPARATOR, "").strip():
+        return [fallback_models_dir()]
+    return folders.split(env, "IIK_MODELS_DIR")
 
 
 def fallback_models_dir() -> Path:
@@ -51,61 +53,88 @@ def fallback_models_dir() -> Path:
 
 def add_models_dir(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--models-dir", type=Path, default=None,
-        help=f"models directory (default: {MODELS_DIR_RULE})",
+        "--models-dir", default=None, metavar="DIR",
+        help=f"models folder: {MODELS_DIR_FORM} (default: {MODELS_DIR_RULE})",
     )
 
 
-def models_dir_of(args: argparse.Namespace) -> Path:
-    return args.models_dir if args.models_dir is not None else default_models_dir()
+def models_dir_of(args: argparse.Namespace) -> list[Path]:
+    """The models folders a command reads, in order: ``--models-dir``, else the default."""
+    try:
+        if args.models_dir is not None:
+            return folders.split(str(args.models_dir), "--models-dir")
+        return default_models_dirs()
+    except folders.FoldersError as err:
+        raise UsageError(str(err)) from None
 
 
-def where(models_dir: Path, args: argparse.Namespace | None = None) -> str:
-    """How a message names the models directory: which one, and how to choose another."""
+def _listed(models_dirs) -> str:
+    return folders.join(_as_folders(models_dirs))
+
+
+def _as_folders(models_dirs) -> list[Path]:
+    return [Path(models_dirs)] if isinstance(models_dirs, (str, Path)) else [Path(d) for d in models_dirs]
+
+
+def where(models_dirs, args: argparse.Namespace | None = None) -> str:
+    """How a message names the models folders: which ones, and how to choose others."""
+    named = _listed(models_dirs)
     if args is not None and getattr(args, "models_dir", None) is not None:
-        return f"{models_dir} (from --models-dir)"
+        return f"{named} (from --models-dir)"
     source = "$IIK_MODELS_DIR" if os.environ.get("IIK_MODELS_DIR", "").strip() else f"the default: {MODELS_DIR_RULE}"
-    return f"{models_dir} ({source}; choose another with --models-dir DIR)"
+    return f"{named} ({source}; choose another with --models-dir DIR)"
+
+
+def check_folders_exist(models_dirs, args: argparse.Namespace | None = None) -> None:
+    """A usage error naming the first folder that does not exist (a typo would otherwise serve nothing)."""
+    dirs = _as_folders(models_dirs)
+    for folder in dirs:
+        if not folder.is_dir():
+            if len(dirs) == 1:
+                raise UsageError(f"models directory {where(dirs, args)} does not exist")
+            raise UsageError(f"models folder {folder} does not exist (one of {where(dirs, args)})")
 
 
 def parse_model_id(text: str) -> tuple[str, str]:
     parts = text.split("/")
-    if len(parts) != 2 or not all(MODEL_PART.match(p) for p in parts):
+    if len(parts) != 2 or not all(p and MODEL_PART.match(p) for p in parts):
         raise UsageError(f"model id {text!r} must be SKELETON/LIMB, each part matching [a-z0-9_-]{{1,64}}")
     return parts[0], parts[1]
 
 
-def open_model(models_dir: Path, model_id: str, args: argparse.Namespace | None = None):
+def model_file_of(models_dirs, model_id: str, args: argparse.Namespace | None = None) -> Path:
+    """The file answering for ``model_id``: the first folder's that holds it."""
     skeleton, limb = parse_model_id(model_id)
-    path = model_path(models_dir, skeleton, limb)
-    if not path.is_file():
-        if not Path(models_dir).is_dir():
-            raise UsageError(f"no model {model_id}: models directory {where(models_dir, args)} does not exist")
-        known = ", ".join(sorted(m for m, _ in find_models(models_dir))) or "none"
-        raise UsageError(f"no model {model_id} in {where(models_dir, args)}; available: {known}")
-    return load_model(path)
+    dirs = _as_folders(models_dirs)
+    for folder in dirs:
+        path = model_path(folder, skeleton, limb)
+        if path.is_file():
+            return path
+    if not any(folder.is_dir() for folder in dirs):
+        if len(dirs) == 1:
+            raise UsageError(f"no model {model_id}: models directory {where(dirs, args)} does not exist")
+        raise UsageError(f"no model {model_id}: none of the models folders {where(dirs, args)} exists")
+    known = ", ".join(sorted(m for m, _ in find_models(dirs))) or "none"
+    raise UsageError(f"no model {model_id} in {where(dirs, args)}; available: {known}")
 
 
-def find_models(models_dir: Path) -> list[tuple[str, Path]]:
-    """``(model id, path)`` for every ``DIR/SKELETON/LIMB.iikm`` with valid id parts."""
-    return scan_models(models_dir)[0]
+def open_model(models_dirs, model_id: str, args: argparse.Namespace | None = None):
+    return load_model(model_file_of(models_dirs, model_id, args))
 
 
-def scan_models(models_dir: Path) -> tuple[list[tuple[str, Path]], list[tuple[Path, str]]]:
+def find_models(models_dirs) -> list[tuple[str, Path]]:
+    """``(model id, path)`` of the file answering for every model id (the first folder's)."""
+    return [(f.model_id, f.path) for f in folders.resolve(_existing(models_dirs)).winners]
+
+
+def scan_models(models_dirs) -> tuple[list[tuple[str, Path]], list[tuple[Path, str]]]:
     """The usable model files, and ``(path, reason)`` for every ``*.iikm`` that ``iik serve`` skips by its name or place."""
-    found, skipped = [], []
-    root = Path(models_dir)
-    for path in sorted(root.rglob(f"*{EXTENSION}")):
-        relative = path.relative_to(root)
-        if len(relative.parts) != 2:
-            skipped.append((path, f"not at SKELETON/LIMB{EXTENSION} under the models directory"))
-            continue
-        skeleton, limb = relative.parts[0], relative.name[: -len(EXTENSION)]
-        if MODEL_PART.match(skeleton) and MODEL_PART.match(limb):
-            found.append((f"{skeleton}/{limb}", path))
-        else:
-            skipped.append((path, f"{skeleton}/{limb} is not a valid model id (each part must match [a-z0-9_-]{{1,64}})"))
-    return found, skipped
+    resolution = folders.resolve(_existing(models_dirs))
+    return [(f.model_id, f.path) for f in resolution.winners], [(m.path, m.reason) for m in resolution.misplaced]
+
+
+def _existing(models_dirs) -> list[Path]:
+    return [folder for folder in _as_folders(models_dirs) if folder.is_dir()]
 
 
 def end_effector_of(name: str, chain: list[str]) -> str:
@@ -160,6 +189,7 @@ def _train(args) -> int:
     from .model import DataSource, load_training_data, train_model
 
     skeleton, limb = parse_model_id(f"{args.skeleton}/{args.limb}")
+    out_dir = train_models_dir(args)  # before the training: a refusal must not come minutes later
     chain = [name.strip() for name in args.chain.split(",") if name.strip()]
     params = UPMParams(
         radius=args.radius, learning_rate=args.learning_rate, learning_rate_step=args.learning_rate_step,
@@ -184,7 +214,7 @@ def _train(args) -> int:
     for warning in data.warnings:
         print(f"iik train: warning: {warning}", file=sys.stderr)
     model = train_model(skeleton, limb, data, params, range_override=args.dof_ranges, source=source)
-    target = model_path(train_models_dir(args), skeleton, limb)
+    target = model_path(out_dir, skeleton, limb)
     if target.exists():
         # Say so: the default directory may be the shipped models, and a model is replaced whole.
         print(f"iik train: replacing the existing model {target}", file=sys.stderr)
@@ -204,11 +234,23 @@ def _train(args) -> int:
 
 
 def train_models_dir(args: argparse.Namespace) -> Path:
-    """Where ``iik train`` writes: the common default, except that it never writes into the
-    shipped models unless asked; with no ``./models`` it creates one."""
-    if args.models_dir is not None or os.environ.get("IIK_MODELS_DIR", "").strip():
-        return models_dir_of(args)
-    return Path("models")
+    """Where ``iik train`` writes: the first models folder that is not the shipped models (with
+    no ``--models-dir`` nor ``$IIK_MODELS_DIR``, ``./models``, created if need be). The shipped
+    models are written only when asked by path: ``--models-dir`` naming that folder alone."""
+    explicit = args.models_dir is not None
+    dirs = models_dir_of(args) if explicit or os.environ.get("IIK_MODELS_DIR", "").strip() else [Path("models")]
+    mine = [folder for folder in dirs if not folders.is_shipped(folder)]
+    if mine:
+        if mine[0] != dirs[0]:
+            print(f"iik train: writing into {mine[0]}, the first models folder that is not the shipped models "
+                  f"({dirs[0]} is left as it is)", file=sys.stderr)
+        return mine[0]
+    if explicit and len(dirs) == 1:
+        return dirs[0]
+    shipped = dirs[0]
+    raise UsageError(f"{shipped} is the shipped models folder ({SHIPPED_MODELS_DIR}): iik train writes there only when "
+                     f"asked with --models-dir {shipped} alone; give a folder of your own, e.g. --models-dir my-models "
+                     f"(iik serve --models-dir my-models{folders.SEPARATOR}{shipped} serves both)")
 
 
 # --- solve --------------------------------------------------------------------------------------
@@ -302,40 +344,46 @@ def _solve_lines(answer, limb_length: float) -> int:
 # --- models -------------------------------------------------------------------------------------
 
 def _add_models(sub) -> None:
-    p = sub.add_parser("models", help="list the models in the models directory")
+    p = sub.add_parser("models", help="list the models in the models folders")
     p.add_argument("--json", action="store_true", help="print a JSON document")
     add_models_dir(p)
     p.set_defaults(handler=_models)
 
 
 def _models(args) -> int:
-    models_dir = models_dir_of(args)
-    if not Path(models_dir).is_dir():
-        raise UsageError(f"models directory {where(models_dir, args)} does not exist")
-    found, skipped = scan_models(models_dir)
-    rows, problems = [], [f"{path}: {reason}" for path, reason in skipped]
-    for model_id, path in found:
+    models_dirs = models_dir_of(args)
+    check_folders_exist(models_dirs, args)
+    resolution = folders.resolve(models_dirs)
+    rows, problems = [], [f"{m.path}: {m.reason}" for m in resolution.misplaced]
+    for found in resolution.winners:
         try:
-            meta = read_metadata(path)
+            meta = read_metadata(found.path)
         except (ModelFileError, OSError, ValueError) as err:
-            problems.append(f"{path}: {err}")
+            problems.append(f"{found.path}: {err}")
             continue
         rows.append({
-            "id": model_id, "joints": meta["joints"], "end_effector": _end_effector_label(meta),
+            "id": found.model_id, "joints": meta["joints"], "end_effector": _end_effector_label(meta),
             "dof": sum(len(c) for c in meta["channels"]), "neurons": meta["audit"]["neurons"],
-            "limb_length": meta["limb_length"], "path": str(path),
+            "limb_length": meta["limb_length"], "path": str(found.path), "folder": str(found.folder),
         })
+    shadowed = [{"id": other.model_id, "path": str(other.path), "by": str(winner.path)}
+                for other, winner in resolution.shadowed]
     for problem in problems:
         print(f"iik models: skipped {problem}", file=sys.stderr)
+    for entry in shadowed:
+        print(f"iik models: {entry['path']} is shadowed by {entry['by']} (the first folder wins on equal model ids)",
+              file=sys.stderr)
     if args.json:
-        print(json.dumps({"models": rows}))
+        print(json.dumps({"models": rows, "shadowed": shadowed}))
     elif not rows:
-        print(f"no models in {where(models_dir, args)}")
+        print(f"no models in {where(models_dirs, args)}")
     else:
-        print(f"{'model':<24} {'dof':>4} {'neurons':>8} {'limb length':>12}  joints -> end effector")
+        several = len(models_dirs) > 1
+        print(f"{'model':<24} {'dof':>4} {'neurons':>8} {'limb length':>12}  joints -> end effector"
+              + ("  [folder]" if several else ""))
         for r in rows:
             print(f"{r['id']:<24} {r['dof']:>4} {r['neurons']:>8} {r['limb_length']:>12.4g}  "
-                  f"{', '.join(r['joints'])} -> {r['end_effector']}")
+                  f"{', '.join(r['joints'])} -> {r['end_effector']}" + (f"  [{r['folder']}]" if several else ""))
     return 0
 
 

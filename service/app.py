@@ -20,12 +20,12 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
 
-from . import __version__, connections, edge, metrics, openapi, process, work
+from . import __version__, connections, edge, metrics, openapi, process, reload, work
 from .errors import ApiError, field_path
 from .keys import KeyFileError, Keys
 from .lane import with_lane
 from .registry import ModelRegistry
-from .routes import docs, health, models, solve, stream, viewer
+from .routes import admin, docs, health, models, solve, stream, viewer
 from .settings import Settings
 
 log = logging.getLogger("iik.service")
@@ -51,10 +51,12 @@ def create_app(settings: Settings, registry: ModelRegistry | None = None) -> Fas
     metrics.MODELS_LOADED.set(len(registry.entries))
     _share_the_interpreter()
     # The compute routes first: routes are matched in order, and they are the hot path.
-    for router in (solve.router, stream.router, models.router, health.router, viewer.router, docs.router):
+    for router in (solve.router, stream.router, admin.router, models.router, health.router, viewer.router, docs.router):
         app.include_router(router)
     _install_error_handlers(app)
     openapi.install(app, registry)
+    # The document lists each model's operations: rebuilt when the models change.
+    registry.when_models_change(lambda changed, changes: setattr(app, "openapi_schema", None))
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=list(settings.cors_origins), allow_methods=["GET", "POST"],
@@ -100,14 +102,18 @@ def app_from_env():
     --workers N`` loads none (see service/cli.py).
     """
     process.die_with_parent()
+    reload.catch_sighup()  # from here on SIGHUP reloads, it never ends the worker
     settings = Settings.from_env()
     try:
         keys = Keys.from_settings(settings)
     except KeyFileError as err:  # the parent read the same file moments ago: changed or removed since
         log.error("%s", err)
         raise SystemExit(3) from None
-    app = create_app(settings, ModelRegistry.load(settings.models_dir, settings.max_model_bytes))
-    return edge.wrap(with_lane(app), keys)
+    registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
+    app = create_app(settings, registry)
+    served = edge.wrap(with_lane(app), keys)
+    reload.start(app, registry, settings, served)
+    return served
 
 
 def _install_error_handlers(app: FastAPI) -> None:

@@ -23,9 +23,9 @@ import inspect
 import logging
 import logging.config
 import os
+import signal
 import socket
 import sys
-from pathlib import Path
 
 import uvicorn
 from uvicorn.supervisors import Multiprocess
@@ -48,38 +48,81 @@ def register(subparsers) -> None:
         description="Serve every model under the models directory (REST under /v1, WebSocket /v1/stream, "
                     "OpenAPI at /docs). Settings not given as options come from IIK_* environment variables.",
     )
-    p.add_argument("--models-dir", type=Path, default=None,
-                   help="models directory (default: $IIK_MODELS_DIR, else ./models, else the shipped models)")
+    p.add_argument("--models-dir", default=None, metavar="DIR",
+                   help=f"models folder, or several as DIR{os.pathsep}DIR, the first winning on equal model ids "
+                        "(default: $IIK_MODELS_DIR, else ./models, else the shipped models); watched for new, "
+                        "replaced and removed model files")
     p.add_argument("--host", default=None, help="interface to listen on (default: $IIK_HOST, else 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="TCP port (default: $IIK_PORT, else 8000; 0: any free)")
     p.add_argument("--workers", type=int, default=None, help="server processes (default: $IIK_WORKERS, else 1)")
     p.set_defaults(handler=serve)
+    r = subparsers.add_parser(
+        "reload", help="tell a running iik serve to reload its models and API keys now",
+        description="Ask a running server (every worker of it) to look at its models folders again and to read its "
+                    "API key files again, as SIGHUP does, and print what changed. Exits 1 when a model file was "
+                    "skipped. The key, if the server needs one, comes from $IIK_API_KEY.",
+    )
+    r.add_argument("--url", default=None,
+                   help="the server (default: http://127.0.0.1:$IIK_PORT, else http://127.0.0.1:8000)")
+    r.set_defaults(handler=reload_server)
 
 
 def serve(args: argparse.Namespace) -> int:
     settings = _settings_of(args)
-    if not settings.models_dir.is_dir():
-        raise _usage_error(f"models directory {settings.models_dir} does not exist (set --models-dir or IIK_MODELS_DIR)")
+    _check_folders(settings)
     keys = keys_of(settings)
     logging.config.dictConfig(log_config(settings))
     raise_fd_limit()  # the workers inherit it
     sock = bind(settings.host, settings.port)
     settings = settings.model_copy(update={"port": sock.getsockname()[1]})
     if settings.workers == 1:
-        from . import edge
+        from . import edge, reload
         from .app import create_app  # imported late: `iik --help` need not load the web stack
         from .lane import with_lane
         from .registry import ModelRegistry
 
+        reload.catch_sighup()  # from here on SIGHUP reloads, it never ends the process
         registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
         _log_listening(settings, keys)
-        return _run_single(settings, edge.wrap(with_lane(create_app(settings, registry)), keys), sock)
+        app = create_app(settings, registry)
+        served = edge.wrap(with_lane(app), keys)
+        reload.start(app, registry, settings, served)
+        return _run_single(settings, served, sock)
     _log_listening(settings, keys)
     _check_model_files(settings.models_dir)
     # The workers are new interpreters: they rebuild these settings from the environment.
     os.environ.update(settings.to_env())
     process.become_lean_master(sock, __spec__.name)  # returns only where it cannot
     return _run_workers(settings, sock)
+
+
+def reload_server(args: argparse.Namespace) -> int:
+    """``iik reload``: POST /v1/admin/reload, and one line per change (see service/routes/admin.py)."""
+    import httpx  # a dependency of the service already (its client)
+
+    url = (args.url or f"http://127.0.0.1:{os.environ.get('IIK_PORT', '').strip() or 8000}").rstrip("/")
+    key = os.environ.get("IIK_API_KEY", "").strip()
+    headers = {"authorization": f"Bearer {key}"} if key else {}
+    try:
+        answer = httpx.post(url + "/v1/admin/reload", headers=headers, timeout=300)
+    except httpx.HTTPError as err:
+        raise _usage_error(f"cannot reach {url}: {err}") from None
+    except ValueError as err:  # not a URL httpx can use
+        raise _usage_error(f"--url {url[:200]!r}: {err}") from None
+    try:
+        doc = answer.json()
+    except ValueError:
+        raise _usage_error(f"{url} answered HTTP {answer.status_code}, not JSON: is it an iik server?") from None
+    if answer.status_code != 200:
+        error = doc.get("error", {}) if isinstance(doc, dict) else {}
+        raise _usage_error(f"{url} refused the reload (HTTP {answer.status_code} {error.get('code', '')}): "
+                           f"{error.get('message', answer.text[:200])}")
+    models = doc["models"]
+    workers = "; every worker told to reload" if doc.get("workers") == "all" else ""
+    print(f"{url} reloaded (pid {doc.get('pid')}{workers}): {doc.get('summary')}; API keys {doc.get('keys')}")
+    for skipped in models["skipped"]:
+        print(f"iik reload: skipped {skipped['path']}: {skipped['reason']}", file=sys.stderr)
+    return 1 if models["skipped"] else 0
 
 
 def supervise() -> int:
@@ -119,15 +162,26 @@ def keys_of(settings: Settings) -> Keys | None:
         raise _usage_error(str(err)) from None
 
 
-def _check_model_files(models_dir: Path) -> None:
-    """What the parent of several workers checks itself (it loads no model): that the directory
-    holds model files. Each worker logs every model it loads or skips."""
-    count = sum(1 for _ in models_dir.rglob(f"*{MODEL_EXTENSION}"))
+def _check_folders(settings: Settings) -> None:
+    """Every models folder exists: a typo would otherwise serve nothing from it, without a word."""
+    given = settings.models_dir
+    for folder in given:
+        if not folder.is_dir():
+            which = "models directory" if len(given) == 1 else "models folder"
+            raise _usage_error(f"{which} {folder} does not exist (set --models-dir or IIK_MODELS_DIR; several "
+                               f"folders are written DIR{os.pathsep}DIR)")
+
+
+def _check_model_files(models_dirs) -> None:
+    """What the parent of several workers checks itself (it loads no model): that the folders
+    hold model files. Each worker logs every model it loads or skips."""
+    where = os.pathsep.join(str(folder) for folder in models_dirs)
+    count = sum(1 for folder in models_dirs for _ in folder.rglob(f"*{MODEL_EXTENSION}"))
     if not count:
-        log.warning("no model file (*%s) under %s: the service will list none (serve another directory "
-                    "with --models-dir DIR or IIK_MODELS_DIR)", MODEL_EXTENSION, models_dir)
+        log.warning("no model file (*%s) under %s: the service will list none until model files appear there "
+                    "(serve another folder with --models-dir DIR or IIK_MODELS_DIR)", MODEL_EXTENSION, where)
     else:
-        log.info("%d model file(s) under %s: each worker loads and warms them up", count, models_dir)
+        log.info("%d model file(s) under %s: each worker loads and warms them up", count, where)
 
 
 def _settings_of(args: argparse.Namespace) -> Settings:
@@ -208,7 +262,20 @@ class Supervisor(Multiprocess):
     """uvicorn's supervisor of the workers, closing its own copy of the listening socket as soon
     as it is told to stop: while it holds it the kernel goes on accepting connections that no
     worker will answer (reset when it exits). The port refuses once the workers, stopping,
-    have closed theirs."""
+    have closed theirs.
+
+    SIGHUP is passed on to every worker, each of which reloads its models and API keys in place
+    (service/reload.py): uvicorn's own answer, replacing every worker, would end every stream.
+    """
+
+    def handle_hup(self) -> None:
+        pids = [process.pid for process in self.processes if process.pid is not None]
+        log.info("SIGHUP: asking %d worker(s) to reload their models and API keys", len(pids))
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGHUP)
+            except OSError:  # a worker that just died: the supervisor starts another, which loads anew
+                pass
 
     def handle_term(self) -> None:
         self._stop_listening()
@@ -224,6 +291,8 @@ class Supervisor(Multiprocess):
 
 
 def _run_workers(settings: Settings, sock: socket.socket) -> int:
+    if hasattr(signal, "SIGHUP"):  # until the supervisor's own handler is in place, a SIGHUP is nothing
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
     process.mark_master()
     config = uvicorn_config(settings, APP_FACTORY)
     if "target" in inspect.signature(Multiprocess).parameters:  # older uvicorn releases

@@ -233,6 +233,9 @@ class ModelSummary(BaseModel):
     dof: int
     neurons: int
     limb_length: float
+    folder: str | None = Field(None, description="the models folder the model's file is in, as the server was given it")
+    sha256: str | None = Field(None, description="SHA-256 of the model's file, as sha256sum prints it")
+    loaded_at: str | None = Field(None, description="when the file was loaded (UTC, ISO 8601): at start-up, or by a reload")
 
 
 class ModelDetail(ModelSummary):

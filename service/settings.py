@@ -16,6 +16,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from iik_core import folders
+
 ENV_PREFIX = "IIK_"
 MIB = 1024 * 1024
 
@@ -28,7 +30,7 @@ class SettingsError(ValueError):
     """An environment variable (or option) with a value the service cannot use."""
 
 
-def default_models_dir() -> Path:
+def default_models_dir() -> tuple[Path, ...]:
     """``./models`` when it exists (the contract's default), else the shipped models: the same
     default as every other ``iik`` command (one definition, in ``iik_core.cli``).
 
@@ -36,7 +38,7 @@ def default_models_dir() -> Path:
     reads its settings without importing the numerical modules that ``iik_core.cli`` brings."""
     from iik_core import cli
 
-    return cli.fallback_models_dir()
+    return (cli.fallback_models_dir(),)
 
 
 class Settings(BaseModel):
@@ -44,7 +46,9 @@ class Settings(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    models_dir: Path = Field(default_factory=default_models_dir, description="directory of SKELETON/LIMB.iikm files")
+    models_dir: tuple[Path, ...] = Field(
+        default_factory=default_models_dir, min_length=1,
+        description="models folders of SKELETON/LIMB.iikm files, in order (the first folder wins on equal model ids)")
     host: str = Field("127.0.0.1", min_length=1, description="interface to listen on")
     port: Annotated[int, Field(ge=0, le=65535)] = Field(8000, description="TCP port (0: any free port)")
     workers: Annotated[int, Field(ge=1, le=64)] = Field(1, description="server processes")
@@ -78,6 +82,9 @@ class Settings(BaseModel):
     metrics_keys_file: Path | None = Field(None, description="file of SHA-256 hashes of the keys that open /metrics")
     # Models (see service/registry.py).
     max_model_bytes: Annotated[int, Field(ge=1024)] = Field(256 * MIB, description="largest model file loaded")
+    watch_interval: Annotated[float, Field(ge=0, le=3600)] = Field(
+        0.5, description="seconds between two looks at the models folders for added, replaced or removed files "
+                         "(0: reload only on SIGHUP, iik reload or POST /v1/admin/reload)")
 
     @field_validator("cors_origins", mode="before")
     @classmethod
@@ -85,6 +92,14 @@ class Settings(BaseModel):
         # The environment carries a comma-separated list.
         if isinstance(value, str):
             return tuple(part.strip() for part in value.split(",") if part.strip())
+        return value
+
+    @field_validator("models_dir", mode="before")
+    @classmethod
+    def _split_folders(cls, value):
+        # One folder or several: "models:../my-models" (os.pathsep), a path, or a sequence of them.
+        if isinstance(value, (str, Path)):
+            return tuple(folders.split(str(value), ""))
         return value
 
     @field_validator("log_level", "log_format", mode="before")
@@ -124,7 +139,9 @@ class Settings(BaseModel):
             value = getattr(self, name)
             if value is None:
                 continue  # unset: the other process's default is the same
-            if isinstance(value, tuple):
+            if name == "models_dir":
+                value = folders.join(value)
+            elif isinstance(value, tuple):
                 value = ",".join(value)
             elif isinstance(value, bool):
                 value = "true" if value else "false"
@@ -141,4 +158,4 @@ def _describe(err: ValidationError, options: Mapping) -> str:
     problem = err.errors(include_url=False)[0]
     field = str(problem["loc"][0]) if problem["loc"] else "settings"
     source = "--" + field.replace("_", "-") if field in options else env_name(field)
-    return f"{source}: {problem['msg']}"
+    return f"{source}: {problem['msg'].removeprefix('Value error, ')}"

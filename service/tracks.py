@@ -9,6 +9,11 @@ The state lives in the connection's :class:`TrackTable` and ends with it: nothin
 between connections, and a table holds at most :data:`MAX_TRACKS` tracks, so a client cannot
 grow the server's memory without bound. A frame that gets an error answer leaves its track
 as it was.
+
+A track remembers which load of its model answered it (:attr:`.registry.ModelEntry.generation`).
+When the model has been replaced since (a reload), the previous answer belongs to another
+model, possibly of other joints: the frame is answered afresh, as with ``reset``, and its answer
+says so in ``warnings``.
 """
 from __future__ import annotations
 
@@ -50,6 +55,7 @@ class TrackTable:
     def __init__(self, limit: int = MAX_TRACKS) -> None:
         self.limit = limit
         self._last: dict[tuple[str, str], np.ndarray] = {}
+        self._generation: dict[tuple[str, str], int] = {}  # the model load that answered the last frame
         # Per track held, the operation answering its next frame (no reset): one per track, so
         # a rig's every frame needs neither a new object nor its name checked again.
         self._next: dict[tuple[str, str], TrackedSolve] = {}
@@ -73,8 +79,13 @@ class TrackTable:
                            "track's name (with \"reset\": true to start it afresh) or open another connection")
         return None if reset else self._last.get(key)
 
-    def store(self, key: tuple[str, str], dofs: np.ndarray) -> None:
+    def replaced(self, key: tuple[str, str], generation: int) -> bool:
+        """Whether the track's last frame was answered by another load of its model."""
+        return self._generation.get(key, generation) != generation
+
+    def store(self, key: tuple[str, str], dofs: np.ndarray, generation: int = 0) -> None:
         self._last[key] = dofs
+        self._generation[key] = generation
         if key not in self._next:
             self._next[key] = TrackedSolve(self, key[1], False)
 
@@ -93,8 +104,14 @@ class TrackedSolve:
 
     def __call__(self, entry, req) -> dict:
         key = (entry.id, self.name)
-        answer, dofs = compute.solve_tracked(entry, req, self.table.previous(key, self.reset))
-        self.table.store(key, dofs)  # only once answered: an error leaves the track as it was
+        previous = self.table.previous(key, self.reset)
+        replaced = previous is not None and self.table.replaced(key, entry.generation)
+        answer, dofs = compute.solve_tracked(entry, req, None if replaced else previous)
+        self.table.store(key, dofs, entry.generation)  # only once answered: an error leaves the track as it was
+        if replaced:
+            answer.setdefault("warnings", []).append(
+                f"the model {entry.id} was replaced (its file was reloaded) since this track's last frame: the track "
+                f"started afresh from this frame")
         return answer
 
 

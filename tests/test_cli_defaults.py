@@ -62,9 +62,9 @@ def test_without_a_local_models_directory_every_command_uses_the_shipped_models(
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("IIK_MODELS_DIR", raising=False)
-    assert Settings.from_env({}).models_dir == iik_cli.default_models_dir() == SHIPPED
+    assert list(Settings.from_env({}).models_dir) == iik_cli.default_models_dirs() == [SHIPPED]
     (tmp_path / "models").mkdir()
-    assert Settings.from_env({}).models_dir == iik_cli.default_models_dir() == Path("models")
+    assert list(Settings.from_env({}).models_dir) == iik_cli.default_models_dirs() == [Path("models")]
 
 
 def test_no_model_messages_name_the_directory_and_the_option(tmp_path, target):

@@ -44,14 +44,8 @@ async def model_detail(entry: ModelDep) -> Response:
 
 @router.get("/{skeleton}/{limb}/space", responses=error_responses(404), openapi_extra=model_path_doc(),
             summary="What limb space is for one model: origin, frame, rest positions, units and axes of the data")
-async def model_space(entry: ModelDep, request: Request) -> Response:
-    cache = getattr(request.app.state, "model_spaces", None)
-    if cache is None:
-        cache = request.app.state.model_spaces = {}
-    body = cache.get(entry.id)
-    if body is None:  # once per model: it never changes
-        body = cache[entry.id] = codec.dumps(limb_space(entry.model))
-    return Response(body, media_type="application/json")
+async def model_space(entry: ModelDep) -> Response:
+    return Response(entry.space_json or codec.dumps(limb_space(entry.model)), media_type="application/json")
 
 
 @router.api_route("/{rest:path}", methods=ALL_METHODS, include_in_schema=False)
