@@ -7,6 +7,8 @@
 #   deploy/fleet.sh status     one line per replica: INDEX PORT PID STATE (ready | draining | down)
 #   deploy/fleet.sh kill I     SIGKILL replica I (a crash); it stays down
 #   deploy/fleet.sh restart I  SIGTERM replica I, wait for its exit, start it again, wait until ready
+#   deploy/fleet.sh reload     every replica reloads its models and API keys in place (SIGHUP);
+#                              returns once each has, one line per replica saying what changed
 #   deploy/fleet.sh down       stop everything it started (idempotent)
 #
 # Replicas are numbered from 1; replica I listens on IIK_FLEET_BASE_PORT + I - 1. `restart`
@@ -28,6 +30,7 @@
 #                            start compiles the numerical kernels)
 #   IIK_FLEET_STOP_TIMEOUT   seconds a replica may take to exit after SIGTERM before it is
 #                            killed (default 30)
+#   IIK_FLEET_RELOAD_TIMEOUT seconds a replica may take to reload (default 60)
 #   IIK_* settings of `iik serve` (IIK_MODELS_DIR, IIK_LOG_LEVEL, ...) reach every replica.
 #
 # "Ready" means what HAProxy and a rig need: the replica's /readyz is 200 with nothing left
@@ -42,6 +45,7 @@ template="$root/deploy/haproxy.cfg"
 haproxy_bin="${IIK_FLEET_HAPROXY:-haproxy}"
 ready_timeout="${IIK_FLEET_READY_TIMEOUT:-300}"
 stop_timeout="${IIK_FLEET_STOP_TIMEOUT:-30}"
+reload_timeout="${IIK_FLEET_RELOAD_TIMEOUT:-60}"
 max_replicas=64
 
 die() { echo "$prog: error: $*" >&2; exit 1; }
@@ -49,12 +53,12 @@ say() { echo "$prog: $*"; }
 warn() { echo "$prog: warning: $*" >&2; }
 usage() {
   echo "usage:" >&2
-  sed -n '5,10p' "${BASH_SOURCE[0]}" | sed 's/^#//' >&2
+  sed -n '5,12p' "${BASH_SOURCE[0]}" | sed 's/^#//' >&2
   exit 2
 }
 
 is_uint() { [[ "$1" =~ ^[0-9]+$ ]]; }
-for name in IIK_FLEET_READY_TIMEOUT IIK_FLEET_STOP_TIMEOUT IIK_FLEET_PORT IIK_FLEET_BASE_PORT; do
+for name in IIK_FLEET_READY_TIMEOUT IIK_FLEET_STOP_TIMEOUT IIK_FLEET_RELOAD_TIMEOUT IIK_FLEET_PORT IIK_FLEET_BASE_PORT; do
   value="${!name-}"
   [ -z "$value" ] || is_uint "$value" || die "$name must be a whole number, got '$value'"
 done
@@ -452,6 +456,52 @@ cmd_restart() {
   say "replica $i restarted on port $(replica_port "$i") (pid $(replica_pid "$i")) in $(( SECONDS - started )) s"
 }
 
+# Every replica that is up reloads its models and API keys in place: SIGHUP, which `iik serve`
+# answers by reloading (never by stopping: no connection is cut, no request dropped). All are
+# signalled at once, then each one's log is read from where it stood until its "reload done
+# (SIGHUP)" line. Exits 1 when a replica did not confirm, or skipped a model file.
+cmd_reload() {
+  [ "$#" -eq 0 ] || usage
+  lock
+  load_fleet
+  local i pid line count failed=0 up=()
+  local -A offset
+  for (( i = 1; i <= replicas; i++ )); do
+    if pid="$(replica_pid "$i")"; then
+      offset[$i]=$(( $(stat -c %s "$(log_file "$i")" 2>/dev/null || echo 0) + 1 ))
+      kill -HUP "$pid"
+      up+=("$i")
+    else
+      warn "replica $i is down: not reloaded (it loads the models folders as they are when it starts)"
+    fi
+  done
+  [ "${#up[@]}" -gt 0 ] || die "no replica is up to reload"
+  for i in "${up[@]}"; do
+    local deadline=$(( SECONDS + reload_timeout ))
+    until line="$(tail -c "+${offset[$i]}" "$(log_file "$i")" | grep -m1 -F "reload done (SIGHUP)")"; do
+      if ! replica_pid "$i" >/dev/null; then
+        echo "$prog: error: replica $i exited while reloading; the end of its log, $(log_file "$i"):" >&2
+        tail -n 15 "$(log_file "$i")" | sed 's/^/    /' >&2
+        failed=1
+        continue 2
+      fi
+      if [ "$SECONDS" -ge "$deadline" ]; then
+        echo "$prog: error: replica $i did not confirm its reload within ${reload_timeout} s (log: $(log_file "$i"))" >&2
+        failed=1
+        continue 2
+      fi
+      sleep 0.1
+    done
+    say "replica $i: ${line#*reload done (SIGHUP) }"
+    tail -c "+${offset[$i]}" "$(log_file "$i")" | grep -F -e "skipped model file" -e "API keys not reloaded" \
+      | sed "s|^[A-Z]*: *||; s|^|$prog: replica $i: |" >&2 || true
+    count=0
+    [[ "$line" =~ ([0-9]+)\ file\(s\)\ skipped ]] && count="${BASH_REMATCH[1]}"
+    [ "$count" -eq 0 ] || failed=1
+  done
+  [ "$failed" -eq 0 ] || exit 1
+}
+
 # Stops every process the run directory names: HAProxy first (no new connections), then
 # the replicas with SIGTERM, SIGKILL for any still there after IIK_FLEET_STOP_TIMEOUT.
 stop_all() {
@@ -500,6 +550,7 @@ case "$command" in
   status) cmd_status "$@" ;;
   kill) cmd_kill "$@" ;;
   restart) cmd_restart "$@" ;;
+  reload) cmd_reload "$@" ;;
   down) cmd_down "$@" ;;
   -h | --help | help) usage ;;
   *) echo "$prog: unknown command '$command'" >&2; usage ;;
