@@ -83,12 +83,18 @@ FINAL_CLOSE_CODES = frozenset({1002, 1003, 1007, 1008, 1009, 1010})
 class ServiceError(Exception):
     """The service refused a request (or could not be reached: ``code == "connection_error"``)."""
 
-    def __init__(self, status: int | None, code: str, message: str, fields: list | None = None) -> None:
-        super().__init__(f"{status} {code}: {message}" if status else f"{code}: {message}")
+    def __init__(self, status: int | None, code: str, message: str, fields: list | None = None, *,
+                 item: int | None = None, request_id: Any = None, model: str | None = None) -> None:
+        which = "" if item is None else f"item {item} ({model or 'no model'}, id {request_id!r}): "
+        super().__init__(f"{which}{status} {code}: {message}" if status else f"{which}{code}: {message}")
         self.status = status
         self.code = code
         self.message = message
         self.fields = fields or []
+        # For an answer of an array message (Stream.many): which request it was.
+        self.item = item
+        self.request_id = request_id
+        self.model = model
 
 
 # --- shared request building --------------------------------------------------------------------
@@ -218,9 +224,38 @@ def _ws_url(base_url: str) -> str:
 
 def _result(answer: dict) -> dict:
     if "error" in answer:
-        error = answer["error"]
-        raise ServiceError(None, error.get("code", "error"), error.get("message", ""), error.get("fields"))
+        raise _stream_error(answer)
     return answer["result"]
+
+
+def _stream_error(answer: dict, **which) -> ServiceError:
+    error = answer["error"]
+    return ServiceError(None, error.get("code", "error"), error.get("message", ""), error.get("fields"), **which)
+
+
+def _many_requests(requests: Iterable[dict]) -> list[dict]:
+    requests = list(requests)
+    if not requests:
+        raise ValueError("many() needs at least one request")
+    for i, request in enumerate(requests):
+        if not isinstance(request, dict):
+            raise ValueError(f"request {i} of many() must be a dict such as {{'op': 'solve', 'model': ..., "
+                             f"'target': [x, y, z]}} (or Track.request(target)), got {type(request).__name__}")
+    return requests
+
+
+def _items(requests: list[dict], answers) -> list:
+    """An array message's answers, one per request in order: each its ``result``, or for an error
+    answer a :class:`ServiceError` naming the item (index, model, id), so that one bad limb does
+    not lose the frame's other answers. A refusal of the whole message is raised."""
+    if isinstance(answers, dict) and "error" in answers:  # the message as a whole was refused (too many items...)
+        raise _stream_error(answers)
+    if not isinstance(answers, list) or len(answers) != len(requests):
+        got = f"{len(answers)} answers" if isinstance(answers, list) else type(answers).__name__
+        raise ServiceError(None, "bad_answer", f"{len(requests)} requests were answered with {got}")
+    return [_stream_error(answer, item=i, request_id=answer.get("id"), model=request.get("model"))
+            if "error" in answer else answer["result"]
+            for i, (request, answer) in enumerate(zip(requests, answers))]
 
 
 class _Ids:
@@ -485,6 +520,11 @@ class Client:
     def model(self, model: str) -> dict:
         return self._get(_model_path(model))
 
+    def space(self, model: str) -> dict:
+        """What limb space is for the model (``GET .../space``): origin, frame, units, axes; see
+        :class:`service.client_space.Axes.from_space`."""
+        return self._get(_model_path(model) + "/space")
+
     def solve(self, model: str, target, *, refine: bool = False, tolerance: float | None = None,
               max_iterations: int | None = None, previous=None,
               orientation=None, orientation_weight: float | None = None,
@@ -688,10 +728,14 @@ class Stream:
         self.send(_op(op, model, _fields(**fields)))
         return _result(self.receive())
 
-    def many(self, requests: Iterable[dict]) -> list[dict]:
-        """Send the requests as one array message; their results in order (raises on the first error)."""
-        self.send(list(requests))
-        return [_result(a) for a in self.receive()]
+    def many(self, requests: Iterable[dict]) -> list:
+        """Send the requests as one array message (all the limbs of a frame); one entry per
+        request, in order: its result, or the :class:`ServiceError` of an item answered with an
+        error (``.item``, ``.model`` and ``.request_id`` say which; nothing is raised for it).
+        Requests are dicts as the protocol's, or :meth:`Track.request` frames."""
+        requests = _many_requests(requests)
+        self.send(requests)
+        return _items(requests, self.receive())
 
     def solve(self, model: str, target, *, refine: bool = False, tolerance: float | None = None,
               max_iterations: int | None = None, previous=None,
@@ -727,12 +771,32 @@ class Stream:
         return Track(self, model, _track_name(name))
 
 
-class Track:
-    """One limb followed frame by frame on a :class:`Stream` (the server keeps its last answer)."""
+class _TrackFrames:
+    """What both kinds of track share: the pending reset, and a frame as a request of its own."""
 
-    def __init__(self, stream: "Stream", model: str, name: str) -> None:
+    def __init__(self, stream, model: str, name: str) -> None:
         self.stream, self.model, self.name = stream, model, name
         self._reset = False
+
+    def request(self, target, *, tolerance: float | None = None, max_iterations: int | None = None,
+                orientation=None, orientation_weight: float | None = None,
+                hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+        """This frame as one request of an array message (``stream.many([...])``), with the
+        track's pending reset. Send it: if it is answered with an error, call :meth:`reset`
+        again when a reset was pending (an error answer leaves the server's track as it was)."""
+        body = _solve_body(target, False, tolerance, max_iterations,
+                           orientation=orientation, orientation_weight=orientation_weight,
+                           hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+        reset, self._reset = self._reset, False
+        return _op("solve", self.model, {**body, **_track_fields(self.name, reset)})
+
+    def reset(self) -> None:
+        """Start afresh: the next frame is answered as a new track's first frame."""
+        self._reset = True
+
+
+class Track(_TrackFrames):
+    """One limb followed frame by frame on a :class:`Stream` (the server keeps its last answer)."""
 
     def solve(self, target, *, tolerance: float | None = None, max_iterations: int | None = None,
               orientation=None, orientation_weight: float | None = None,
@@ -747,10 +811,6 @@ class Track:
         except BaseException:
             self._reset = self._reset or reset  # not answered: the reset still applies to the next frame
             raise
-
-    def reset(self) -> None:
-        """Start afresh: the next frame is answered as a new track's first frame."""
-        self._reset = True
 
 
 def _track_fields(track: str | None, reset: bool) -> dict:
@@ -795,6 +855,11 @@ class AsyncClient:
 
     async def model(self, model: str) -> dict:
         return await self._get(_model_path(model))
+
+    async def space(self, model: str) -> dict:
+        """What limb space is for the model (``GET .../space``): origin, frame, units, axes; see
+        :class:`service.client_space.Axes.from_space`."""
+        return await self._get(_model_path(model) + "/space")
 
     async def solve(self, model: str, target, *, refine: bool = False, tolerance: float | None = None,
                     max_iterations: int | None = None, previous=None,
@@ -1019,9 +1084,11 @@ class AsyncStream:
         await self.send(_op(op, model, _fields(**fields)))
         return _result(await self.receive())
 
-    async def many(self, requests: Iterable[dict]) -> list[dict]:
-        await self.send(list(requests))
-        return [_result(a) for a in await self.receive()]
+    async def many(self, requests: Iterable[dict]) -> list:
+        """As :meth:`Stream.many`: results, or :class:`ServiceError` for the items refused, in order."""
+        requests = _many_requests(requests)
+        await self.send(requests)
+        return _items(requests, await self.receive())
 
     async def solve(self, model: str, target, *, refine: bool = False, tolerance: float | None = None,
                     max_iterations: int | None = None, previous=None,
@@ -1055,12 +1122,8 @@ class AsyncStream:
         return AsyncTrack(self, model, _track_name(name))
 
 
-class AsyncTrack:
+class AsyncTrack(_TrackFrames):
     """One limb followed frame by frame on an :class:`AsyncStream`."""
-
-    def __init__(self, stream: AsyncStream, model: str, name: str) -> None:
-        self.stream, self.model, self.name = stream, model, name
-        self._reset = False
 
     async def solve(self, target, *, tolerance: float | None = None, max_iterations: int | None = None,
                     orientation=None, orientation_weight: float | None = None,
@@ -1074,6 +1137,3 @@ class AsyncTrack:
         except BaseException:
             self._reset = self._reset or reset
             raise
-
-    def reset(self) -> None:
-        self._reset = True
