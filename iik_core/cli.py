@@ -27,8 +27,6 @@ END_SITE = "end-site"
 SHIPPED_MODELS_DIR = folders.SHIPPED_MODELS_DIR
 MODELS_DIR_RULE = "$IIK_MODELS_DIR, else ./models if it exists, else the shipped models"
 MODELS_DIR_FORM = f"DIR, or several as DIR{folders.SEPARATOR}DIR (the first folder wins on equal model ids)"
-# A target this many limb lengths from the first joint is almost surely in the wrong space or units.
-FAR_TARGET = 1.5
 
 
 class UsageError(ValueError):
@@ -300,25 +298,38 @@ def _solve(args) -> int:
         solution = solver.solve(target, args.refine, args.tolerance, args.max_iterations, **goal)
         return solution_to_dict(model.limb, solution)
 
+    warn = _target_warner(model)
     if not args.stdin:
         out = answer(args.target)
-        _warn_far(args.target, model.limb.limb_length)
+        warn(args.target, out)
         print(json.dumps(out))
         return 0
-    return _solve_lines(answer, model.limb.limb_length)
+    return _solve_lines(answer, warn)
 
 
-def _warn_far(target, limb_length: float, line: int | None = None) -> None:
-    """A target far past the limb's reach is answered, with a hint about space and units on stderr."""
-    distance = sum(float(v) ** 2 for v in target) ** 0.5
-    if distance > FAR_TARGET * limb_length:
+def _target_warner(model):
+    """``warn(target, answer)``: prints on standard error the warnings HTTP would give the same
+    answer (a target far outside the reach, or in another unit). The words come from the
+    ``iik.warnings`` entry point (the service's, so that both say the same); without one, nothing."""
+    found = [entry for entry in entry_points(group="iik.warnings") if entry.name == "targets"]
+    try:
+        warnings_of = found[0].load() if found else None
+    except ImportError:
+        warnings_of = None
+
+    def warn(target, out: dict, line: int | None = None) -> None:
+        if warnings_of is None:
+            return
+        solution = out["candidates"][0] if out.get("candidates") else out
+        if "reachable" not in solution:
+            return
         at = f"line {line}: " if line is not None else ""
-        print(f"iik solve: warning: {at}the target is {distance:.4g} from the first joint, {distance / limb_length:.1f} "
-              f"limb lengths ({limb_length:.4g}): far outside the limb's reach. Is it in limb space (the first joint "
-              f"at the origin) and in the model's units?", file=sys.stderr)
+        for warning in warnings_of(model, target, solution):
+            print(f"iik solve: warning: {at}{warning}", file=sys.stderr)
+    return warn
 
 
-def _solve_lines(answer, limb_length: float) -> int:
+def _solve_lines(answer, warn) -> int:
     """One answer per input line, in order; a bad line gets an error object, the rest go on."""
     failures = 0
     for number, line in enumerate(sys.stdin, start=1):
@@ -331,7 +342,7 @@ def _solve_lines(answer, limb_length: float) -> int:
                     and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in target)):
                 raise ValueError("expected a JSON array of 3 numbers")
             out = answer(target)
-            _warn_far(target, limb_length, number)
+            warn(target, out, number)
         except ValueError as err:
             failures += 1
             message = f"line {number}: {str(err).splitlines()[0][:200]}"

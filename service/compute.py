@@ -17,7 +17,6 @@ batch is computed in chunks, between which its deadline and its client are check
 """
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from itertools import chain
@@ -26,10 +25,10 @@ import numpy as np
 from iik_core.serialize import batch_to_dicts, solution_to_dict
 from iik_core.solver import DEFAULT_MAX_ITERATIONS
 
-from . import codec, columns
+from . import codec, columns, target_warnings
 from .bodies import PlainSolve
 from .errors import ApiError
-from .registry import FAR_FACTOR, ModelEntry
+from .registry import ModelEntry
 from .schemas import MAX_MAGNITUDE, BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
 from .work import Ticket, offload
 
@@ -284,50 +283,10 @@ class Scale:
 IDENTITY = Scale(1.0, None)
 
 
-# Unit ratios named in a warning, as the conversion each is most often (the model's units may be
-# any: what matters is the factor).
-_RATIO_WORDS = {100.0: "100 (as from metres to centimetres)", 0.01: "1/100 (as from centimetres to metres)",
-                2.54: "2.54 (as from inches to centimetres)", 1 / 2.54: "1/2.54 (as from centimetres to inches)"}
-
-
 def target_warning(entry: ModelEntry, model_target, caller_target, scale: Scale, reachable: bool) -> str | None:
-    """Why a target is probably in another space or unit, or None when nothing suggests it.
-
-    Suspect are a target far outside the limb's reach (over FAR_FACTOR limb lengths), one nearer
-    the first joint than any posture inside the joint limits puts the end effector (a target in
-    metres sent to a model in centimetres), and one out of reach that a unit ratio brings within
-    it (see Workspace.unit_ratio, which decides; this function only words it)."""
-    x, y, z = model_target
-    squared = x * x + y * y + z * z
-    far = squared > entry.far_squared
-    if reachable and not far:
-        return None
-    workspace = entry.model.workspace
-    nearest = workspace.nearest_reach
-    near = squared < nearest * nearest
-    ratio = workspace.unit_ratio(model_target, out_of_place=far or near)
-    if not (far or near or ratio):
-        return None
-    distance = math.sqrt(sum(v * v for v in caller_target))
-    caller_length = scale.caller_length
-    length = entry.limb.limb_length if caller_length is None else caller_length
-    units = "the model's units" if caller_length is None else "the same units as limb_length"
-    where = f"the target is {distance:.4g} from the limb's first joint, "
-    if far:
-        message = where + f"{distance / length:.1f} times the "
-        message += ("model's limb length of " if caller_length is None else "limb_length you gave, ") + f"{length:.4g}: "
-        message += f"far outside the limb's reach. Is it in limb space (the first joint at the origin) and in {units}?"
-    elif near:
-        nearest_caller = nearest if scale.to_caller is None else nearest * scale.to_caller
-        message = where + (f"nearer than any posture inside the joint limits brings the end effector "
-                           f"({nearest_caller:.4g}; the limb is {length:.4g} long). Is it in {units}?")
-    else:
-        message = where + f"out of the limb's reach (it is {length:.4g} long)."
-    if ratio:
-        message += f" Scaled by {_RATIO_WORDS[ratio]} it would be within reach."
-    if caller_length is not None:
-        message += f" (The model's own limb length is {entry.limb.limb_length:.4g} in its units.)"
-    return message
+    """The warning for a target out of reach or far (see :mod:`.target_warnings`, which words it)."""
+    return target_warnings.target_warning(entry.model, model_target, caller_target, reachable,
+                                          scale.caller_length, scale.to_caller)
 
 
 def _finish(entry: ModelEntry, scale: Scale, model_target, caller_target, solution: dict, reachable: bool) -> dict:

@@ -56,12 +56,10 @@ from iik_core.serialize import batch_to_dicts, limb_space, model_detail, model_s
 from iik_core.solver import BatchSolution, Solver
 
 from . import codec, metrics, process
+from .target_warnings import far_squared
 
 log = logging.getLogger("iik.service")
 
-# A target farther than this many limb lengths from the first joint gets a warning: it is most
-# likely in world space or in other units, not a pose the limb could take.
-FAR_FACTOR = 1.5
 # Each load of a model file, in this process, gets the next number: an entry's generation.
 _GENERATIONS = itertools.count(1)
 
@@ -85,7 +83,7 @@ class ModelEntry:
     summary: dict
     detail_json: bytes  # the detail answer never changes: encoded once
     neuron_json: list[tuple] = field(repr=False, default_factory=list)
-    far_squared: float = math.inf  # (FAR_FACTOR × limb length)², compared with a target's squared norm
+    far_squared: float = math.inf  # (target_warnings.FAR_FACTOR × limb length)², compared with a target's squared norm
     folder: Path | None = None  # the models folder the file is in, as configured
     sha256: str = ""  # of the whole file, as ``sha256sum`` prints it
     loaded_at: float = 0.0  # time.time() of the load
@@ -377,7 +375,7 @@ class ModelRegistry:
         summary = {**model_summary(model), **served}
         return ModelEntry(
             found.model_id, path, model, solver, summary, codec.dumps({**summary, **model_detail(model)}),
-            _encoded_neurons(model), (FAR_FACTOR * model.limb.limb_length) ** 2, found.folder, digest, loaded_at,
+            _encoded_neurons(model), far_squared(model.limb.limb_length), found.folder, digest, loaded_at,
             next(_GENERATIONS), signature, codec.dumps(limb_space(model)),
         )
 

@@ -186,7 +186,9 @@ def test_a_target_nearer_than_the_limb_reaches_gets_a_warning(http, solvers, mod
         answer = post(http, model_id, "solve", {"target": hollow, **options})
         assert answer["reachable"] is False
         (warning,) = answer["warnings"]
-        assert "nearer than any posture" in warning and f"{nearest:.4g}" in warning and "units" in warning
+        assert "nearer than any posture" in warning and f"{nearest:.4g}" in warning
+        # Asked about units only where a unit factor fits (tests/service/test_target_warnings.py).
+        assert ("units" in warning) == ("Scaled by" in warning), warning
     assert "warnings" in post(http, model_id, "candidates", {"target": hollow})
     hundredth = [v / 100 for v in reachable]
     (warning,) = post(http, model_id, "solve", {"target": hundredth})["warnings"]
