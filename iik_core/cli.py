@@ -11,9 +11,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
-from importlib.metadata import entry_points
+from importlib.metadata import PackageNotFoundError, entry_points, version
 from pathlib import Path
 
 from . import folders
@@ -25,6 +26,7 @@ from .posture_map import UPMParams
 MODEL_PART = folders.MODEL_PART
 END_SITE = "end-site"
 SHIPPED_MODELS_DIR = folders.SHIPPED_MODELS_DIR
+TRACK_NAME = re.compile(r"[A-Za-z0-9_.:-]{1,64}")  # as the stream's track names
 MODELS_DIR_RULE = "$IIK_MODELS_DIR, else ./models if it exists, else the shipped models"
 MODELS_DIR_FORM = f"DIR, or several as DIR{folders.SEPARATOR}DIR (the first folder wins on equal model ids)"
 
@@ -258,6 +260,10 @@ def _add_solve(sub) -> None:
     p.add_argument("model", metavar="S/L")
     p.add_argument("target", nargs="*", type=float, metavar="X Y Z")
     p.add_argument("--stdin", action="store_true", help="read one JSON [x, y, z] per line")
+    p.add_argument("--track", default=None, metavar="NAME",
+                   help="with --stdin: the lines are consecutive frames of one motion, each answered tracked from the "
+                        "line before's answer, as the stream's track NAME (e.g. iik targets CLIP.bvh --model S/L | "
+                        "iik solve S/L --stdin --track clip)")
     p.add_argument("--refine", action="store_true", help="pull the posture exactly onto the target")
     p.add_argument("--candidates", type=int, default=None, metavar="K", help="up to K distinct postures")
     p.add_argument("--max-distance", type=float, default=None, help="candidates: end-effector radius")
@@ -283,6 +289,12 @@ def _solve(args) -> int:
         raise UsageError("--candidates answers one target; it does not combine with --stdin")
     if args.candidates is not None and args.candidates < 1:
         raise UsageError("--candidates must be at least 1")
+    if args.track is not None and not args.stdin:
+        raise UsageError("--track replays frames read with --stdin; give --stdin too (one target alone is not tracked)")
+    if args.track is not None and args.candidates is not None:
+        raise UsageError("--track and --candidates do not combine: a track's frame has one answer")
+    if args.track is not None and not TRACK_NAME.fullmatch(args.track):
+        raise UsageError(f"--track {args.track[:80]!r}: a track name holds 1 to 64 characters of A-Z a-z 0-9 _ . : -")
     model = open_model(models_dir_of(args), args.model, args)
     solver = Solver(model)
     goal = {}
@@ -291,7 +303,14 @@ def _solve(args) -> int:
     if args.hint is not None:
         goal["hint"] = args.hint
 
+    track = {"previous": None}  # the line before's dofs, with --track
+
     def answer(target) -> dict:
+        if args.track is not None:
+            # As the stream's tracked frames: the first refined, each later one from the last answer.
+            solution = solver.solve(target, True, args.tolerance, args.max_iterations, previous=track["previous"], **goal)
+            track["previous"] = solution.dofs  # only once answered: a bad line leaves the track as it was
+            return solution_to_dict(model.limb, solution)
         if args.candidates is not None:
             found = solver.candidates(target, args.candidates, args.max_distance, **goal)
             return {"candidates": [solution_to_dict(model.limb, s) for s in found]}
@@ -354,6 +373,37 @@ def _solve_lines(answer, warn) -> int:
 
 # --- models -------------------------------------------------------------------------------------
 
+def _add_targets(sub) -> None:
+    p = sub.add_parser("targets", help="a BVH clip's limb-space targets for a model, one JSON [x, y, z] per frame",
+                       description="Plays the clip's rotations of the model's chain on the model's own bones and prints "
+                                   "each frame's end-effector position in the model's limb space: the targets that "
+                                   "iik solve --stdin (--track NAME) or a client would send for that motion.")
+    p.add_argument("clip", metavar="CLIP.bvh")
+    p.add_argument("--model", required=True, metavar="S/L", help="the model whose limb the clip drives")
+    p.add_argument("--output", default=None, metavar="FILE", help="write there instead of standard output")
+    add_models_dir(p)
+    p.set_defaults(handler=_targets)
+
+
+def _targets(args) -> int:
+    from .bvh import read_bvh
+    from .skeleton import Limb
+
+    model = open_model(models_dir_of(args), args.model, args)
+    limb = model.limb
+    motion = read_bvh(args.clip)
+    clip_limb = Limb.from_motion(motion, limb.joint_names, limb.end_effector)
+    clip_limb.transfer_to(limb, f"clip {args.clip}")  # refuses a clip whose chain joints are of another kind
+    ends = limb.replay(clip_limb, clip_limb.raw_dofs(motion))[:, -1, :]  # the clip's rotations on the model's bones
+    lines = "".join(json.dumps(point) + "\n" for point in ends.tolist())
+    if args.output is None:
+        sys.stdout.write(lines)
+    else:
+        Path(args.output).write_text(lines)
+        print(f"iik targets: {len(ends)} frames of {args.clip} for {model.model_id} -> {args.output}", file=sys.stderr)
+    return 0
+
+
 def _add_models(sub) -> None:
     p = sub.add_parser("models", help="list the models in the models folders")
     p.add_argument("--json", action="store_true", help="print a JSON document")
@@ -413,12 +463,22 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
+def _installed_version() -> str:
+    """The installed package's version (as ``pip show iik``), or say that it is not installed."""
+    try:
+        return version("iik")
+    except PackageNotFoundError:
+        return "(not installed as a package: run from a source tree)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="iik", description="Natural-posture inverse kinematics from motion capture.")
+    parser.add_argument("--version", action="version", version=f"iik {_installed_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_train(sub)
     _add_solve(sub)
     _add_models(sub)
+    _add_targets(sub)
     for entry in entry_points(group="iik.commands"):
         try:
             register = entry.load()

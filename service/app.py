@@ -25,7 +25,7 @@ from .errors import ApiError, field_path
 from .keys import KeyFileError, Keys
 from .lane import with_lane
 from .registry import ModelRegistry
-from .routes import admin, docs, health, models, solve, stream, viewer
+from .routes import admin, docs, health, home, models, solve, stream, viewer
 from .settings import Settings
 
 log = logging.getLogger("iik.service")
@@ -51,7 +51,8 @@ def create_app(settings: Settings, registry: ModelRegistry | None = None) -> Fas
     metrics.MODELS_LOADED.set(len(registry.entries))
     _share_the_interpreter()
     # The compute routes first: routes are matched in order, and they are the hot path.
-    for router in (solve.router, stream.router, admin.router, models.router, health.router, viewer.router, docs.router):
+    for router in (solve.router, stream.router, admin.router, models.router, health.router, viewer.router, docs.router,
+                   home.router):
         app.include_router(router)
     _install_error_handlers(app)
     openapi.install(app, registry)

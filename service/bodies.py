@@ -223,7 +223,11 @@ def check_batch_size(data, limit: int, field: str = "targets") -> None:
     """413 for an over-long batch, before validating any of its items."""
     items = data.get(field) if isinstance(data, dict) else data
     if isinstance(items, list) and len(items) > limit:
-        raise ApiError(413, "batch_too_large", f"{field}: {len(items)} items exceed the batch limit of {limit}")
+        parts = -(-len(items) // limit)
+        unit = "messages" if field == "message" else "requests"
+        raise ApiError(413, "batch_too_large",
+                       f"{field}: {len(items)} items exceed the batch limit of {limit} (the server's IIK_BATCH_LIMIT): "
+                       f"split them into {parts} {unit} of at most {limit} items each")
 
 
 def declared_length(scope) -> int | None:

@@ -174,6 +174,9 @@ def test_batch_over_the_limit(http):
     targets = [[1.0, -14.0, 2.0]] * (BATCH_LIMIT + 1)
     error = error_of(http.post(f"/v1/models/{LEG}/solve/batch", json={"targets": targets}), 413)
     assert error["code"] == "batch_too_large" and str(BATCH_LIMIT) in error["message"]
+    # What to do about it: the setting that sets the limit, and the split that fits under it.
+    assert "IIK_BATCH_LIMIT" in error["message"] and f"split them into 2 requests of at most {BATCH_LIMIT}" in \
+        error["message"], error["message"]
 
 
 def test_batch_over_the_limit_is_refused_before_its_items_are_validated(http):

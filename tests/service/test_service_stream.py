@@ -156,6 +156,7 @@ def test_oversize_message_is_answered_and_the_connection_stays_open(ws):
 def test_array_over_the_batch_limit(ws):
     answer = exchange(ws, [{}] * (DEFAULTS.batch_limit + 1))
     assert answer["id"] is None and answer["error"]["code"] == "batch_too_large"
+    assert "IIK_BATCH_LIMIT" in answer["error"]["message"] and "split them into 2 messages" in answer["error"]["message"]
 
 
 def test_frame_over_the_hard_limit_closes_with_1009(server):
