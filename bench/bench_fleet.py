@@ -226,13 +226,14 @@ async def http_client(port: int, rate: float, duration: float) -> list:
     async def attempt(sent: float) -> None:
         connection = idle.pop() if idle else Connection(port)
         outcome, attempts = await connection.solve(), 1
+        first, first_at = outcome, time.monotonic()
         if outcome in ("connection error", "503"):
             # A short, jittered pause first: HAProxy has already retried on every replica it
             # could, so an immediate second try would meet the same moment.
             connection.close()
             await asyncio.sleep(random.uniform(0.05, 0.15))
             outcome, attempts = await connection.solve(), 2
-        records.append((sent, time.monotonic() - sent, outcome == "200", attempts, outcome))
+        records.append((sent, time.monotonic() - sent, outcome == "200", attempts, outcome, first, first_at))
         idle.append(connection)
 
     start = time.monotonic()
