@@ -202,13 +202,16 @@ def test_a_clip_plays(browser_page, http, screenshot, spread):
     time.sleep(1.0)
     now = page.evaluate("""(() => { const v = window.iikViewer, c = v.state.clip;
         return { shown: c.shown, frames: c.frames, drawn: v.drawnLimb(), captured: v.drawnCaptured(),
-                 plotted: v.plotPoints(), info: document.getElementById('clip-info').textContent }; })()""")
+                 plotted: v.plotPoints(), info: document.getElementById('clip-info').textContent,
+                 boxes: ['tx', 'ty', 'tz'].map((id) => Number(document.getElementById(id).value)) }; })()""")
     clip = http.get("/viewer/clips/131_03", params={"model": "cmu/right_leg"}).json()
     assert now["frames"] == clip["frames"] == 1102
     assert now["shown"] >= 10, f"only {now['shown']} frames streamed in a second"
     assert now["plotted"] >= now["shown"] - 1 > 0
     assert f"frame {now['shown'] + 1} / 1102" in now["info"]
     same_positions(now["captured"], clip["positions"][now["shown"]])
+    # The target boxes show the frame drawn, not the clip's first target (to their 3 decimals).
+    np.testing.assert_allclose(now["boxes"], clip["targets"][now["shown"]], atol=5e-4)
     expected = http.post("/v1/models/cmu/right_leg/solve", json={"target": clip["targets"][now["shown"]]}).json()
     same_positions(now["drawn"], expected["positions"])
     # Frames go out in order, several per message when the display is slower than the clip.

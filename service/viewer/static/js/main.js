@@ -515,6 +515,7 @@ async function sendClipFrames(clip, first, last) {
       if (n === answer.length - 1) {
         clip.shown = first + n;
         view.setTarget(clip.targets[clip.shown]);
+        showTargetInputs(clip.targets[clip.shown]);  // the boxes follow the clip, not its first frame
         view.setCaptured(clip.positions[clip.shown]);
         draw(result, { ...sent, at, label: `clip frame ${clip.shown + 1}` });
       }
