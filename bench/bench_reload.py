@@ -195,7 +195,9 @@ async def swaps_under(url: str, http_port: int, legs: list[Path], folder: Path, 
     start, swaps = time.monotonic(), []
     out = {"load_at_start": load()}
     n = 0
-    while time.monotonic() + every < start + duration:
+    # The last swap leaves PICKUP_BAR_S * 2 of the run after it, so that it is picked up and
+    # seen by every rig before the end (a pick-up under load takes longer than on its own).
+    while time.monotonic() + max(every, 2 * PICKUP_BAR_S) < start + duration:
         await asyncio.sleep(max(0.0, start + (n + 1) * every - time.monotonic()))
         n += 1
         swaps.append(put(legs[n % 2], folder / "cmu" / "right_leg.iikm"))
@@ -219,7 +221,10 @@ def analyse(rigs: list[Rig], http: list, swaps: list[float], start: float) -> di
     during = [a.latency * 1000 for a in answers if near_swap(a.sent)]
     outside = [a.latency * 1000 for a in answers if not near_swap(a.sent)]
     # A leg frame answered afresh without the rig asking (no reset, not its first frame): a swap's.
-    swap_resets = sum(1 for rig in rigs for a in rig.answers[1:] if not a.reset and not a.tracked[0])
+    fresh = [a for rig in rigs for a in rig.answers[1:] if not a.reset and not a.tracked[0]]
+    swap_resets = len(fresh)
+    # Per swap: how soon the first rig got an answer of the new model (its track started afresh).
+    picked = [min((a.answered - s for a in fresh if a.answered > s), default=float("nan")) for s in swaps]
     return {
         "swaps": len(swaps), "rigs": len(rigs),
         "frames_sent": sum(len(r.first_sent) for r in rigs),
@@ -228,6 +233,7 @@ def analyse(rigs: list[Rig], http: list, swaps: list[float], start: float) -> di
         "frames_with_errors": sum(1 for a in answers if a.error),
         "reconnects": sum(len(r.reconnects) for r in rigs),
         "leg_tracks_reset_by_swaps": swap_resets,
+        "swap_picked_up_seconds": picked,
         "p99_ms_within_0.5s_of_a_swap": percentile(during, 99), "p99_ms_otherwise": percentile(outside, 99),
         "max_ms_within_0.5s_of_a_swap": max(during, default=float("nan")),
         "http_requests": len(http),
@@ -312,7 +318,8 @@ def report(results: dict) -> None:
               f"{r['frames_lost']}, answered twice {r['frames_duplicated']}, with an error {r['frames_with_errors']}, "
               f"reconnects {r['reconnects']}")
         print(f"   leg tracks reset by a swap (and saying so): {r['leg_tracks_reset_by_swaps']} "
-              f"(expected {r['swaps'] * r['rigs']})")
+              f"(expected {r['swaps'] * r['rigs']}); from a swap to a rig's first answer of the new model: "
+              f"{summary(r['swap_picked_up_seconds'])}")
         print(f"   rigs' p99 round trip: {r['p99_ms_within_0.5s_of_a_swap']:.1f} ms within 0.5 s of a swap "
               f"(max {r['max_ms_within_0.5s_of_a_swap']:.1f} ms), {r['p99_ms_otherwise']:.1f} ms otherwise")
         print(f"   HTTP: {r['http_requests']} requests, {r['http_retried']} retried, {r['http_failed_after_retry']} "
