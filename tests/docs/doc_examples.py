@@ -10,6 +10,9 @@ commands run here are the quick ones whose answer the shipped models decide:
 - ``.venv/bin/iik solve|models|targets ...`` (also at the end of a pipe): run as written from the
   project's root, with ``IIK_MODELS_DIR`` unset so that they read the shipped models.
 
+Python blocks (```` ```python ````) that name ``http://127.0.0.1:8000`` are run too, as scripts (an ``async
+def`` they define is called), and must run without an error.
+
 Other commands (training, serving, evaluation, containers, the fleet, benches) take minutes or
 change things; their outputs are not figures of the shipped models and are not run here.
 
@@ -92,6 +95,52 @@ def examples_of(doc: Path) -> list[Example]:
 
 def all_examples() -> list[Example]:
     return [e for doc in DOCS for e in examples_of(doc)]
+
+
+SHOWN_URL = "http://127.0.0.1:8000"
+
+
+@dataclass
+class Program:
+    """A ```` ```python ```` block that talks to a server (names ``http://127.0.0.1:8000``)."""
+    doc: Path
+    line: int
+    source: str
+
+    @property
+    def where(self) -> str:
+        return f"{self.doc.relative_to(PROJECT)}:{self.line}"
+
+
+def programs() -> list[Program]:
+    found = []
+    for doc in DOCS:
+        lines = doc.read_text().splitlines()
+        start = None
+        for i, text in enumerate(lines):
+            if start is None and text.strip() == "```python":
+                start = i + 1
+            elif start is not None and text.startswith("```"):
+                source = "\n".join(lines[start:i]) + "\n"
+                if SHOWN_URL in source:
+                    found.append(Program(doc, start, source))
+                start = None
+    return found
+
+
+def run_program(program: Program, server_url: str) -> str:
+    """The block run as a script from the project's root (``service`` importable, as in a checkout),
+    the server's address in place of the one shown; an ``async def`` it defines is run too."""
+    source = program.source.replace(SHOWN_URL, server_url)
+    called = re.findall(r"^async def (\w+)\(\):", source, flags=re.M)
+    if called:
+        source += "\nimport asyncio\n" + "".join(f"asyncio.run({name}())\n" for name in called)
+    env = {k: v for k, v in os.environ.items() if k != "IIK_MODELS_DIR"}
+    done = subprocess.run([sys.executable, "-c", source], cwd=PROJECT, capture_output=True, text=True, timeout=300,
+                          env=env)
+    if done.returncode != 0:
+        raise AssertionError(f"{program.where}: the example fails:\n{done.stderr[-2000:]}")
+    return done.stdout
 
 
 # --- running -----------------------------------------------------------------------------------
@@ -287,6 +336,8 @@ def main() -> int:
             for f in bad:
                 print(f"{example.where}: {f.what} shown {f.shown}, printed {f.actual!r}")
             by_doc.setdefault(example.doc, []).extend(found)
+        for program in programs():
+            run_program(program, url)
         if args.write:
             for doc, found in by_doc.items():
                 changed = rewrite(doc, found)

@@ -1,5 +1,5 @@
 """Every quick command example of README.md and docs/ (see doc_examples.py for which) runs as
-written against the shipped models, and the figures its output sketch shows are the ones the
+written against the shipped models (and every Python example that talks to a server runs), and the figures its output sketch shows are the ones the
 command prints. When the models change: ``.venv/bin/python tests/docs/doc_examples.py --write``."""
 from __future__ import annotations
 
@@ -36,3 +36,11 @@ def test_example_runs_and_prints_the_figures_shown(example, server_url):
     wrong = [f"{f.what} shown {f.shown}, printed {f.actual!r}" for f in doc_examples.figures(example, output) if not f.ok]
     assert not wrong, (f"{example.where}: {'; '.join(wrong)} (if the models changed, regenerate with "
                        f".venv/bin/python tests/docs/doc_examples.py --write)")
+
+
+PROGRAMS = doc_examples.programs()
+
+
+@pytest.mark.parametrize("program", PROGRAMS, ids=[p.where for p in PROGRAMS])
+def test_python_example_runs(program, server_url):
+    doc_examples.run_program(program, server_url)
