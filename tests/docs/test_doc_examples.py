@@ -1,6 +1,7 @@
 """Every quick command example of README.md and docs/ (see doc_examples.py for which) runs as
-written against the shipped models (and every Python example that talks to a server runs), and the figures its output sketch shows are the ones the
-command prints. When the models change: ``.venv/bin/python tests/docs/doc_examples.py --write``."""
+written against the shipped models, and the figures its output sketch shows are the ones the
+command prints; every Python example that talks to a server runs. When the models change:
+``.venv/bin/python tests/docs/doc_examples.py --write``."""
 from __future__ import annotations
 
 import sys
