@@ -14,31 +14,33 @@ import os
 import re
 import sys
 import time
-from importlib.metadata import entry_points
+from importlib.metadata import PackageNotFoundError, entry_points, version
 from pathlib import Path
 
+from . import folders
 from .bvh import BVHError
 from .limits import RangeFileError
 from .model_file import EXTENSION, ModelFileError, load_model, model_path, read_metadata, save_model
 from .posture_map import NEURON_BOUND, UPMParams
 
-MODEL_PART = re.compile(r"^[a-z0-9_-]{1,64}$")
+MODEL_PART = folders.MODEL_PART
 END_SITE = "end-site"
-# The models shipped with the project sit beside the packages (``<project>/models``).
-SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+SHIPPED_MODELS_DIR = folders.SHIPPED_MODELS_DIR
+TRACK_NAME = re.compile(r"[A-Za-z0-9_.:-]{1,64}")  # as the stream's track names
 MODELS_DIR_RULE = "$IIK_MODELS_DIR, else ./models if it exists, else the shipped models"
-# A target this many limb lengths from the first joint is almost surely in the wrong space or units.
-FAR_TARGET = 1.5
+MODELS_DIR_FORM = f"DIR, or several as DIR{folders.SEPARATOR}DIR (the first folder wins on equal model ids)"
 
 
 class UsageError(ValueError):
     """A problem with what the user asked for; printed as one line."""
 
 
-def default_models_dir() -> Path:
+def default_models_dirs() -> list[Path]:
     """The one default every command (``iik serve`` included) uses: see ``MODELS_DIR_RULE``."""
-    env = os.environ.get("IIK_MODELS_DIR", "").strip()
-    return Path(env) if env else fallback_models_dir()
+    env = os.environ.get("IIK_MODELS_DIR", "")
+    if not env.replace(folders.SEPARATOR, "").strip():
+        return [fallback_models_dir()]
+    return folders.split(env, "IIK_MODELS_DIR")
 
 
 def fallback_models_dir() -> Path:
@@ -51,61 +53,88 @@ def fallback_models_dir() -> Path:
 
 def add_models_dir(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--models-dir", type=Path, default=None,
-        help=f"models directory (default: {MODELS_DIR_RULE})",
+        "--models-dir", default=None, metavar="DIR",
+        help=f"models folder: {MODELS_DIR_FORM} (default: {MODELS_DIR_RULE})",
     )
 
 
-def models_dir_of(args: argparse.Namespace) -> Path:
-    return args.models_dir if args.models_dir is not None else default_models_dir()
+def models_dir_of(args: argparse.Namespace) -> list[Path]:
+    """The models folders a command reads, in order: ``--models-dir``, else the default."""
+    try:
+        if args.models_dir is not None:
+            return folders.split(str(args.models_dir), "--models-dir")
+        return default_models_dirs()
+    except folders.FoldersError as err:
+        raise UsageError(str(err)) from None
 
 
-def where(models_dir: Path, args: argparse.Namespace | None = None) -> str:
-    """How a message names the models directory: which one, and how to choose another."""
+def _listed(models_dirs) -> str:
+    return folders.join(_as_folders(models_dirs))
+
+
+def _as_folders(models_dirs) -> list[Path]:
+    return [Path(models_dirs)] if isinstance(models_dirs, (str, Path)) else [Path(d) for d in models_dirs]
+
+
+def where(models_dirs, args: argparse.Namespace | None = None) -> str:
+    """How a message names the models folders: which ones, and how to choose others."""
+    named = _listed(models_dirs)
     if args is not None and getattr(args, "models_dir", None) is not None:
-        return f"{models_dir} (from --models-dir)"
+        return f"{named} (from --models-dir)"
     source = "$IIK_MODELS_DIR" if os.environ.get("IIK_MODELS_DIR", "").strip() else f"the default: {MODELS_DIR_RULE}"
-    return f"{models_dir} ({source}; choose another with --models-dir DIR)"
+    return f"{named} ({source}; choose another with --models-dir DIR)"
+
+
+def check_folders_exist(models_dirs, args: argparse.Namespace | None = None) -> None:
+    """A usage error naming the first folder that does not exist (a typo would otherwise serve nothing)."""
+    dirs = _as_folders(models_dirs)
+    for folder in dirs:
+        if not folder.is_dir():
+            if len(dirs) == 1:
+                raise UsageError(f"models directory {where(dirs, args)} does not exist")
+            raise UsageError(f"models folder {folder} does not exist (one of {where(dirs, args)})")
 
 
 def parse_model_id(text: str) -> tuple[str, str]:
     parts = text.split("/")
-    if len(parts) != 2 or not all(MODEL_PART.match(p) for p in parts):
+    if len(parts) != 2 or not all(p and MODEL_PART.match(p) for p in parts):
         raise UsageError(f"model id {text!r} must be SKELETON/LIMB, each part matching [a-z0-9_-]{{1,64}}")
     return parts[0], parts[1]
 
 
-def open_model(models_dir: Path, model_id: str, args: argparse.Namespace | None = None):
+def model_file_of(models_dirs, model_id: str, args: argparse.Namespace | None = None) -> Path:
+    """The file answering for ``model_id``: the first folder's that holds it."""
     skeleton, limb = parse_model_id(model_id)
-    path = model_path(models_dir, skeleton, limb)
-    if not path.is_file():
-        if not Path(models_dir).is_dir():
-            raise UsageError(f"no model {model_id}: models directory {where(models_dir, args)} does not exist")
-        known = ", ".join(sorted(m for m, _ in find_models(models_dir))) or "none"
-        raise UsageError(f"no model {model_id} in {where(models_dir, args)}; available: {known}")
-    return load_model(path)
+    dirs = _as_folders(models_dirs)
+    for folder in dirs:
+        path = model_path(folder, skeleton, limb)
+        if path.is_file():
+            return path
+    if not any(folder.is_dir() for folder in dirs):
+        if len(dirs) == 1:
+            raise UsageError(f"no model {model_id}: models directory {where(dirs, args)} does not exist")
+        raise UsageError(f"no model {model_id}: none of the models folders {where(dirs, args)} exists")
+    known = ", ".join(sorted(m for m, _ in find_models(dirs))) or "none"
+    raise UsageError(f"no model {model_id} in {where(dirs, args)}; available: {known}")
 
 
-def find_models(models_dir: Path) -> list[tuple[str, Path]]:
-    """``(model id, path)`` for every ``DIR/SKELETON/LIMB.iikm`` with valid id parts."""
-    return scan_models(models_dir)[0]
+def open_model(models_dirs, model_id: str, args: argparse.Namespace | None = None):
+    return load_model(model_file_of(models_dirs, model_id, args))
 
 
-def scan_models(models_dir: Path) -> tuple[list[tuple[str, Path]], list[tuple[Path, str]]]:
+def find_models(models_dirs) -> list[tuple[str, Path]]:
+    """``(model id, path)`` of the file answering for every model id (the first folder's)."""
+    return [(f.model_id, f.path) for f in folders.resolve(_existing(models_dirs)).winners]
+
+
+def scan_models(models_dirs) -> tuple[list[tuple[str, Path]], list[tuple[Path, str]]]:
     """The usable model files, and ``(path, reason)`` for every ``*.iikm`` that ``iik serve`` skips by its name or place."""
-    found, skipped = [], []
-    root = Path(models_dir)
-    for path in sorted(root.rglob(f"*{EXTENSION}")):
-        relative = path.relative_to(root)
-        if len(relative.parts) != 2:
-            skipped.append((path, f"not at SKELETON/LIMB{EXTENSION} under the models directory"))
-            continue
-        skeleton, limb = relative.parts[0], relative.name[: -len(EXTENSION)]
-        if MODEL_PART.match(skeleton) and MODEL_PART.match(limb):
-            found.append((f"{skeleton}/{limb}", path))
-        else:
-            skipped.append((path, f"{skeleton}/{limb} is not a valid model id (each part must match [a-z0-9_-]{{1,64}})"))
-    return found, skipped
+    resolution = folders.resolve(_existing(models_dirs))
+    return [(f.model_id, f.path) for f in resolution.winners], [(m.path, m.reason) for m in resolution.misplaced]
+
+
+def _existing(models_dirs) -> list[Path]:
+    return [folder for folder in _as_folders(models_dirs) if folder.is_dir()]
 
 
 def end_effector_of(name: str, chain: list[str]) -> str:
@@ -162,6 +191,7 @@ def _train(args) -> int:
     from .model import DataSource, load_training_data, train_model
 
     skeleton, limb = parse_model_id(f"{args.skeleton}/{args.limb}")
+    out_dir = train_models_dir(args)  # before the training: a refusal must not come minutes later
     chain = [name.strip() for name in args.chain.split(",") if name.strip()]
     params = UPMParams(
         radius=args.radius, learning_rate=args.learning_rate, learning_rate_step=args.learning_rate_step,
@@ -186,7 +216,7 @@ def _train(args) -> int:
     for warning in data.warnings:
         print(f"iik train: warning: {warning}", file=sys.stderr)
     model = train_model(skeleton, limb, data, params, range_override=args.dof_ranges, source=source)
-    target = model_path(train_models_dir(args), skeleton, limb)
+    target = model_path(out_dir, skeleton, limb)
     if target.exists():
         # Say so: the default directory may be the shipped models, and a model is replaced whole.
         print(f"iik train: replacing the existing model {target}", file=sys.stderr)
@@ -210,11 +240,23 @@ def _train(args) -> int:
 
 
 def train_models_dir(args: argparse.Namespace) -> Path:
-    """Where ``iik train`` writes: the common default, except that it never writes into the
-    shipped models unless asked; with no ``./models`` it creates one."""
-    if args.models_dir is not None or os.environ.get("IIK_MODELS_DIR", "").strip():
-        return models_dir_of(args)
-    return Path("models")
+    """Where ``iik train`` writes: the first models folder that is not the shipped models (with
+    no ``--models-dir`` nor ``$IIK_MODELS_DIR``, ``./models``, created if need be). The shipped
+    models are written only when asked by path: ``--models-dir`` naming that folder alone."""
+    explicit = args.models_dir is not None
+    dirs = models_dir_of(args) if explicit or os.environ.get("IIK_MODELS_DIR", "").strip() else [Path("models")]
+    mine = [folder for folder in dirs if not folders.is_shipped(folder)]
+    if mine:
+        if mine[0] != dirs[0]:
+            print(f"iik train: writing into {mine[0]}, the first models folder that is not the shipped models "
+                  f"({dirs[0]} is left as it is)", file=sys.stderr)
+        return mine[0]
+    if explicit and len(dirs) == 1:
+        return dirs[0]
+    shipped = dirs[0]
+    raise UsageError(f"{shipped} is the shipped models folder ({SHIPPED_MODELS_DIR}): iik train writes there only when "
+                     f"asked with --models-dir {shipped} alone; give a folder of your own, e.g. --models-dir my-models "
+                     f"(iik serve --models-dir my-models{folders.SEPARATOR}{shipped} serves both)")
 
 
 # --- solve --------------------------------------------------------------------------------------
@@ -224,6 +266,10 @@ def _add_solve(sub) -> None:
     p.add_argument("model", metavar="S/L")
     p.add_argument("target", nargs="*", type=float, metavar="X Y Z")
     p.add_argument("--stdin", action="store_true", help="read one JSON [x, y, z] per line")
+    p.add_argument("--track", default=None, metavar="NAME",
+                   help="with --stdin: the lines are consecutive frames of one motion, each answered tracked from the "
+                        "line before's answer, as the stream's track NAME (e.g. iik targets CLIP.bvh --model S/L | "
+                        "iik solve S/L --stdin --track clip)")
     p.add_argument("--refine", action="store_true", help="pull the posture exactly onto the target")
     p.add_argument("--candidates", type=int, default=None, metavar="K", help="up to K distinct postures")
     p.add_argument("--max-distance", type=float, default=None, help="candidates: end-effector radius")
@@ -249,6 +295,12 @@ def _solve(args) -> int:
         raise UsageError("--candidates answers one target; it does not combine with --stdin")
     if args.candidates is not None and args.candidates < 1:
         raise UsageError("--candidates must be at least 1")
+    if args.track is not None and not args.stdin:
+        raise UsageError("--track replays frames read with --stdin; give --stdin too (one target alone is not tracked)")
+    if args.track is not None and args.candidates is not None:
+        raise UsageError("--track and --candidates do not combine: a track's frame has one answer")
+    if args.track is not None and not TRACK_NAME.fullmatch(args.track):
+        raise UsageError(f"--track {args.track[:80]!r}: a track name holds 1 to 64 characters of A-Z a-z 0-9 _ . : -")
     model = open_model(models_dir_of(args), args.model, args)
     solver = Solver(model)
     goal = {}
@@ -257,32 +309,52 @@ def _solve(args) -> int:
     if args.hint is not None:
         goal["hint"] = args.hint
 
+    track = {"previous": None}  # the line before's dofs, with --track
+
     def answer(target) -> dict:
+        if args.track is not None:
+            # As the stream's tracked frames: the first refined, each later one from the last answer.
+            solution = solver.solve(target, True, args.tolerance, args.max_iterations, previous=track["previous"], **goal)
+            track["previous"] = solution.dofs  # only once answered: a bad line leaves the track as it was
+            return solution_to_dict(model.limb, solution)
         if args.candidates is not None:
             found = solver.candidates(target, args.candidates, args.max_distance, **goal)
             return {"candidates": [solution_to_dict(model.limb, s) for s in found]}
         solution = solver.solve(target, args.refine, args.tolerance, args.max_iterations, **goal)
         return solution_to_dict(model.limb, solution)
 
+    warn = _target_warner(model)
     if not args.stdin:
         out = answer(args.target)
-        _warn_far(args.target, model.limb.limb_length)
+        warn(args.target, out)
         print(json.dumps(out))
         return 0
-    return _solve_lines(answer, model.limb.limb_length)
+    return _solve_lines(answer, warn)
 
 
-def _warn_far(target, limb_length: float, line: int | None = None) -> None:
-    """A target far past the limb's reach is answered, with a hint about space and units on stderr."""
-    distance = sum(float(v) ** 2 for v in target) ** 0.5
-    if distance > FAR_TARGET * limb_length:
+def _target_warner(model):
+    """``warn(target, answer)``: prints on standard error the warnings HTTP would give the same
+    answer (a target far outside the reach, or in another unit). The words come from the
+    ``iik.warnings`` entry point (the service's, so that both say the same); without one, nothing."""
+    found = [entry for entry in entry_points(group="iik.warnings") if entry.name == "targets"]
+    try:
+        warnings_of = found[0].load() if found else None
+    except ImportError:
+        warnings_of = None
+
+    def warn(target, out: dict, line: int | None = None) -> None:
+        if warnings_of is None:
+            return
+        solution = out["candidates"][0] if out.get("candidates") else out
+        if "reachable" not in solution:
+            return
         at = f"line {line}: " if line is not None else ""
-        print(f"iik solve: warning: {at}the target is {distance:.4g} from the first joint, {distance / limb_length:.1f} "
-              f"limb lengths ({limb_length:.4g}): far outside the limb's reach. Is it in limb space (the first joint "
-              f"at the origin) and in the model's units?", file=sys.stderr)
+        for warning in warnings_of(model, target, solution):
+            print(f"iik solve: warning: {at}{warning}", file=sys.stderr)
+    return warn
 
 
-def _solve_lines(answer, limb_length: float) -> int:
+def _solve_lines(answer, warn) -> int:
     """One answer per input line, in order; a bad line gets an error object, the rest go on."""
     failures = 0
     for number, line in enumerate(sys.stdin, start=1):
@@ -295,7 +367,7 @@ def _solve_lines(answer, limb_length: float) -> int:
                     and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in target)):
                 raise ValueError("expected a JSON array of 3 numbers")
             out = answer(target)
-            _warn_far(target, limb_length, number)
+            warn(target, out, number)
         except ValueError as err:
             failures += 1
             message = f"line {number}: {str(err).splitlines()[0][:200]}"
@@ -307,41 +379,78 @@ def _solve_lines(answer, limb_length: float) -> int:
 
 # --- models -------------------------------------------------------------------------------------
 
+def _add_targets(sub) -> None:
+    p = sub.add_parser("targets", help="a BVH clip's limb-space targets for a model, one JSON [x, y, z] per frame",
+                       description="Plays the clip's rotations of the model's chain on the model's own bones and prints "
+                                   "each frame's end-effector position in the model's limb space: the targets that "
+                                   "iik solve --stdin (--track NAME) or a client would send for that motion.")
+    p.add_argument("clip", metavar="CLIP.bvh")
+    p.add_argument("--model", required=True, metavar="S/L", help="the model whose limb the clip drives")
+    p.add_argument("--output", default=None, metavar="FILE", help="write there instead of standard output")
+    add_models_dir(p)
+    p.set_defaults(handler=_targets)
+
+
+def _targets(args) -> int:
+    from .bvh import read_bvh
+    from .skeleton import Limb
+
+    model = open_model(models_dir_of(args), args.model, args)
+    limb = model.limb
+    motion = read_bvh(args.clip)
+    clip_limb = Limb.from_motion(motion, limb.joint_names, limb.end_effector)
+    clip_limb.transfer_to(limb, f"clip {args.clip}")  # refuses a clip whose chain joints are of another kind
+    ends = limb.replay(clip_limb, clip_limb.raw_dofs(motion))[:, -1, :]  # the clip's rotations on the model's bones
+    lines = "".join(json.dumps(point) + "\n" for point in ends.tolist())
+    if args.output is None:
+        sys.stdout.write(lines)
+    else:
+        Path(args.output).write_text(lines)
+        print(f"iik targets: {len(ends)} frames of {args.clip} for {model.model_id} -> {args.output}", file=sys.stderr)
+    return 0
+
+
 def _add_models(sub) -> None:
-    p = sub.add_parser("models", help="list the models in the models directory")
+    p = sub.add_parser("models", help="list the models in the models folders")
     p.add_argument("--json", action="store_true", help="print a JSON document")
     add_models_dir(p)
     p.set_defaults(handler=_models)
 
 
 def _models(args) -> int:
-    models_dir = models_dir_of(args)
-    if not Path(models_dir).is_dir():
-        raise UsageError(f"models directory {where(models_dir, args)} does not exist")
-    found, skipped = scan_models(models_dir)
-    rows, problems = [], [f"{path}: {reason}" for path, reason in skipped]
-    for model_id, path in found:
+    models_dirs = models_dir_of(args)
+    check_folders_exist(models_dirs, args)
+    resolution = folders.resolve(models_dirs)
+    rows, problems = [], [f"{m.path}: {m.reason}" for m in resolution.misplaced]
+    for found in resolution.winners:
         try:
-            meta = read_metadata(path)
+            meta = read_metadata(found.path)
         except (ModelFileError, OSError, ValueError) as err:
-            problems.append(f"{path}: {err}")
+            problems.append(f"{found.path}: {err}")
             continue
         rows.append({
-            "id": model_id, "joints": meta["joints"], "end_effector": _end_effector_label(meta),
+            "id": found.model_id, "joints": meta["joints"], "end_effector": _end_effector_label(meta),
             "dof": sum(len(c) for c in meta["channels"]), "neurons": meta["audit"]["neurons"],
-            "limb_length": meta["limb_length"], "path": str(path),
+            "limb_length": meta["limb_length"], "path": str(found.path), "folder": str(found.folder),
         })
+    shadowed = [{"id": other.model_id, "path": str(other.path), "by": str(winner.path)}
+                for other, winner in resolution.shadowed]
     for problem in problems:
         print(f"iik models: skipped {problem}", file=sys.stderr)
+    for entry in shadowed:
+        print(f"iik models: {entry['path']} is shadowed by {entry['by']} (the first folder wins on equal model ids)",
+              file=sys.stderr)
     if args.json:
-        print(json.dumps({"models": rows}))
+        print(json.dumps({"models": rows, "shadowed": shadowed}))
     elif not rows:
-        print(f"no models in {where(models_dir, args)}")
+        print(f"no models in {where(models_dirs, args)}")
     else:
-        print(f"{'model':<24} {'dof':>4} {'neurons':>8} {'limb length':>12}  joints -> end effector")
+        several = len(models_dirs) > 1
+        print(f"{'model':<24} {'dof':>4} {'neurons':>8} {'limb length':>12}  joints -> end effector"
+              + ("  [folder]" if several else ""))
         for r in rows:
             print(f"{r['id']:<24} {r['dof']:>4} {r['neurons']:>8} {r['limb_length']:>12.4g}  "
-                  f"{', '.join(r['joints'])} -> {r['end_effector']}")
+                  f"{', '.join(r['joints'])} -> {r['end_effector']}" + (f"  [{r['folder']}]" if several else ""))
     return 0
 
 
@@ -360,12 +469,22 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
+def _installed_version() -> str:
+    """The installed package's version (as ``pip show iik``), or say that it is not installed."""
+    try:
+        return version("iik")
+    except PackageNotFoundError:
+        return "(not installed as a package: run from a source tree)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="iik", description="Natural-posture inverse kinematics from motion capture.")
+    parser.add_argument("--version", action="version", version=f"iik {_installed_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_train(sub)
     _add_solve(sub)
     _add_models(sub)
+    _add_targets(sub)
     for entry in entry_points(group="iik.commands"):
         try:
             register = entry.load()
