@@ -44,10 +44,6 @@ class Kinematics:
                                    for j, k in enumerate(space.kinds)]).astype(np.int64)
         return (self.offsets, self.end_offset, *space.layout, columns, *limits.arrays)
 
-    @property
-    def n_columns(self) -> int:
-        return int(self.arrays[6][-1])
-
 
 # Copies by explicit loops: a slice assignment (``a[:] = b``) makes numba compile its shape-mismatch
 # error path, seconds of compilation per kernel that holds one; a loop compiles in milliseconds.

@@ -42,7 +42,7 @@ import numba
 import numpy as np
 
 from .posture import (
-    BALL, PostureSpace, from_channels, qmul, qnormalise, to_channels, wrap180,
+    BALL, PostureSpace, from_channels, joint_angle, qmul, qnormalise, to_channels, wrap180,
 )
 
 FREE, SWING_TWIST, ARC, EULER_BOX = 0, 1, 2, 3
@@ -733,6 +733,21 @@ def project_joint(q, j, kinds, cstart, chstart, axes, lkinds, lstart, ldata):
     for c in range(4):
         q[a + c] = out[a + c]
     return True
+
+
+@numba.njit(cache=True, nogil=True)
+def excess(q, kinds, cstart, chstart, axes, lkinds, lstart, ldata, out):
+    """Per joint into ``out``, the angle (degrees) by which its rotation lies outside its region:
+    its rotation angle from where :func:`project_joint` puts it, the region's nearest rotation
+    (0 inside). Returns the joint of the largest, -1 when every joint is inside."""
+    inside = q.copy()
+    worst, joint = 0.0, -1
+    for j in range(kinds.shape[0]):
+        out[j] = joint_angle(q, inside, j, kinds, cstart) if project_joint(inside, j, kinds, cstart, chstart, axes,
+                                                                         lkinds, lstart, ldata) else 0.0
+        if out[j] > worst:
+            worst, joint = out[j], j
+    return joint
 
 
 @numba.njit(cache=True, nogil=True)

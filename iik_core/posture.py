@@ -286,15 +286,6 @@ def qaxis_angle(ux, uy, uz, angle):
 
 
 @numba.njit(cache=True, nogil=True)
-def qexp(vx, vy, vz):
-    """The quaternion of the rotation vector ``v`` (radians)."""
-    angle = np.sqrt(vx * vx + vy * vy + vz * vz)
-    if angle < 1e-12:
-        return qnormalise(1.0, 0.5 * vx, 0.5 * vy, 0.5 * vz)
-    return qaxis_angle(vx / angle, vy / angle, vz / angle, angle)
-
-
-@numba.njit(cache=True, nogil=True)
 def qmatrix(w, x, y, z, m):
     """The rotation matrix of a unit quaternion into the 3×3 ``m``."""
     m[0, 0] = 1.0 - 2.0 * (y * y + z * z)

@@ -23,6 +23,7 @@ def solution_to_dict(limb: Limb, solution: Solution) -> dict:
         solution.orientation.tolist(),
         solution.orientation_error_deg,
         solution.tracked,
+        float(solution.limit_excess_deg),
     )
 
 
@@ -42,20 +43,22 @@ def batch_to_dicts(limb: Limb, batch: BatchSolution) -> list[dict]:
     orientation_errors = [None] * n if batch.orientation_errors is None else \
         [None if e != e else e for e in batch.orientation_errors.tolist()]  # NaN: none asked
     neurons = [None if n < 0 else n for n in batch.neurons.tolist()]
+    excesses = [0.0] * n if batch.limit_excesses is None else batch.limit_excesses.tolist()
     return [
         {"dofs": dofs, "joints": list(joints), "positions": positions, "end_effector": positions[-1],
          "error": error, "reachable": reachable, "neuron": neuron, "refined": refined, "iterations": iterations,
          "end_effector_orientation_wxyz": orientation, "orientation_error_deg": orientation_error,
-         "tracked": tracked}
-        for dofs, joints, positions, error, reachable, neuron, iterations, orientation, orientation_error in zip(
+         "tracked": tracked, "limit_excess_deg": limit_excess}
+        for dofs, joints, positions, error, reachable, neuron, iterations, orientation, orientation_error,
+        limit_excess in zip(
             batch.dofs.tolist(), zip(*joint_columns), batch.positions.tolist(), batch.errors.tolist(),
             batch.reachable.tolist(), neurons, batch.iterations.tolist(), orientations,
-            orientation_errors)
+            orientation_errors, excesses)
     ]
 
 
 def _assemble(limb, dofs, positions, quats, error, reachable, neuron, refined, iterations, orientation,
-              orientation_error, tracked) -> dict:
+              orientation_error, tracked, limit_excess=0.0) -> dict:
     joints = [
         {"name": name, "channels": list(channels), "rotation_deg": dofs[s.start : s.stop], "quaternion_wxyz": quat}
         for name, channels, s, quat in zip(limb.joint_names, limb.channels, limb.dof_slices, quats)
@@ -73,6 +76,7 @@ def _assemble(limb, dofs, positions, quats, error, reachable, neuron, refined, i
         "end_effector_orientation_wxyz": orientation,
         "orientation_error_deg": None if orientation_error is None else float(orientation_error),
         "tracked": bool(tracked),
+        "limit_excess_deg": limit_excess,
     }
 
 
@@ -124,3 +128,11 @@ def limb_space(model) -> dict:
         "handedness": "right",
         "data": source.data,
     }
+
+
+def limit_warning(limb: Limb, joint: int, excess_deg: float) -> str:
+    """The warning of an answer that soft limits let leave a joint's region (see
+    :mod:`.solver`'s notes on limits)."""
+    return (f"{limb.joint_names[joint]} lies {excess_deg:.1f}° outside the rotations it takes in the training data: "
+            "no posture inside the joint regions meets the target, so the answer meets it just beyond them "
+            '(limits "soft"; "strict" keeps every joint inside and misses the target)')

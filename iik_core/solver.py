@@ -34,6 +34,18 @@ meets position and orientation together inside the table and moves the estimate 
 it can, so the knee stays on the hint's side; where both cannot be met, position wins and the
 answer reports both errors (``error``, ``orientation_error_deg``).
 
+**Limits as a prior.** Every refined or tracked answer takes ``limits``: ``"strict"`` keeps it
+inside the joint regions, so a target that no posture inside reaches is answered with the
+closest posture inside, ``reachable`` false. ``"soft"`` (the default) starts the same way and
+keeps that answer wherever it meets the target; where it does not, it refines on from there by
+damped least squares without the regions (and with the orientation and hint as weighed
+before), and takes that answer where it meets the target. A target beyond what the limb can
+reach at all is answered as strict answers it: the closest posture inside, not a limb twisted
+outside its regions to come a little nearer. Damped steps move the posture as little as meeting the target needs, from a posture
+that is inside and as near the target as the regions allow, so the joints leave their regions by
+little: the answer reports the largest angle by which a joint lies outside
+(``limit_excess_deg``, :func:`~.limits.excess`) and which joint it is (``outside_joint``).
+
 **Tracking.** ``solve(..., previous=dofs)`` answers one frame of a moving target from the
 caller's last answer; see :mod:`.tracking`, which reads the map through :attr:`Solver.arrays`.
 """
@@ -51,7 +63,7 @@ from .expected import NEIGHBOURS, RIDGE, estimate, estimate_for_goal, expected_p
 from .flat import Flat
 from .goal import NO_GOAL, Goal, orientation_error, vector3
 from .kinematics import Kinematics, _frame_quaternion, forward, joint_quaternions_into, set1
-from .limits import project
+from .limits import excess, project
 from .model import IKModel
 from .nearest import NearestIndex
 from .posture import distance2, from_channels, to_channels
@@ -61,6 +73,12 @@ from .workspace import contains_in
 
 DEFAULT_MAX_ITERATIONS = 100
 POSITION_SCALE = 0.05  # limb lengths: the candidates' default radius
+SOFT, STRICT = "soft", "strict"  # the joint regions as a prior, or as walls (module notes)
+
+
+def check_limits(limits) -> None:
+    if limits != SOFT and limits != STRICT:
+        raise ValueError(f'limits must be "soft" or "strict", got {limits!r}')
 ORIENTATION_SCALE_DEG = 10.0
 HINT_SCALE_DEG = 20.0
 
@@ -80,6 +98,8 @@ class Solution:
     orientation: np.ndarray  # (4,) end-effector frame, w x y z, limb space
     orientation_error_deg: float | None = None  # None when no orientation was asked
     tracked: bool = False
+    limit_excess_deg: float = 0.0  # the largest angle a joint lies outside its region (soft limits)
+    outside_joint: int = -1  # the chain joint it is, -1 when every joint is inside
 
     @property
     def end_effector(self) -> np.ndarray:
@@ -103,6 +123,8 @@ class BatchSolution:
     orientations: np.ndarray | None = None  # (n, 4); every solver answer fills it
     orientation_errors: np.ndarray | None = None  # (n,) degrees, NaN where no orientation was asked
     tracked: bool = False
+    limit_excesses: np.ndarray | None = None  # (n,) degrees, None: every answer inside
+    outside_joints: np.ndarray | None = None  # (n,) chain joint of the largest excess, -1 inside
 
     def __len__(self) -> int:
         return self.dofs.shape[0]
@@ -113,7 +135,8 @@ class BatchSolution:
             self.dofs[i], self.positions[i], self.quaternions[i], float(self.errors[i]),
             bool(self.reachable[i]), int(self.neurons[i]), self.refined, int(self.iterations[i]),
             None if self.orientations is None else self.orientations[i], None if np.isnan(error) else error,
-            self.tracked,
+            self.tracked, 0.0 if self.limit_excesses is None else float(self.limit_excesses[i]),
+            -1 if self.outside_joints is None else int(self.outside_joints[i]),
         )
 
     @classmethod
@@ -130,7 +153,8 @@ class BatchSolution:
             np.array([s.orientation for s in solutions]).reshape(n, 4),
             np.array([np.nan if s.orientation_error_deg is None else s.orientation_error_deg for s in solutions],
                      dtype=np.float64),
-            tracked,
+            tracked, np.array([s.limit_excess_deg for s in solutions], dtype=np.float64),
+            np.array([s.outside_joint for s in solutions], dtype=np.int64),
         )
 
 
@@ -142,6 +166,7 @@ class Solver:
         self.limb = model.limb
         self.space = model.space
         self.kinematics = Kinematics.of(model.limb, model.space, model.limits)
+        self._unlimited = self.kinematics.unlimited()  # soft limits' last refinement
         self._reference = self.space.reference
         self._index = NearestIndex(model.fk_table.end_effectors)
         self._workspace = (model.workspace.origin, model.workspace.cell, model.workspace.occupied)
@@ -184,16 +209,23 @@ class Solver:
     def solve(
         self, target, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
         *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0, previous=None,
+        limits: str = SOFT,
     ) -> Solution:
         target = vector3(target)
-        if orientation is None and hint is None:
-            if previous is not None:
-                return self._track(target, previous, NO_GOAL, tolerance, max_iterations)  # it checks previous
-            return self._refined_plain(target, tolerance, max_iterations) if refine else self._plain(target)
-        goal = Goal.of(orientation, orientation_weight, hint, hint_weight)
+        if limits is not SOFT:
+            check_limits(limits)
+        goal = NO_GOAL if orientation is None and hint is None else \
+            Goal.of(orientation, orientation_weight, hint, hint_weight)
         if previous is not None:
-            return self._track(target, previous, goal, tolerance, max_iterations)
-        return self._solve(target, goal, refine, tolerance, max_iterations)
+            answer = self._track(target, previous, goal, tolerance, max_iterations)  # it checks previous
+        elif not refine:
+            return self._plain(target) if goal is NO_GOAL else self._solve(target, goal, False, tolerance,
+                                                                            max_iterations)
+        elif goal is NO_GOAL:
+            answer = self._refined_plain(target, tolerance, max_iterations)
+        else:
+            answer = self._solve(target, goal, True, tolerance, max_iterations)
+        return self._soft(answer, target, goal, tolerance, max_iterations, limits)
 
     def _solve(self, target: np.ndarray, goal: Goal, refine: bool, tolerance, max_iterations) -> Solution:
         if goal.plain:  # an orientation or hint of weight 0: asks for nothing, but its error is reported
@@ -279,7 +311,7 @@ class Solver:
     def solve_batch(
         self, targets, refine: bool = False, tolerance: float | None = None, max_iterations: int | None = None,
         *, orientations=None, hints=None, orientation_weight: float = 1.0, hint_weight: float = 1.0,
-        sequence: bool = False, previous=None,
+        sequence: bool = False, previous=None, limits: str = SOFT,
     ) -> BatchSolution:
         targets = np.asarray(targets, dtype=np.float64)
         if targets.ndim != 2 or targets.shape[1] != 3:
@@ -287,13 +319,16 @@ class Solver:
         if not np.all(np.isfinite(targets)):
             raise ValueError("targets must hold finite numbers")
         goals = self._goals(len(targets), orientations, hints, orientation_weight, hint_weight)
+        check_limits(limits)
         if sequence or previous is not None:
             return self._sequence(targets, goals, tolerance, max_iterations,
-                                  None if previous is None else self.check_dofs(previous, "previous"))
+                                  None if previous is None else self.check_dofs(previous, "previous"), limits)
         if goals is None and not refine:
             return self._plain_batch(np.ascontiguousarray(targets))
         goals = goals or [NO_GOAL] * len(targets)
         solved = [self._solve(t, g, refine, tolerance, max_iterations) for t, g in zip(targets, goals)]
+        if refine:
+            solved = [self._soft(a, t, g, tolerance, max_iterations, limits) for a, t, g in zip(solved, targets, goals)]
         return BatchSolution.stack(solved, self.limb.dof, self.limb.n_joints, refine, False)
 
     def _plain_batch(self, targets: np.ndarray) -> BatchSolution:
@@ -306,13 +341,14 @@ class Solver:
         return BatchSolution(dofs, positions, quaternions, errors, reachable, neurons, False,
                              np.zeros(count, dtype=np.int64), orientations, np.full(count, np.nan))
 
-    def _sequence(self, targets, goals, tolerance, max_iterations, previous) -> BatchSolution:
+    def _sequence(self, targets, goals, tolerance, max_iterations, previous, limits) -> BatchSolution:
         """Consecutive frames of one motion, answered as one track."""
         goals = goals or [NO_GOAL] * len(targets)
         solved = []
         for t, g in zip(targets, goals):
             answer = self._solve(t, g, True, tolerance, max_iterations) if previous is None else \
                 self._track(t, previous, g, tolerance, max_iterations)
+            answer = self._soft(answer, t, g, tolerance, max_iterations, limits)
             previous = answer.dofs
             solved.append(answer)
         return BatchSolution.stack(solved, self.limb.dof, self.limb.n_joints, True, True)
@@ -332,11 +368,13 @@ class Solver:
 
     # --- tracking ----------------------------------------------------------------------
     def track(self, target, previous, goal: Goal = NO_GOAL, tolerance: float | None = None,
-              max_iterations: int | None = None) -> Solution:
+              max_iterations: int | None = None, limits: str = SOFT) -> Solution:
         """One frame of a track: ``target`` answered from the caller's last answer ``previous``
         (its ``dofs``, in any encoding: an array of them, as a Solution holds, skips the
         conversion). The answer's channels are the encoding nearest ``previous``."""
-        return self._track(vector3(target), previous, goal, tolerance, max_iterations)
+        target = vector3(target)
+        return self._soft(self._track(target, previous, goal, tolerance, max_iterations), target, goal, tolerance,
+                          max_iterations, limits)
 
     def _track(self, target: np.ndarray, previous, goal: Goal, tolerance, max_iterations) -> Solution:
         tolerance, max_iterations = self._limits(tolerance, max_iterations)
@@ -365,8 +403,13 @@ class Solver:
     def candidates(
         self, target, max_candidates: int = 8, max_distance: float | None = None, separation: float | None = None,
         *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0,
+        limits: str = SOFT,
     ) -> list[Solution]:
+        """The distinct postures near the target (module notes). Candidates are unrefined map
+        postures, inside the regions whatever ``limits`` says (it is checked, for the contract's
+        requests that name it)."""
         target = vector3(target)
+        check_limits(limits)
         if max_candidates < 1:
             raise ValueError("max_candidates must be at least 1")
         goal = NO_GOAL if orientation is None and hint is None else \
@@ -398,12 +441,65 @@ class Solver:
     def refine(
         self, target, dofs, tolerance: float | None = None, max_iterations: int | None = None,
         *, orientation=None, orientation_weight: float = 1.0, hint=None, hint_weight: float = 1.0,
+        limits: str = SOFT,
     ) -> Solution:
         target = vector3(target)
         dofs = self.check_dofs(dofs)
         goal = NO_GOAL if orientation is None and hint is None else \
             Goal.of(orientation, orientation_weight, hint, hint_weight)
-        return self._refined(self.coords_of(dofs), target, goal, tolerance, max_iterations, None)
+        answer = self._refined(self.coords_of(dofs), target, goal, tolerance, max_iterations, None)
+        return self._soft(answer, target, goal, tolerance, max_iterations, limits, restart=True)
+
+    # --- soft limits -------------------------------------------------------------------
+    def _soft(self, answer: Solution, target: np.ndarray, goal: Goal, tolerance, max_iterations,
+              limits: str, restart: bool = False) -> Solution:
+        """With ``limits="soft"``, an answer the regions kept from the target is refined on
+        without them, from where it stands (module notes); else ``answer`` as it is. With
+        ``restart`` (a refinement from the caller's posture), the expected posture is tried
+        first: a start far from the target can stop on a bound where one inside reaches. The
+        iterations spent never pass ``max_iterations``."""
+        if limits is SOFT or limits == SOFT:
+            tolerance, max_iterations = self._limits(tolerance, max_iterations)
+            if answer.tracked:  # a tracked frame counts several searches; the last gets a budget of its own
+                max_iterations += answer.iterations
+            if answer.error <= tolerance or answer.iterations >= max_iterations:
+                return answer
+        else:
+            check_limits(limits)
+            return answer
+        spent = answer.iterations
+        if restart:
+            again = self._solve(target, goal, True, tolerance, max_iterations - spent)
+            spent += again.iterations
+            if again.error < answer.error:
+                again.dofs = self.channels_of(self.coords_of(again.dofs), answer.dofs)
+                answer = again
+            answer.iterations = spent
+            if answer.error <= tolerance or spent >= max_iterations:
+                return answer
+        start = self.coords_of(answer.dofs)
+        result = refine_dls(self._unlimited, start, target, tolerance, max_iterations - spent, self.limb.limb_length,
+                            goal.frame, goal.orientation_weight, goal.hint, goal.hint_weight)
+        if result.error > tolerance:  # beyond the limb's reach: the closest posture inside, as strict
+            return answer
+        return self._outside(result, answer, target, goal, tolerance, spent)
+
+    def _outside(self, result, answer: Solution, target: np.ndarray, goal: Goal, tolerance: float,
+                 spent: int) -> Solution:
+        """The soft answer from a refinement without the regions, in ``answer``'s encoding, with
+        its excess beyond them."""
+        excesses = np.empty(self.limb.n_joints)
+        joint = excess(result.coords, *self.space.layout, *self.model.limits.arrays, excesses)
+        error = float(np.linalg.norm(result.positions[-1] - target))
+        orientation = _frame_quaternion(result.frame)
+        quaternions = np.empty((self.limb.n_joints, 4))
+        joint_quaternions_into(self.kinematics.arrays, result.coords, quaternions)
+        return Solution(
+            self.channels_of(result.coords, answer.dofs), result.positions, quaternions, error, error <= tolerance,
+            answer.neuron, True, spent + int(result.iterations), orientation,
+            orientation_error(goal, orientation), answer.tracked, float(excesses.max()) if joint >= 0 else 0.0,
+            int(joint),
+        )
 
     # --- helpers -----------------------------------------------------------------------
     def _limits(self, tolerance, max_iterations) -> tuple[float, int]:

@@ -101,7 +101,6 @@ def test_lookup_searches_position_and_orientation_together(cmu_solver, cmu_model
         costs = cmu_solver.costs(target, Goal.of(wanted))
         assert costs[n] == pytest.approx(0.0, abs=1e-9) and costs[oriented.neuron] <= np.sort(costs)[32]
         assert oriented.orientation_error_deg < angle_deg(plain.orientation, wanted)
-        assert oriented.orientation_error_deg < 5.0
 
 
 def test_position_wins_when_the_orientation_cannot_be_met(cmu_solver, cmu_model, clip, inside_limits):

@@ -1,7 +1,7 @@
 """The methods ``iik eval`` compares, each answering every scored target alone.
 
 ``iik`` (the expected posture, unrefined), ``iik+refine`` (it refined by the model's limited
-CCD), the motion-database baselines of :mod:`.database` (``frame``, ``frame+refine``,
+CCD, soft limits), ``iik+refine strict`` (the same inside the joint regions), the motion-database baselines of :mod:`.database` (``frame``, ``frame+refine``,
 ``knn-mean+refine``; when the model file keeps its training frames or ``--train`` names them),
 ``ccd_free``, ``ccd_limited``, ``fabrik`` and ``ikpy`` (when installed; :mod:`.peers`). Every
 iterative method gets the same tolerance (the model's default, 0.0001 × limb length) and the
@@ -15,9 +15,9 @@ import numpy as np
 
 from .database import FrameDatabase
 from .heldout import HeldOutClip, evenly
-from .scores import MethodRun, outside_limits_pct, score
+from .scores import MethodRun, limit_excess_deg, outside_limits_pct, score
 
-METHODS = ("iik", "iik+refine", "frame", "frame+refine", "knn-mean+refine", "ccd_free", "ccd_limited", "fabrik",
+METHODS = ("iik", "iik+refine", "iik+refine strict", "frame", "frame+refine", "knn-mean+refine", "ccd_free", "ccd_limited", "fabrik",
            "ikpy")
 DEFAULT_IKPY_FRAMES = 100  # ikpy costs tens of milliseconds a solve
 DEFAULT_MAX_ITERATIONS = 100
@@ -47,6 +47,11 @@ def run_methods(model, targets: np.ndarray, max_iterations: int = DEFAULT_MAX_IT
     runs["iik+refine"] = MethodRun("iik+refine", every, np.array([s.dofs for s in found]),
                                    np.array([s.positions for s in found]), micros,
                                    np.array([s.iterations for s in found]))
+    found, micros = _timed(lambda t: solver.solve(t, refine=True, max_iterations=max_iterations, limits="strict"),
+                           targets)
+    runs["iik+refine strict"] = MethodRun("iik+refine strict", every, np.array([s.dofs for s in found]),
+                                          np.array([s.positions for s in found]), micros,
+                                          np.array([s.iterations for s in found]))
     if database is not None:
         runs.update(database_runs(model, solver, database, targets, max_iterations))
     elif log is not None:
@@ -141,7 +146,7 @@ def evaluate(model, clips: list[HeldOutClip], frames: int | None = None,
         extra = goal_runs(model, truth[scored, -1], true_orientations if orientation else None,
                           truth[scored, 1] if hint else None, max_iterations)
         runs.update(extra)
-        order = order[:2] + list(extra) + order[2:]
+        order = order[:3] + list(extra) + order[3:]
     methods = {name: score(model, runs[name], truth[scored], true_orientations) for name in order}
     limb = model.limb
     results = {
@@ -156,6 +161,7 @@ def evaluate(model, clips: list[HeldOutClip], frames: int | None = None,
                      "bone_scale": c.bone_scale} for c in clips],
         "heldout_truth": {
             "outside_limits_pct": outside_limits_pct(model, true_dofs[scored]),
+            "limit_excess_deg_mean": float(limit_excess_deg(model, true_dofs[scored]).mean()),
             "targets_in_reach_grid_pct": float(model.workspace.contains(truth[scored, -1]).mean() * 100.0),
         },
         "methods": order,

@@ -23,6 +23,17 @@ def outside_limits_pct(model, dofs: np.ndarray) -> float:
     return model.limits.outside_share(model.space, model.space.from_channels(dofs)) * 100.0
 
 
+def limit_excess_deg(model, dofs: np.ndarray) -> np.ndarray:
+    """Per posture of channel values ``dofs``, the largest angle (degrees) by which a joint lies
+    outside its region (:func:`~iik_core.limits.excess`; 0 inside)."""
+    from ..limits import excess
+
+    coords = model.space.from_channels(np.asarray(dofs, dtype=float).reshape(-1, model.limb.dof))
+    out = np.empty(model.limb.n_joints)
+    return np.array([out.max() if excess(c, *model.space.layout, *model.limits.arrays, out) >= 0 else 0.0
+                     for c in coords])
+
+
 def _stats(values: np.ndarray) -> dict:
     values = np.asarray(values, dtype=float).ravel()
     if values.size == 0:
@@ -63,6 +74,7 @@ def score(model, run: MethodRun, truth: np.ndarray, true_orientations: np.ndarra
             "joints": {name: _stats(inner[:, i]) for i, name in enumerate(inner_names)},
         },
         "outside_limits_pct": float(outside),
+        "limit_excess_deg": _stats(limit_excess_deg(model, run.dofs)),
         "us_per_solve_median": float(np.median(run.micros)),
         "reached_within_tolerance_pct": float(reached.mean() * 100.0),
     }
@@ -94,8 +106,8 @@ def markdown_table(results: dict) -> str:
     extra_head = " orientation error mean ° | ≤ 0.1 % and ≤ 1° % |" if oriented else ""
     lines = [
         f"| method | frames | end effector mean % | end effector p95 % | inner joints mean % "
-        f"| inner joints p95 % |{extra_head} outside limits % | µs per solve (median) |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |" + (" ---: | ---: |" if oriented else "") + " ---: | ---: |",
+        f"| inner joints p95 % |{extra_head} outside limits % | limit excess mean ° | µs per solve (median) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |" + (" ---: | ---: |" if oriented else "") + " ---: | ---: | ---: |",
     ]
     for name in results["methods"]:
         m = results[name]
@@ -106,7 +118,7 @@ def markdown_table(results: dict) -> str:
             extra = f" {_f(m['orientation_error_deg']['mean'])} | {_f(m['position_and_orientation_met_pct'], 1)} |"
         lines.append(
             f"| `{name}` | {m['frames']} | {_f(ee['mean'], 3)} | {_f(ee['p95'], 3)} | {_f(ij['mean'])} "
-            f"| {_f(ij['p95'])} |{extra} {_f(m['outside_limits_pct'], 1)} "
+            f"| {_f(ij['p95'])} |{extra} {_f(m['outside_limits_pct'], 1)} | {_f(m['limit_excess_deg']['mean'])} "
             f"| {m['us_per_solve_median']:.{time_digits}f} |"
         )
     truth = results["heldout_truth"]
@@ -116,7 +128,8 @@ def markdown_table(results: dict) -> str:
         f"{results['model']} on {names}: {results['frames_scored']} of {results['frames_total']} frames scored; "
         f"errors in % of the limb length ({results['limb_length']:.4g}); inner joints: {inner}. "
         f"The held-out truth itself has {truth['outside_limits_pct']:.1f} % of its joints outside their limits "
-        "(counted per frame and joint).",
+        f"(counted per frame and joint), by {truth['limit_excess_deg_mean']:.2f}° on average (the largest excess per "
+        "frame).",
     ]
     for name in results["methods"]:
         for note in results[name].get("notes", []):
