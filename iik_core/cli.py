@@ -215,7 +215,8 @@ def _train(args) -> int:
         raise UsageError(str(err)) from None
     for warning in data.warnings:
         print(f"iik train: warning: {warning}", file=sys.stderr)
-    model = train_model(skeleton, limb, data, params, range_override=args.dof_ranges, source=source)
+    model = train_model(skeleton, limb, data, params, range_override=args.dof_ranges, source=source,
+                        progress=True)
     target = model_path(out_dir, skeleton, limb)
     if target.exists():
         # Say so: the default directory may be the shipped models, and a model is replaced whole.

@@ -306,24 +306,30 @@ def _nearest_distances(points, data, kinds, cstart, out):
 
 
 class _Progress:
-    """A one-line progress bar on a terminal (stderr), silent otherwise."""
+    """Training progress on stderr: a one-line bar on a terminal; with ``enabled`` True and no
+    terminal (a log, CI), one plain line per pass; silent for ``enabled`` None off a terminal
+    and for False."""
 
     def __init__(self, total: int, enabled: bool | None) -> None:
         self.total, self.done = total, 0
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        terminal = sys.stderr.isatty()
+        self.bar = bool(enabled is not False and terminal)
+        self.lines = bool(enabled and not terminal)
         self.start = time.perf_counter()
 
     def step(self, neurons: int) -> None:
         self.done += 1
-        if self.enabled:
+        seconds = time.perf_counter() - self.start
+        if self.bar:
             filled = int(30 * self.done / max(self.total, 1))
-            sys.stderr.write(
-                f"\rtraining [{'#' * filled}{'.' * (30 - filled)}] pass {self.done}/{self.total}"
-                f"  {neurons} neurons  {time.perf_counter() - self.start:.1f}s"
-            )
+            sys.stderr.write(f"\rtraining [{'#' * filled}{'.' * (30 - filled)}] pass {self.done}/{self.total}"
+                             f"  {neurons} neurons  {seconds:.1f}s")
             sys.stderr.flush()
+        elif self.lines:
+            print(f"training: pass {self.done}/{self.total}, {neurons} neurons, {seconds:.1f} s", file=sys.stderr,
+                  flush=True)
 
     def close(self) -> None:
-        if self.enabled:
+        if self.bar:
             sys.stderr.write("\n")
             sys.stderr.flush()

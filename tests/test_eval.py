@@ -21,7 +21,8 @@ HINGE_LEG = MOCAP / "deepmimic" / "walk.bvh"
 # The clips are part of the test set-up: their absence is a failure, not a reason to skip.
 assert TRAIN.is_file() and HELDOUT.is_file(), f"CMU clips not found under {CMU}"
 
-METHODS = ["iik", "iik+refine", "ccd_free", "ccd_limited", "fabrik"]
+METHODS = ["iik", "iik+refine", "iik+refine strict", "frame", "frame+refine", "knn-mean+refine", "ccd_free",
+           "ccd_limited", "fabrik"]
 FRAMES = 300
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 CHAIN = ["RightHip", "RightKnee", "RightAnkle"]
@@ -86,7 +87,7 @@ def truth(model):
 
 def test_json_is_one_document_with_methods_as_keys(scores):
     doc, _ = scores
-    assert doc["methods"][:5] == METHODS
+    assert doc["methods"][:len(METHODS)] == METHODS
     for name in doc["methods"]:
         entry = doc[name]
         for key in ("end_effector_error_pct", "inner_joint_error_pct", "outside_limits_pct", "us_per_solve_median"):
@@ -119,7 +120,13 @@ def test_refined_answers_reach_the_targets_within_tolerance(scores):
 def test_shares_outside_the_joint_limits(scores):
     doc, _ = scores
     assert doc["iik"]["outside_limits_pct"] == 0.0
-    assert doc["iik+refine"]["outside_limits_pct"] == 0.0
+    assert doc["iik+refine strict"]["outside_limits_pct"] == 0.0
+    assert doc["iik+refine strict"]["limit_excess_deg"]["max"] == 0.0
+    # Soft limits leave a region only where the strict answer misses, and by less than the truth.
+    strict_reached = doc["iik+refine strict"]["reached_within_tolerance_pct"]
+    assert doc["iik+refine"]["reached_within_tolerance_pct"] >= strict_reached
+    assert doc["iik+refine"]["outside_limits_pct"] <= 100.0 - strict_reached
+    assert doc["iik+refine"]["limit_excess_deg"]["mean"] <= doc["heldout_truth"]["limit_excess_deg_mean"]
     # limited CCD never leaves the regions (its rest start is projected into them); free CCD and FABRIK do
     assert doc["ccd_limited"]["outside_limits_pct"] == 0.0
     assert doc["ccd_free"]["outside_limits_pct"] > doc["iik"]["outside_limits_pct"] + 5
@@ -131,6 +138,38 @@ def test_iik_puts_the_inner_joints_nearer_the_truth_than_ccd(scores):
     inner = {m: doc[m]["inner_joint_error_pct"]["mean"] for m in METHODS}
     assert inner["iik+refine"] < 0.7 * inner["ccd_free"]
     assert inner["iik+refine"] < 0.7 * inner["fabrik"]
+
+
+def test_the_expected_posture_beats_a_database_of_the_training_frames(scores):
+    """The same refinement from three starts: the nearest training frame, the mean of its 16
+    nearest, and the map's expected posture."""
+    doc, _ = scores
+    inner = {m: doc[m]["inner_joint_error_pct"]["mean"] for m in METHODS}
+    assert inner["iik+refine"] <= 0.85 * inner["frame+refine"]
+    assert inner["iik+refine"] <= inner["knn-mean+refine"]
+    assert inner["frame"] > inner["frame+refine"]  # refining the frame onto the target helps it too
+    assert doc["frame+refine"]["reached_within_tolerance_pct"] > 90.0
+
+
+def test_the_database_rows_come_from_train_clips_too(models):
+    """A model file without its training frames: the rows are left out with a note, or computed
+    from --train."""
+    from iik_core.model_file import load_model, save_model
+
+    bare = models.parent / "bare"
+    model = load_model(models / "cmu" / "right_leg.iikm")
+    import dataclasses
+
+    save_model(dataclasses.replace(model, training_postures=None), bare / "cmu" / "right_leg.iikm")
+    args = ("eval", "cmu/right_leg", HELDOUT, "--json", "--frames", 40, "--ikpy-frames", 0, "--models-dir", bare)
+    left_out = iik(*args)
+    assert left_out.returncode == 0, left_out.stderr
+    doc = json.loads(left_out.stdout)
+    assert "frame+refine" not in doc["methods"] and "--train" in " ".join(doc["notices"])
+    given = iik(*args, "--train", TRAIN)
+    assert given.returncode == 0, given.stderr
+    doc = json.loads(given.stdout)
+    assert {"frame", "frame+refine", "knn-mean+refine"} <= set(doc["methods"])
 
 
 def test_numbers_match_the_solvers_run_directly(scores, model, truth):
@@ -372,7 +411,7 @@ def test_stream_table(models):
 
 
 def test_stream_refuses_what_it_cannot_combine(models):
-    done = iik("eval", "cmu/right_leg", HELDOUT, "--models-dir", models, "--stream", "--orientation")
+    done = iik("eval", "cmu/right_leg", HELDOUT, "--models-dir", models, "--stream", "--hint")
     assert done.returncode != 0 and "--stream" in done.stderr and "Traceback" not in done.stderr
     done = iik("eval", "cmu/right_leg", HELDOUT, "--models-dir", models, "--stream", "--steps", "0")
     assert done.returncode != 0 and "--steps" in done.stderr
@@ -392,3 +431,16 @@ def test_orientation_and_hint_rows(models):
     assert oriented["inner_joint_error_pct"]["mean"] <= 0.3 * plain["inner_joint_error_pct"]["mean"]
     assert results["iik+hint+refine"]["inner_joint_error_pct"]["mean"] <= 0.4 * plain["inner_joint_error_pct"]["mean"]
     assert oriented["outside_limits_pct"] == 0.0
+
+
+def test_stream_with_the_orientation_every_frame(models):
+    """The VR-hand figure: stateless and tracked rows asked each frame's true orientation."""
+    done = iik("eval", "cmu/right_leg", HELDOUT, "--models-dir", models, "--stream", "--orientation", "--steps", "4",
+               "--json")
+    assert done.returncode == 0, done.stderr
+    four = json.loads(done.stdout)["steps"]["4"]
+    for name in ("iik+refine+orientation", "iik+track+orientation"):
+        row = four[name]
+        assert row["position_and_orientation_met_pct"] > 50.0 and row["orientation_error_mean_deg"] < 5.0
+        assert row["inner_joint_error_mean_pct"] < 0.5 * four["iik+refine"]["inner_joint_error_mean_pct"]
+    assert "position_and_orientation_met_pct" not in four["iik+track"]

@@ -44,7 +44,8 @@ def register(subparsers) -> None:
     p.add_argument("--max-iterations", type=int, default=DEFAULT_MAX_ITERATIONS,
                    help=f"iteration limit of every iterative method (default {DEFAULT_MAX_ITERATIONS})")
     p.add_argument("--orientation", action="store_true",
-                   help="also score with each frame's true end-effector orientation as part of the target")
+                   help="also score with each frame's true end-effector orientation as part of the target (with --stream: "
+                        "stateless and tracked rows asked it every frame, as a VR hand is)")
     p.add_argument("--hint", action="store_true",
                    help="also score with each frame's true first inner joint (knee, elbow) position as the hint")
     g = p.add_argument_group("streaming (--stream)")
@@ -88,9 +89,9 @@ def run(args) -> int:
     for path in list(args.heldout) + list(args.train or []):
         if not path.is_file():
             raise UsageError(f"{path}: no such file")
-    if args.stream and (args.orientation or args.hint or args.report is not None or args.frames is not None):
-        raise UsageError("--stream scores whole clips in order; it does not combine with --orientation, --hint, "
-                         "--report or --frames")
+    if args.stream and (args.hint or args.report is not None or args.frames is not None):
+        raise UsageError("--stream scores whole clips in order; it does not combine with --hint, --report or "
+                         "--frames")
     if any(k < 1 for k in args.steps):
         raise UsageError("--steps must be at least 1")
     if args.noise is not None and not (args.noise >= 0 and args.noise < 100):
@@ -108,6 +109,10 @@ def run(args) -> int:
     for note in actor_notes(clips):
         log(note)
     started = time.perf_counter()
+    from . import methods
+
+    methods.progress = lambda line: print(f"iik eval: {line}, {time.perf_counter() - started:.1f} s so far",
+                                          file=sys.stderr, flush=True)
     if args.stream:
         return _run_stream(args, model, clips, warnings, notices, started)
     results, runs, scored = evaluate(model, clips, args.frames, args.ikpy_frames or 0, args.max_iterations, log,
@@ -140,7 +145,8 @@ def _print(args, results: dict, warnings: list[str], table: str, notes: list[str
 def _run_stream(args, model, clips, warnings, notices, started) -> int:
     from .tracked import evaluate_stream, stream_table
 
-    results = evaluate_stream(model, clips, tuple(args.steps), args.noise, args.seed, args.max_iterations)
+    results = evaluate_stream(model, clips, tuple(args.steps), args.noise, args.seed, args.max_iterations,
+                              orientation=args.orientation)
     results["warnings"] = list(warnings)
     results["notices"] = notices
     results["seconds"] = time.perf_counter() - started

@@ -21,6 +21,7 @@ METHODS = ("iik", "iik+refine", "iik+refine strict", "frame", "frame+refine", "k
            "ikpy")
 DEFAULT_IKPY_FRAMES = 100  # ikpy costs tens of milliseconds a solve
 DEFAULT_MAX_ITERATIONS = 100
+_count = [0]  # methods run so far, for the progress lines
 
 
 def _timed(fn, targets: np.ndarray):
@@ -111,8 +112,16 @@ def goal_runs(model, targets: np.ndarray, orientations: np.ndarray | None, hints
     return runs
 
 
+# Called with a line before each method's run (``iik eval`` prints it on stderr): a run over
+# thousands of frames, ikpy and the report's pictures take minutes, and silence reads as a hang.
+progress = None
+
+
 def _timed_indexed(fn, targets: np.ndarray):
     """``fn(i, target)`` for every target, with the wall time of each call in microseconds."""
+    if progress is not None:
+        progress(f"method {_count[0] + 1}: {len(targets)} targets")
+        _count[0] += 1
     fn(0, targets[0])  # warm-up: compiled kernels, caches
     results, micros = [], np.empty(len(targets))
     clock = time.perf_counter_ns

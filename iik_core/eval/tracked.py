@@ -42,28 +42,31 @@ class Stream:
     positions: list[np.ndarray]  # per clip (frames, joints + 1, 3)
     micros: np.ndarray
     targets: list[np.ndarray] | None = None  # what the method was given, when not the truth
+    orientations: list[np.ndarray] | None = None  # per clip (frames, 4): the orientation asked at each frame
 
 
-def _run(answer, targets_per_clip) -> Stream:
-    """``answer(target, previous)`` → (dofs, positions) along each clip, timed per frame."""
+def _run(answer, targets_per_clip, orientations_per_clip=None) -> Stream:
+    """``answer(target, previous)`` (with ``orientations_per_clip``, ``answer(target, previous,
+    orientation)``) → (dofs, positions) along each clip, timed per frame."""
     dofs, positions, micros = [], [], []
     clock = time.perf_counter_ns
-    for targets in targets_per_clip:
+    for c, targets in enumerate(targets_per_clip):
         previous, d, p = None, [], []
-        for t in targets:
+        for i, t in enumerate(targets):
             start = clock()
-            q, pos = answer(t, previous)
+            q, pos = answer(t, previous) if orientations_per_clip is None else \
+                answer(t, previous, orientations_per_clip[c][i])
             micros.append((clock() - start) / 1000.0)
             previous = (q, pos)
             d.append(q)
             p.append(pos)
         dofs.append(np.array(d))
         positions.append(np.array(p))
-    return Stream(dofs, positions, np.array(micros))
+    return Stream(dofs, positions, np.array(micros), orientations=orientations_per_clip)
 
 
 def stream_methods(model, targets_per_clip, truth_dofs, truth_positions, max_iterations: int,
-                   noisy_targets=None) -> dict[str, Stream]:
+                   noisy_targets=None, orientations=None) -> dict[str, Stream]:
     from .peers import Fabrik, free_kinematics
     from ..refine import refine_ccd
     from ..solver import Solver
@@ -117,6 +120,18 @@ def stream_methods(model, targets_per_clip, truth_dofs, truth_positions, max_ite
         noisy = _run(tracked, noisy_targets)
         noisy.targets = noisy_targets
         runs[NOISY] = noisy
+    if orientations is not None:  # a VR hand: the controller's position and orientation every frame
+        def stateless_6dof(t, previous, o):
+            s = solver.solve(t, refine=True, max_iterations=max_iterations, orientation=o)
+            return s.dofs, s.positions
+
+        def tracked_6dof(t, previous, o):
+            s = solver.solve(t, refine=True, max_iterations=max_iterations, orientation=o) if previous is None \
+                else solver.solve(t, previous=previous[0], max_iterations=max_iterations, orientation=o)
+            return s.dofs, s.positions
+
+        runs["iik+refine+orientation"] = _run(stateless_6dof, targets_per_clip, orientations)
+        runs["iik+track+orientation"] = _run(tracked_6dof, targets_per_clip, orientations)
     return runs
 
 
@@ -134,7 +149,17 @@ def score_stream(model, run: Stream, targets_per_clip, truth_positions, timed: b
     from .scores import outside_limits_pct
 
     outside = outside_limits_pct(model, np.concatenate(run.dofs))
-    return {
+    extra = {}
+    if run.orientations is not None:
+        from ..rotations import matrix_to_quaternion_wxyz
+
+        mine = matrix_to_quaternion_wxyz(limb.end_frames(np.concatenate(run.dofs)))
+        dot = np.clip(np.abs(np.sum(mine * np.concatenate(run.orientations), axis=1)), 0.0, 1.0)
+        angle = np.degrees(2.0 * np.arccos(dot))
+        extra = {"orientation_error_mean_deg": float(angle.mean()),
+                 "position_and_orientation_met_pct": float(np.mean((ee / length * 100.0 <= 0.1) & (angle <= 1.0))
+                                                           * 100.0)}
+    return {**extra,
         "frames": int(len(ee)),
         "transitions": int(len(changes)),
         "end_effector_error_mean_pct": float(ee.mean() / length * 100.0),
@@ -150,8 +175,11 @@ def score_stream(model, run: Stream, targets_per_clip, truth_positions, timed: b
 
 
 def evaluate_stream(model, clips, steps=(1, 2, 4), noise: float | None = None, seed: int = 0,
-                    max_iterations: int = 100) -> dict:
-    """Every method at every frame step; the JSON-able results."""
+                    max_iterations: int = 100, orientation: bool = False) -> dict:
+    """Every method at every frame step; the JSON-able results. With ``orientation``, the
+    stateless and tracked rows asked each frame's true end-effector orientation as well."""
+    from ..kinematics import frame_quaternion
+
     out = {"model": model.model_id, "limb_length": model.limb.limb_length, "steps": {},
            "noise_pct": noise, "clips": [c.name for c in clips]}
     rng = np.random.default_rng(seed)
@@ -163,7 +191,10 @@ def evaluate_stream(model, clips, steps=(1, 2, 4), noise: float | None = None, s
         noisy = None
         if noise and step == 1:
             noisy = [t + rng.normal(0.0, noise / 100.0 * length, t.shape) for t in targets]
-        runs = stream_methods(model, targets, truth_dofs, truth_positions, max_iterations, noisy)
+        wanted = None
+        if orientation:
+            wanted = [np.array([frame_quaternion(f) for f in model.limb.end_frames(d)]) for d in truth_dofs]
+        runs = stream_methods(model, targets, truth_dofs, truth_positions, max_iterations, noisy, wanted)
         out["steps"][str(step)] = {
             name: score_stream(model, run, targets, truth_positions, timed=name != "capture")
             for name, run in runs.items()
@@ -192,6 +223,12 @@ def stream_table(results: dict) -> str:
                 f"| {m['mean_largest_change_deg']:.2f} | {m['changes_over_30']} "
                 f"| {m['first_inner_step_max_pct']:.2f} | {m['outside_limits_pct']:.1f} | {us} |"
             )
+        oriented = {name: m for name, m in methods.items() if "position_and_orientation_met_pct" in m}
+        if oriented:
+            lines += ["", "| with the true orientation every frame | position ≤ 0.1 % and orientation ≤ 1° met % "
+                          "| orientation error mean ° |", "| --- | ---: | ---: |"]
+            lines += [f"| `{name}` | {m['position_and_orientation_met_pct']:.1f} | {m['orientation_error_mean_deg']:.2f} |"
+                      for name, m in oriented.items()]
         lines.append("")
     noise = results.get("noise_pct")
     names = ", ".join(results["clips"])
