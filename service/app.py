@@ -48,7 +48,7 @@ def create_app(settings: Settings, registry: ModelRegistry | None = None) -> Fas
     app.state.registry = registry
     app.state.pool = work.new_pool(settings.compute_threads)
     connections.configure(settings)
-    metrics.MODELS_LOADED.set(len(registry.entries))
+    metrics.serve_models(registry.entries)  # the only model labels counted (service/metrics.py)
     _share_the_interpreter()
     # The compute routes first: routes are matched in order, and they are the hot path.
     for router in (solve.router, stream.router, models.router, health.router, viewer.router, docs.router):

@@ -18,6 +18,15 @@ prometheus-client's custom-collector interface with the same names, help, sample
 ``_created`` series as its own Counter and Histogram. Measured over the whole ASGI application
 in one process (20,000 tracked frames, each ~30 µs), the client's ``inc()`` and ``observe()``
 took about 3.4 µs a frame, these about 1 µs.
+
+A ``model`` label only ever names a model this process serves, or ``unknown``: a client can ask
+for any name (a 404 ``unknown_model``), and a label per name asked for would grow the process
+and every scrape without bound (36,000 requests with long names once added 167 MB and made a
+scrape take 40 s). The served models are the set :func:`serve_models` was last given: the
+application calls it at start, and the registry whenever models are added or removed while
+serving; the series of a model no longer served are removed then. Checking a label against
+that set is one look-up in a frozenset, paid only where a labelled child is first resolved (an
+HTTP answer's children are cached per route and model) and once per stream request.
 """
 from __future__ import annotations
 
@@ -116,9 +125,10 @@ class StreamHistogram:
         yield family
 
 
-REQUESTS = Counter("iik_http_requests", "HTTP compute requests answered", ("route", "model", "status"))
+_REQUEST_LABELS, _LATENCY_LABELS = ("route", "model", "status"), ("route", "model")
+REQUESTS = Counter("iik_http_requests", "HTTP compute requests answered", _REQUEST_LABELS)
 LATENCY = Histogram("iik_http_request_seconds", "HTTP compute requests: seconds computing the answer (Server-Timing)",
-                    ("route", "model"), buckets=_BUCKETS)
+                    _LATENCY_LABELS, buckets=_BUCKETS)
 WS_OPEN = Gauge("iik_websocket_connections", "WebSocket connections open now")
 WS_OPENED = Counter("iik_websocket_connections_opened", "WebSocket connections accepted")
 WS_MESSAGES = StreamCounter("iik_websocket_messages", "WebSocket messages answered")
@@ -132,22 +142,73 @@ REFUSED = Counter("iik_refused_work", "requests refused or stopped for their wor
 MODEL_LOAD_FAILURES = Counter("iik_model_load_failures", "model files skipped at start-up, and folders of the models "
                                                            "directory that could not be read (one each)")
 UNAUTHORIZED = Counter("iik_unauthorized", "requests refused for their API key", ("reason",))
+REFUSED_CONNECTIONS = Counter("iik_refused_connections", "requests and WebSocket upgrades refused for the "
+                                                         "connection limits", ("reason",))
 MODELS_LOADED = Gauge("iik_models_loaded", "models this process serves")
 
+UNKNOWN_MODEL = "unknown"  # the one label for every model name this process does not serve
+# The models this process serves (see the module's notes); replaced whole, never changed in place.
+_served: frozenset[str] = frozenset()
+# (route, model) -> the labelled children of an answered request, resolved once.
 _ok: dict[tuple[str, str], tuple] = {}
+
+
+def serve_models(model_ids) -> None:
+    """The models this process serves from now on: the only ``model`` labels counted (any other
+    name counts as ``unknown``). The series of models no longer served are removed.
+
+    Called by the application at start and by the registry after models are added or removed.
+    """
+    global _served
+    served = frozenset(model_ids)
+    gone, _served = _served - served, served
+    _ok.clear()  # children resolved under the old set (an ``unknown`` may now be served)
+    MODELS_LOADED.set(len(served))
+    if gone:
+        _forget(gone)
+
+
+def model_label(model_id: str) -> str:
+    """``model_id`` when this process serves it, else ``unknown``: the label to count it under."""
+    return model_id if model_id in _served else UNKNOWN_MODEL
+
+
+def _forget(models: frozenset[str]) -> None:
+    """Remove every series labelled with one of ``models``."""
+    for metric, names in ((REQUESTS, _REQUEST_LABELS), (LATENCY, _LATENCY_LABELS)):
+        for labels in _label_sets(metric):
+            if labels.get("model") in models:
+                try:
+                    metric.remove(*(labels[name] for name in names))
+                except KeyError:  # removed meanwhile
+                    pass
+    with _LOCK:
+        for labels in [labels for labels in WS_REQUESTS.values if labels[1] in models]:
+            del WS_REQUESTS.values[labels]
+
+
+def _label_sets(metric) -> list[dict]:
+    """The label sets ``metric`` has children for (from its collected samples; ``le`` dropped)."""
+    found = {}
+    for family in metric.collect():
+        for sample in family.samples:
+            labels = {k: v for k, v in sample.labels.items() if k != "le"}
+            found[tuple(sorted(labels.items()))] = labels
+    return list(found.values())
 
 
 def answered(route: str, model: str, seconds: float) -> None:
     """One HTTP compute request answered 200 in ``seconds``."""
     children = _ok.get((route, model))
     if children is None:
-        children = _ok[(route, model)] = (REQUESTS.labels(route, model, "200"), LATENCY.labels(route, model))
+        label = model_label(model)
+        children = _ok[(route, model)] = (REQUESTS.labels(route, label, "200"), LATENCY.labels(route, label))
     children[0].inc()
     children[1].observe(seconds)
 
 
 def ws_request(op: str, model: str) -> None:
-    WS_REQUESTS.inc((op, model))
+    WS_REQUESTS.inc((op, model if model in _served else UNKNOWN_MODEL))
 
 
 def ws_message(seconds: float) -> None:
@@ -163,12 +224,18 @@ def ws_error(code: str) -> None:
 
 
 def failed(route: str, model: str, status: int) -> None:
-    REQUESTS.labels(route, model, str(status)).inc()
+    """One HTTP compute request refused with ``status``; ``model`` is the name the client asked for."""
+    REQUESTS.labels(route, model_label(model), str(status)).inc()
 
 
 def unauthorized(reason: str) -> None:
     """A request refused at the door: ``missing`` or ``wrong`` key, or ``too_many_attempts``."""
     UNAUTHORIZED.labels(reason).inc()
+
+
+def refused_connection(reason: str) -> None:
+    """A request or upgrade refused at the door: ``server_full`` or ``too_many_streams``."""
+    REFUSED_CONNECTIONS.labels(reason).inc()
 
 
 def refused(reason: str) -> None:
