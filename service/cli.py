@@ -183,11 +183,13 @@ def uvicorn_config(settings: Settings, app) -> uvicorn.Config:
         lifespan="off",
         server_header=False,
         # Connections bounded (see service/connections.py): header and body timeouts, idle
-        # connections closed after an answer, at most max_connections open (503 past it).
+        # connections closed after an answer, at most max_connections open, streams included
+        # (the JSON 503 past it is service/edge.py's: uvicorn's limit_concurrency answers plain
+        # text, and lets WebSocket upgrades past it).
         http=parts.http,
         loop=parts.loop,
         timeout_keep_alive=settings.idle_timeout,
-        limit_concurrency=settings.max_connections,
+        limit_concurrency=None,
         timeout_graceful_shutdown=settings.shutdown_timeout,
         # The h11 fallback's own header-block limit (httptools: service/connections.py).
         h11_max_incomplete_event_size=settings.max_header_bytes,

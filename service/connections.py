@@ -13,9 +13,16 @@ one per connection and phase:
 - *body*: from the end of the headers to the end of the body, at most ``body_timeout``;
 - while the app computes the answer no timer runs (``request_timeout`` bounds the work).
 
-When ``max_connections`` are open, a new connection closes the connection that has waited
-longest without a request; if none is idle, uvicorn's ``limit_concurrency`` (the same number)
-answers 503. :func:`raise_fd_limit` lifts the descriptor soft limit to the hard one at start.
+``max_connections`` bounds every connection of the process, WebSocket streams included (an
+upgrade used to pass uvicorn's own limit, and 15,000 idle streams then filled the process's
+descriptors). When that many are open, a new connection first closes a stream that has sent
+nothing for ``idle_timeout`` seconds (:func:`shed_idle_streams`, with close code 1013 "try again
+later"), else the connection that has waited longest without a request (a kept-alive one waits
+less than ``idle_timeout``, or uvicorn closes it: the stream is the quieter of the two).
+If nothing could be closed, :func:`full` is true and the request, or the upgrade, is refused
+with the service's JSON 503 ``server_full`` by service/edge.py (uvicorn's own refusal, which
+this replaces, is plain text). :func:`raise_fd_limit` lifts the descriptor soft limit to the
+hard one at start.
 
 A request's header block (request line and headers) is limited to ``max_header_bytes``: the C
 parser would otherwise keep accumulating a header value for as long as the client sends it (a
@@ -73,6 +80,41 @@ def json_error_response(status: int, reason: bytes, code: str, message: str) -> 
 # Connections waiting for a request, oldest first (a dict keeps insertion order): the ones
 # closed first when the server is full. One server per process, so one table.
 _IDLE: dict = {}
+# Open WebSocket streams (service/websocket.py registers them), in the order the shedding scan
+# looks at them next. A stream is a GuardedWebSocketProtocol: ``quiet_for()``, ``shed()``.
+STREAMS: dict = {}
+SHED_SCAN = 64  # streams looked at, at most, per connection made on a full server
+# uvicorn's sets of this process's open connections and request tasks (the same objects for
+# every connection: one server per process), bound by the first connection made.
+_OPEN: set = set()
+_TASKS: set = set()
+
+
+def full() -> bool:
+    """Whether more connections (or request tasks) are open than ``max_connections``: the
+    request that asks is then refused (service/edge.py)."""
+    limit = Guard.max_connections
+    return limit is not None and (len(_OPEN) > limit or len(_TASKS) > limit)
+
+
+def shed_idle_streams(count: int, quiet_for: float) -> int:
+    """Close up to ``count`` streams that have sent nothing for ``quiet_for`` seconds; how many.
+
+    Looks at :data:`SHED_SCAN` streams at most, moving each busy one it passes to the back, so
+    that a full server of busy rigs pays a bounded scan per new connection and the next scan
+    looks at others."""
+    closed = 0
+    for _ in range(min(SHED_SCAN, len(STREAMS))):
+        if closed >= count:
+            break
+        stream = next(iter(STREAMS))
+        del STREAMS[stream]
+        if stream.quiet_for() >= quiet_for:
+            stream.shed()
+            closed += 1
+        else:
+            STREAMS[stream] = None
+    return closed
 
 
 class Guard:
@@ -85,6 +127,7 @@ class Guard:
     # Set by configure() in each server process (uvicorn gets the class by name, not an instance).
     header_timeout = 10.0
     body_timeout = 30.0
+    idle_timeout = 5.0
     max_connections: int | None = None
     max_header_bytes = 16 * 1024
 
@@ -94,7 +137,9 @@ class Guard:
         self._guard = None
 
     def connection_made(self, transport) -> None:
+        global _OPEN, _TASKS
         super().connection_made(transport)
+        _OPEN, _TASKS = self.connections, self.tasks
         self._shed_idle()
         self._watch()
 
@@ -174,7 +219,9 @@ class Guard:
         limit = self.max_connections
         if limit is None:
             return
-        over = len(self.connections) - limit + 1
+        over = len(self.connections) - limit
+        if over > 0 and STREAMS:  # the quietest first: a stream shed has sent nothing for idle_timeout
+            over -= shed_idle_streams(over, self.idle_timeout)  # (a kept-alive connection waits less)
         while over > 0 and _IDLE:
             oldest = next(iter(_IDLE))
             _IDLE.pop(oldest)
@@ -287,8 +334,12 @@ def configure(settings) -> None:
     """This process's connection limits, from its settings (on the mixin: both protocols read them)."""
     Guard.header_timeout = settings.header_timeout
     Guard.body_timeout = settings.body_timeout
+    Guard.idle_timeout = settings.idle_timeout
     Guard.max_connections = settings.max_connections
     Guard.max_header_bytes = settings.max_header_bytes
+    from .websocket import GuardedWebSocketProtocol  # here: that module imports this one
+
+    GuardedWebSocketProtocol.idle_timeout = settings.stream_idle_timeout
 
 
 def raise_fd_limit() -> tuple[int, int]:

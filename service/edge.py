@@ -1,7 +1,16 @@
-"""The outermost layer of the application: API keys, and work cut off by a shutdown.
+"""The outermost layer of the application: connection limits, API keys, and work cut off by a
+shutdown.
 
 :class:`Edge` wraps the whole ASGI application, the plain-solve lane included (see
 service/lane.py), so nothing is answered before it has looked at the request:
+
+- a server with more connections open than ``IIK_MAX_CONNECTIONS`` (service/connections.py:
+  idle ones could not be closed to make room) refuses the request, or the WebSocket upgrade,
+  with 503 ``server_full`` and ``Retry-After: 1``; ``/healthz`` is still answered, so that a
+  liveness probe does not restart a server that is only busy;
+- a client address with ``IIK_MAX_STREAMS_PER_ADDRESS`` streams open gets 429
+  ``too_many_streams`` for one more (the address is the peer's, or the one a trusted proxy
+  names: see ``IIK_FORWARDED_ALLOW_IPS``);
 
 - with keys configured (service/keys.py), a request that needs a key and has no valid one is
   refused here: HTTP 401 ``unauthorized`` in the service's JSON error shape (with
@@ -21,7 +30,7 @@ import asyncio
 from hashlib import sha256
 from hmac import compare_digest
 
-from . import codec, metrics
+from . import codec, connections, metrics
 from .keys import FAILURE_DELAY, Keys, take_query_key
 
 _JSON = (b"content-type", b"application/json")
@@ -50,26 +59,64 @@ class Edge:
     def __init__(self, app, keys: Keys | None) -> None:
         self.app = app
         self.keys = keys
-        self.cors = bool(getattr(getattr(app, "state", None), "settings", None)
-                         and app.state.settings.cors_origins)
+        settings = app.state.settings
+        self.cors = bool(settings.cors_origins)
         self._valid: dict[bytes, bytes] = {}  # a valid key's bytes -> its SHA-256
+        self.max_streams = settings.max_streams_per_address
+        self._streams: dict[str, int] = {}  # client address -> its open streams
+        self._full = _error("server_full", f"the server has as many connections open as it takes "
+                                           f"({settings.max_connections}, IIK_MAX_CONNECTIONS); try again shortly")
+        self._too_many_streams = _error(
+            "too_many_streams", f"this client address has {self.max_streams} streams open, the most the server "
+                                f"takes from one address (IIK_MAX_STREAMS_PER_ADDRESS); close one first")
 
     def __getattr__(self, name: str):
         return getattr(self.app, name)
 
     async def __call__(self, scope, receive, send) -> None:
+        kind = scope["type"]
+        if kind == "lifespan":
+            await self.app(scope, receive, send)
+            return
+        if connections.full() and scope["path"] != "/healthz":
+            metrics.refused_connection("server_full")
+            await _refuse(scope, send, 503, self._full, [(b"retry-after", b"1"), (b"connection", b"close")])
+            return
         keys = self.keys
-        if keys is not None and scope["type"] != "lifespan":
+        if keys is not None:
             refusal = self._refusal(keys, scope)
             if refusal is not None:
                 await self._refuse_after(keys, scope, send, *refusal)
                 return
+        if kind == "websocket":
+            await self._stream(scope, receive, send)
+            return
         try:
             await self.app(scope, receive, send)
         except asyncio.CancelledError:
-            if scope["type"] == "http":
-                await _cut_off(send)
-            # A cancelled WebSocket answered its message already (or had none in flight).
+            await _cut_off(send)
+
+    async def _stream(self, scope, receive, send) -> None:
+        """A WebSocket connection, counted against its address's share while it is open."""
+        client = scope.get("client")
+        address = client[0] if client else ""
+        streams = self._streams
+        open_now = streams.get(address, 0)
+        if open_now >= self.max_streams:
+            metrics.refused_connection("too_many_streams")
+            await _refuse(scope, send, 429, self._too_many_streams, [(b"retry-after", b"1")])
+            return
+        streams[address] = open_now + 1
+        try:
+            await self.app(scope, receive, send)
+        except asyncio.CancelledError:
+            pass  # a cancelled WebSocket answered its message already (or had none in flight)
+        finally:
+            left = streams[address] - 1
+            if left:
+                streams[address] = left
+            else:
+                del streams[address]
 
     def _refusal(self, keys: Keys, scope) -> tuple | None:
         """None when the request may go on, else (its reason, the client's address).

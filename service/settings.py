@@ -66,7 +66,12 @@ class Settings(BaseModel):
     compute_threads: Annotated[int, Field(ge=1, le=64)] = Field(2, description="threads per worker for heavy work")
     # Connections (see service/connections.py).
     max_connections: Annotated[int, Field(ge=16)] = Field(
-        4096, description="open connections per worker; past it idle ones are closed, then requests get 503")
+        4096, description="open connections per worker, WebSocket streams included; past it idle ones are "
+                          "closed, then requests get 503")
+    max_streams_per_address: Annotated[int, Field(ge=1)] = Field(
+        256, description="open WebSocket streams per client address, per worker; past it an upgrade gets 429")
+    stream_idle_timeout: Seconds = Field(60.0, description="seconds a WebSocket stream may stay open without "
+                                                           "sending a message")
     idle_timeout: Seconds = Field(5.0, description="seconds a kept-alive connection may wait for its next request")
     header_timeout: Seconds = Field(10.0, description="seconds a connection may take to send a request's headers")
     body_timeout: Seconds = Field(30.0, description="seconds a request may take to send its whole body")

@@ -25,6 +25,12 @@ tiny frames held the event loop for tens of milliseconds (every other rig waited
   messages it had already read. Here the connection stops reading, answers every message it
   has read (the application sends one answer per message), then closes with 1012 ("service
   restart"), the code that tells a client to reconnect, e.g. to another replica.
+- **Idle streams**: a stream that has sent no message for ``IIK_STREAM_IDLE_TIMEOUT`` seconds,
+  with every message answered, is closed with 1001 ("going away"): an open stream holds a
+  descriptor, buffers and a task, and one client once held 15,000 idle ones. Pings and pongs do
+  not count as activity (a client library answers pings by itself). The clients reconnect when
+  they next send. On a full server a stream quiet for ``IIK_IDLE_TIMEOUT`` is closed sooner,
+  with 1013 ("try again later"), to make room (service/connections.py).
 """
 from __future__ import annotations
 
@@ -44,6 +50,8 @@ CONTROL_RATE = 8.0  # control frames a second, after the burst
 SLICE_BYTES = 4096
 MAX_FRAGMENTS = 1024
 RESTART = 1012
+GOING_AWAY = 1001  # closed for being idle
+TRY_AGAIN_LATER = 1013  # closed to make room on a full server
 
 
 def _peer(protocol) -> str:
@@ -54,6 +62,8 @@ def _peer(protocol) -> str:
 class GuardedWebSocketProtocol(WebSocketsSansIOProtocol):
     """uvicorn's ``websockets-sansio`` protocol with the guards of the module's notes."""
 
+    idle_timeout = 60.0  # IIK_STREAM_IDLE_TIMEOUT, set by configure() in each server process
+
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._control_tokens = float(CONTROL_BURST)
@@ -61,6 +71,45 @@ class GuardedWebSocketProtocol(WebSocketsSansIOProtocol):
         self._fragments = 0
         self._unanswered = 0  # messages handed to the application and not yet answered
         self._draining = False
+        self._heard = self.loop.time()  # when the client's last message (or the handshake) came
+        self._idle_timer = None
+
+    # --- idle streams ----------------------------------------------------------------------------
+    def _opened(self) -> None:
+        """The handshake is accepted: the stream counts among the open ones and its idle timer runs."""
+        self._heard = self.loop.time()
+        connections.STREAMS[self] = None
+        self._idle_timer = self.loop.call_later(self.idle_timeout, self._check_idle)
+
+    def quiet_for(self) -> float:
+        """Seconds since the client's last message; 0 while one is being answered."""
+        return 0.0 if self._unanswered > 0 else self.loop.time() - self._heard
+
+    def _check_idle(self) -> None:
+        self._idle_timer = None
+        if self.close_sent or self.transport.is_closing():
+            return
+        quiet = self.quiet_for()
+        if quiet >= self.idle_timeout:
+            self._close_handshake(GOING_AWAY, f"idle for {self.idle_timeout:g} s")
+            return
+        wait = self.idle_timeout - quiet if self._unanswered <= 0 else self.idle_timeout
+        self._idle_timer = self.loop.call_later(wait, self._check_idle)
+
+    def shed(self) -> None:
+        """Close this idle stream to make room on a full server, counted out at once (its
+        connection_lost comes on a later turn of the loop)."""
+        self._close_handshake(TRY_AGAIN_LATER, "the server is full")
+        self.transport.close()
+        self.connections.discard(self)
+
+    def connection_lost(self, exc) -> None:
+        connections.STREAMS.pop(self, None)
+        if self._idle_timer is not None:
+            self._idle_timer.cancel()
+            self._idle_timer = None
+        self.connections.add(self)  # uvicorn's remove() must find it, even once shed
+        super().connection_lost(exc)
 
     # --- reading -------------------------------------------------------------------------------
     def data_received(self, data: bytes) -> None:
@@ -141,6 +190,7 @@ class GuardedWebSocketProtocol(WebSocketsSansIOProtocol):
             message = {"type": "websocket.receive", "bytes": data}
         self.queue.put_nowait(message)
         self._unanswered += 1
+        self._heard = self.loop.time()
         if not self.read_paused:
             self.read_paused = True
             self.transport.pause_reading()
@@ -161,10 +211,13 @@ class GuardedWebSocketProtocol(WebSocketsSansIOProtocol):
                 return
             raise ClientDisconnected()
         await super().send(message)
-        if message["type"] == "websocket.send":
+        kind = message["type"]
+        if kind == "websocket.send":
             self._unanswered -= 1
             if self._draining and self._unanswered <= 0:
                 self._close_for_restart()
+        elif kind == "websocket.accept" and not self.close_sent:
+            self._opened()
 
     def shutdown(self) -> None:
         connections.mark_draining()
@@ -180,14 +233,18 @@ class GuardedWebSocketProtocol(WebSocketsSansIOProtocol):
             self._close_for_restart()
 
     def _close_for_restart(self) -> None:
-        """The closing handshake with 1012: the close frame, then reading again (what the client
-        still sends is dropped) until its close frame comes back or ``close_timeout`` passes.
-        Closing the socket at once, with unread bytes from the client in it, would reset the
-        connection instead: the client would see an error, not the restart."""
+        self._close_handshake(RESTART, "service restart")
+
+    def _close_handshake(self, code: int, reason: str) -> None:
+        """The closing handshake with ``code``: the close frame, then reading again (what the
+        client still sends is dropped) until its close frame comes back or ``close_timeout``
+        passes. Closing the socket at once, with unread bytes from the client in it, would reset
+        the connection instead: the client would see an error, not the code."""
         if self.close_sent or self.transport.is_closing():
             return
-        self.queue.put_nowait({"type": "websocket.disconnect", "code": RESTART})
-        self.conn.send_close(RESTART, "service restart")
+        self.stop_keepalive()
+        self.queue.put_nowait({"type": "websocket.disconnect", "code": code})
+        self.conn.send_close(code, reason)
         self.transport.write(b"".join(self.conn.data_to_send()))
         self.close_sent = True
         if self.read_paused:

@@ -120,9 +120,10 @@ def test_busy_connections_past_the_limit_get_503(test_models_dir, launch):
     with contextlib.ExitStack() as streams:
         for _ in range(16):
             streams.enter_context(connect(started.ws_url, open_timeout=30))
-        response = httpx.get(f"{started.url}/healthz", timeout=10)
+        response = httpx.get(f"{started.url}/readyz", timeout=10)
         assert response.status_code == 503  # promptly refused, not left waiting
-    assert httpx.get(f"{started.url}/healthz", timeout=10).status_code == 200
+        assert response.json()["error"]["code"] == "server_full"
+    assert httpx.get(f"{started.url}/readyz", timeout=10).status_code == 200
 
 
 def _launch_with_file_limits(launch, models_dir: Path, soft: int, hard: int):
