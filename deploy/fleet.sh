@@ -210,8 +210,10 @@ start_replica() {
   # setsid: its own session, so a signal to the caller's terminal or process group (Ctrl-C,
   # a test runner stopping its children) does not reach it; only `down` stops it. Every
   # descriptor is redirected (and the lock's closed) so that nothing waits on this script's.
-  ( cd "$run_dir" && exec setsid "$iik" serve --host 127.0.0.1 --port "$port" --workers 1 \
-      </dev/null >>"$log" 2>&1 9>&- ) &
+  # IIK_FORWARDED_ALLOW_IPS: HAProxy connects from 127.0.0.1, and only its X-Forwarded-For
+  # (it drops the client's own) names the rig whose limits a request counts against.
+  ( cd "$run_dir" && IIK_FORWARDED_ALLOW_IPS=127.0.0.1 exec setsid "$iik" serve --host 127.0.0.1 --port "$port" \
+      --workers 1 </dev/null >>"$log" 2>&1 9>&- ) &
   echo "$!" > "$(pid_file "$i")"
 }
 

@@ -182,6 +182,10 @@ def uvicorn_config(settings: Settings, app) -> uvicorn.Config:
         ws_per_message_deflate=False,
         lifespan="off",
         server_header=False,
+        # X-Forwarded-For is believed only from the proxies named (none by default): from anyone
+        # else it would let a client pick the address its limits are counted against.
+        proxy_headers=bool(settings.forwarded_allow_ips),
+        forwarded_allow_ips=list(settings.forwarded_allow_ips) or None,
         # Connections bounded (see service/connections.py): header and body timeouts, idle
         # connections closed after an answer, at most max_connections open, streams included
         # (the JSON 503 past it is service/edge.py's: uvicorn's limit_concurrency answers plain

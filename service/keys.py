@@ -8,11 +8,16 @@ that is not such a hash, or holds no hash at all is refused at start, with one l
 setting, the file and the line (never the line's text: it may be a key).
 
 A client sends its key as ``Authorization: Bearer <key>``; a WebSocket client may send it at
-the upgrade in that header or, for a browser (which cannot set headers on a WebSocket), as
-``?key=<key>``. The key's SHA-256 is compared with every stored hash by
-:func:`hmac.compare_digest` (no early exit, so the time taken does not depend on which hash
-or how much of it matched): see service/edge.py, which checks every request. The key itself is never logged or echoed: a ``key`` parameter is
-removed from the request's query string before anything (uvicorn's access log included) sees it.
+the upgrade in that header or, for a browser (which cannot set headers on a WebSocket), in its
+offered subprotocols: ``iik`` and ``iik-key.<the key's UTF-8 bytes in unpadded base64url>``
+(the server answers with ``iik``). That keeps the key out of the URL, which proxies log (the
+older ``?key=<key>`` is still read, and removed before any log of ours sees it). service/edge.py checks every request: the key's SHA-256 is looked up in the set
+of stored digests, one hash-table probe whatever their number (comparing it with each of
+200,000 stored hashes took 15 ms a request). The look-up reveals nothing a timing could use:
+what is looked up is a SHA-256 the client cannot steer to a chosen value, and the table's
+buckets follow Python's keyed hash of it, not its bytes. The key itself is never logged or
+echoed: a ``key`` parameter is removed from the request's query string before anything
+(uvicorn's access log included) sees it.
 
 Which key opens what (see :meth:`Keys.wanted`): ``/healthz`` and ``/readyz`` (probes) and the
 static pages (the viewer's page and files, the API documentation pages and their files) need
@@ -24,14 +29,24 @@ Repeated failures from one address are slowed down (:class:`Failures`): each add
 ``FREE_FAILURES`` failed attempts (missing or wrong key), given back at one per
 ``REFILL_SECONDS``; past them each further failure is answered only after ``FAILURE_DELAY``
 seconds, and while ``MAX_DELAYED`` such answers are pending for that address its further
-requests carrying a key are answered 429 ``too_many_attempts`` at once, without being checked.
-A right key from an address that has failures left is served as ever.
+failures are answered 429 ``too_many_attempts`` at once. Every key is checked first, and a
+right key is served at once, whatever its address has failed: others' failures never slow it
+down (unchecked refusals once locked a rig out of 368 of 369 requests, from an attacker sending
+8 keyless requests a second from its address, or from every address behind a balancer).
+
+So the slow-down spares the server and its log from a client that keeps failing; it does not
+bound how fast a key can be guessed, since a right guess is answered at once and the refusal of
+a wrong one says so. No per-address limit could: a balancer, a NAT or many addresses share or
+spread them. What keeps a key from being guessed is its length: the documented recipe makes
+256 random bits, which no rate of guessing reaches.
 """
 from __future__ import annotations
 
 import re
 import time
 from pathlib import Path
+from base64 import urlsafe_b64decode
+from binascii import Error as Base64Error
 from urllib.parse import parse_qsl, urlencode
 
 HASH_LINE = re.compile(r"[0-9a-fA-F]{64}")
@@ -52,8 +67,8 @@ class KeyFileError(ValueError):
     """A key file the service cannot use; the message is the one-line start-up error."""
 
 
-def read_key_file(path: Path, setting: str) -> tuple[bytes, ...]:
-    """The SHA-256 digests a key file holds (see the module's notes), in file order, once each."""
+def read_key_file(path: Path, setting: str) -> frozenset[bytes]:
+    """The SHA-256 digests a key file holds (see the module's notes)."""
     try:
         text = Path(path).read_bytes().decode("utf-8")
     except OSError as err:
@@ -73,13 +88,13 @@ def read_key_file(path: Path, setting: str) -> tuple[bytes, ...]:
     if not digests:
         raise KeyFileError(f"{setting}: {path} holds no key hash, so every request would be refused; add one "
                            f"({MAKE_A_HASH}) or unset {setting}")
-    return tuple(dict.fromkeys(digests))
+    return frozenset(digests)
 
 
 class Keys:
     """The keys this server was started with: API keys, metrics keys, or both."""
 
-    def __init__(self, api: tuple[bytes, ...] | None, metrics: tuple[bytes, ...] | None) -> None:
+    def __init__(self, api: frozenset[bytes] | None, metrics: frozenset[bytes] | None) -> None:
         self.api = api
         self.metrics = metrics
         self.failures = Failures()
@@ -92,7 +107,7 @@ class Keys:
                    if settings.metrics_keys_file else None)
         return None if api is None and metrics is None else cls(api, metrics)
 
-    def wanted(self, path: str) -> tuple[bytes, ...] | None:
+    def wanted(self, path: str) -> frozenset[bytes] | None:
         """The digests that open ``path``, or None when it needs no key."""
         if path in OPEN_PATHS or path.startswith(OPEN_PREFIXES):
             return None
@@ -119,6 +134,32 @@ def take_query_key(scope) -> bytes | None:
         return None
     scope["query_string"] = urlencode(kept).encode("latin-1")
     return found.encode("latin-1")
+
+
+SUBPROTOCOL = "iik"  # the one the server answers with, when the client offers it
+KEY_SUBPROTOCOL = "iik-key."  # then the key, in unpadded base64url
+
+
+def take_subprotocol_key(scope) -> bytes | None:
+    """The key a WebSocket offered as a subprotocol, removed from the scope's list (so that no
+    one answers with it); b"" (a wrong key) when it is not base64url; None when there is none."""
+    offered = scope.get("subprotocols")
+    if not offered:
+        return None
+    found = None
+    kept = []
+    for name in offered:
+        if name.startswith(KEY_SUBPROTOCOL):
+            found = name[len(KEY_SUBPROTOCOL):]
+        else:
+            kept.append(name)
+    if found is None:
+        return None
+    scope["subprotocols"] = kept
+    try:
+        return urlsafe_b64decode(found + "=" * (-len(found) % 4))
+    except (Base64Error, ValueError):
+        return b""
 
 
 class Failures:

@@ -9,6 +9,7 @@ per field and it keeps the package's dependencies to what it already needs.
 """
 from __future__ import annotations
 
+import ipaddress
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -78,6 +79,10 @@ class Settings(BaseModel):
     shutdown_timeout: Seconds = Field(10.0, description="seconds a graceful shutdown waits for requests in flight")
     max_header_bytes: Annotated[int, Field(ge=1024, le=1024 * 1024)] = Field(
         16 * 1024, description="largest request header block (request line and headers); over it, 431")
+    # The client's address (see docs/service.md, "Running it in public").
+    forwarded_allow_ips: tuple[str, ...] = Field(
+        (), description="addresses or networks of the proxies whose X-Forwarded-For names the client "
+                        "(empty: none is trusted, the peer's address is the client's; '*': any peer)")
     # API keys (see service/keys.py): off unless a file is named.
     api_keys_file: Path | None = Field(None, description="file of SHA-256 hashes of the API keys (one per line)")
     metrics_keys_file: Path | None = Field(None, description="file of SHA-256 hashes of the keys that open /metrics")
@@ -90,6 +95,20 @@ class Settings(BaseModel):
         # The environment carries a comma-separated list.
         if isinstance(value, str):
             return tuple(part.strip() for part in value.split(",") if part.strip())
+        return value
+
+    @field_validator("forwarded_allow_ips", mode="before")
+    @classmethod
+    def _split_proxies(cls, value):
+        if isinstance(value, str):
+            value = tuple(part.strip() for part in value.split(",") if part.strip())
+        for entry in value:
+            if entry == "*":
+                continue
+            try:
+                ipaddress.ip_network(entry, strict=False)
+            except ValueError:
+                raise ValueError(f"{entry!r} is not an IP address or network (e.g. 10.0.0.5, 10.0.0.0/24, or *)") from None
         return value
 
     @field_validator("log_level", "log_format", mode="before")

@@ -235,3 +235,41 @@ def test_repeated_failures_from_one_address_are_slowed_down(tmp_path, test_model
     assert statuses.count(401) >= 1 and statuses.count(429) >= 1
     # Once the slowed answers are out, a right key is served.
     assert solve(started, bearer(API_KEY)).status_code == 200
+
+
+def test_a_right_key_is_never_slowed_by_others_failures(tmp_path, test_models_dir, launch):
+    """An attacker failing keys as fast as it can, from the same address as a rig (loopback here,
+    as every client is behind a balancer), never turns the rig's right key into a refusal."""
+    api = write_keys(tmp_path / "keys", sha256(API_KEY))
+    started = launch(test_models_dir, env={"IIK_API_KEYS_FILE": str(api)})
+    stop = threading.Event()
+    attacker_statuses: list[int] = []
+
+    def attack(headers) -> None:
+        with httpx.Client(timeout=30) as client:
+            while not stop.is_set():
+                attacker_statuses.append(
+                    client.post(f"{started.url}/v1/models/{LEG}/solve", json={"target": TARGET},
+                                headers=headers).status_code)
+
+    attackers = [threading.Thread(target=attack, args=(bearer("guess") if n % 2 else None,))
+                 for n in range(2 * MAX_DELAYED)]
+    for thread in attackers:
+        thread.start()
+    try:
+        for _ in range(600):  # until the address is saturated (bounded, should the attack stall)
+            if attacker_statuses.count(429) >= MAX_DELAYED:
+                break
+            stop.wait(0.05)
+        right = [solve(started, bearer(API_KEY)).status_code for _ in range(60)]
+        streams = []
+        for _ in range(10):
+            with connect(started.ws_url, additional_headers=bearer(API_KEY), open_timeout=30) as ws:
+                streams.append("result" in frame_answer(ws))
+    finally:
+        stop.set()
+        for thread in attackers:
+            thread.join(timeout=60)
+    assert right == [200] * 60
+    assert streams == [True] * 10
+    assert 429 in attacker_statuses  # the attacker itself was slowed down all along
