@@ -1,5 +1,11 @@
 """The service's logging: uvicorn's set-up plus our ``iik`` logger, in text or JSON lines.
 
+Every record passes :class:`SafeFields` on its way to the handler: a key is never written
+(an ``Authorization`` value, a ``Bearer`` token, a ``key`` query parameter, the key-bearing
+WebSocket subprotocol; at ``debug`` the WebSocket library logs every header of an upgrade), and
+a field cannot forge a line (a newline or other control character in a model file's name or a
+request's path is written escaped, ``\\n``), in text and JSON alike.
+
 Two filters keep the log useful under load:
 
 - :class:`QuietConnections` drops uvicorn's one-line-per-WebSocket-connection messages when
@@ -16,6 +22,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import re
 import threading
 import time
 
@@ -32,12 +39,44 @@ _REPEATING = ("socket.accept() out of system resource", "Exceeded concurrency li
               WS_FLOOD, WS_BAD_UTF8, WS_FRAGMENTS)
 
 
+# What carries a key in a log record's text: the value after it is replaced by REDACTED.
+_SECRETS = re.compile(r"(?i)(authorization:\s*|\bbearer\s+)[^\r\n\"']*|([?&]key=|\biik-key\.)[^\s&\"',]*")
+REDACTED = "[redacted]"
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
+def safe_text(text: str) -> str:
+    """``text`` with any key replaced by REDACTED and control characters escaped."""
+    text = _SECRETS.sub(lambda found: (found.group(1) or found.group(2)) + REDACTED, text)
+    return _CONTROL.sub(lambda found: found.group().encode("unicode_escape").decode("ascii"), text)
+
+
+class SafeFields(logging.Filter):
+    """Rewrites a record's message and arguments with :func:`safe_text` (see the module's notes).
+
+    The arguments are rewritten one by one, not the formatted message, because uvicorn's access
+    formatter reads them itself."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str):
+            record.msg = safe_text(record.msg)
+        args = record.args
+        if isinstance(args, tuple):
+            record.args = tuple(safe_text(arg) if isinstance(arg, str) else arg for arg in args)
+        elif isinstance(args, dict):
+            record.args = {name: safe_text(arg) if isinstance(arg, str) else arg for name, arg in args.items()}
+        return True
+
+
 def log_config(settings) -> dict:
     """A ``logging.config.dictConfig`` for ``settings`` (level, format, access log)."""
     config = copy.deepcopy(LOGGING_CONFIG)
     config["loggers"]["iik"] = {"handlers": ["default"], "level": settings.log_level.upper(), "propagate": False}
     filters = config.setdefault("filters", {})
     filters["once_per_interval"] = {"()": OncePerInterval}
+    filters["safe_fields"] = {"()": SafeFields}
+    for handler in config["handlers"].values():
+        handler.setdefault("filters", []).append("safe_fields")
     # A logger's filters see only the records logged on it, not those of its children: the
     # service's own repeating warnings are logged on iik.service.
     config["loggers"]["iik.service"] = {"level": settings.log_level.upper(), "filters": ["once_per_interval"]}

@@ -234,7 +234,7 @@ def unauthorized(reason: str) -> None:
 
 
 def refused_connection(reason: str) -> None:
-    """A request or upgrade refused at the door: ``server_full`` or ``too_many_streams``."""
+    """A request or upgrade refused at the door: ``server_full``, ``too_many_streams`` or ``forbidden_origin``."""
     REFUSED_CONNECTIONS.labels(reason).inc()
 
 

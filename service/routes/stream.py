@@ -303,7 +303,9 @@ def _no_track(op: str, fields: dict) -> None:
 
 @router.websocket("/v1/stream")
 async def stream(websocket: WebSocket, registry: RegistryDep, settings: SettingsDep) -> None:
-    await websocket.accept()
+    # A browser that offered the "iik" subprotocol (to carry its key: service/keys.py) fails
+    # the connection unless the server answers with it.
+    await websocket.accept("iik" if "iik" in websocket.scope.get("subprotocols", ()) else None)
     session = Session(registry, settings, websocket.app.state.pool, websocket)
     metrics.WS_OPEN.inc()
     metrics.WS_OPENED.inc()

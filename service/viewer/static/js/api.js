@@ -18,7 +18,7 @@ async function readJson(response, what) {
 }
 
 // The API key, for a server started with IIK_API_KEYS_FILE: sent as `Authorization: Bearer`
-// on HTTP and as `?key=` on the WebSocket (a browser cannot set headers on one). Kept for the
+// on HTTP and as a subprotocol on the WebSocket (a browser cannot set headers on one). Kept for the
 // tab's life only (sessionStorage), never in the page's address or its log.
 const KEY_ITEM = "iik.apiKey";
 let apiKey = sessionStorage.getItem(KEY_ITEM) || "";
@@ -29,6 +29,15 @@ export function setApiKey(key) {
 }
 
 export function hasApiKey() { return apiKey !== ""; }
+
+// The key as the server reads it from a WebSocket's subprotocols: "iik-key." and the key's
+// UTF-8 bytes in unpadded base64url (a subprotocol is a plain token: no spaces, no "=").
+function keyProtocol(key) {
+  const bytes = new TextEncoder().encode(key);
+  let binary = "";
+  for (const byte of bytes) binary += String.fromCharCode(byte);
+  return "iik-key." + btoa(binary).replace(/\+/g, "-").replace(/\//g, "_").replace(/=+$/, "");
+}
 
 function headers(extra = {}) {
   return apiKey ? { ...extra, Authorization: `Bearer ${apiKey}` } : extra;
@@ -68,9 +77,9 @@ export class Stream {
   _open() {
     const url = new URL("v1/stream", document.baseURI);
     url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
-    if (apiKey) url.searchParams.set("key", apiKey);
-    this.socket = new WebSocket(url);
-    const shown = new URL(url); shown.search = "";  // an error message never shows the key
+    // The key travels as a subprotocol, never in the URL (which a proxy's log would keep).
+    this.socket = apiKey ? new WebSocket(url, ["iik", keyProtocol(apiKey)]) : new WebSocket(url);
+    const shown = url;
     const opened = new Promise((resolve, reject) => {
       this.socket.onopen = () => { this.onStatus("connected"); resolve(); };
       this.socket.onerror = () => reject(new ApiError("ws_error", `cannot open ${shown}` +
