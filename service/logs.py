@@ -62,10 +62,18 @@ class SafeFields(logging.Filter):
             record.msg = safe_text(record.msg)
         args = record.args
         if isinstance(args, tuple):
-            record.args = tuple(safe_text(arg) if isinstance(arg, str) else arg for arg in args)
+            record.args = tuple(_safe_arg(arg) for arg in args)
         elif isinstance(args, dict):
-            record.args = {name: safe_text(arg) if isinstance(arg, str) else arg for name, arg in args.items()}
+            record.args = {name: _safe_arg(arg) for name, arg in args.items()}
         return True
+
+
+def _safe_arg(arg):
+    """A number as it is (``%d`` and ``%.1f`` still format it); anything else (a path, an
+    error, a string) as its safe text."""
+    if arg is None or isinstance(arg, (int, float)):
+        return arg
+    return safe_text(arg if isinstance(arg, str) else str(arg))
 
 
 def log_config(settings) -> dict:
