@@ -32,7 +32,8 @@ def test_x_forwarded_for_is_trusted_from_nobody_by_default(test_models_dir, laun
     with stream_from(server, "127.0.0.1", "198.51.100.1"):
         # Another name in the header is still the same peer: its one stream is open.
         with pytest.raises(InvalidStatus) as refused:
-            stream_from(server, "127.0.0.1", "198.51.100.2").close()
+            with stream_from(server, "127.0.0.1", "198.51.100.2"):
+                pass
         assert refused.value.response.status_code == 429
 
 
@@ -45,7 +46,8 @@ def test_a_named_proxy_is_trusted_and_no_one_else(test_models_dir, launch):
         # A peer that is not the proxy is counted as itself, whatever it names.
         held.enter_context(stream_from(server, "127.0.0.2", "198.51.100.4"))
         with pytest.raises(InvalidStatus) as refused:
-            stream_from(server, "127.0.0.2", "198.51.100.5").close()
+            with stream_from(server, "127.0.0.2", "198.51.100.5"):
+                pass
         assert refused.value.response.status_code == 429
 
 

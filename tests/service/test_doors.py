@@ -62,7 +62,8 @@ def bearer() -> dict:
 
 def refused(url: str, **options) -> httpx.Response:
     with pytest.raises(InvalidStatus) as refusal:
-        connect(url, open_timeout=WAIT, **options).close()
+        with connect(url, open_timeout=WAIT, **options):
+            pass
     return refusal.value.response
 
 
