@@ -1,8 +1,9 @@
 """The models the service answers for, loaded once at start-up.
 
 Every ``*.iikm`` file under the models directory is tried. One that cannot be used (corrupt,
-truncated, an unsupported version, a name that is not a valid ``SKELETON/LIMB`` id) is logged
-with its path and the reason and skipped; the others serve.
+truncated, an unsupported version, a name that is not a valid ``SKELETON/LIMB`` id, a field
+service/model_check.py refuses, a header the reader cannot take) is logged with its path and
+the reason in one line and skipped; the others serve.
 
 The numerical kernels are compiled on their first call (or read from numba's cache). With an
 empty cache that takes about 30 s, nearly all of it for refinement and tracking; the plain
@@ -38,6 +39,7 @@ from iik_core.serialize import batch_to_dicts, model_detail, model_summary
 from iik_core.solver import BatchSolution, Solver
 
 from . import codec, metrics
+from .model_check import ModelCheckError, check_model
 
 log = logging.getLogger("iik.service")
 
@@ -231,9 +233,19 @@ class ModelRegistry:
             return
         try:
             model = load_model(path, max_bytes)
+            check_model(model)
         except ModelFileError as err:
             # The message already starts with the path.
             self._skip(path, str(err).removeprefix(f"{path}: "))
+            return
+        except ModelCheckError as err:
+            self._skip(path, str(err))
+            return
+        except (RecursionError, MemoryError, ArithmeticError, AttributeError, LookupError, TypeError,
+                ValueError) as err:
+            # A file crafted past the reader's own checks (a header nested 100,000 deep, arrays
+            # of another type): skipped like any other, never the end of the whole server.
+            self._skip(path, f"unreadable model contents ({type(err).__name__}: {str(err)[:200]})")
             return
         if model.model_id != model_id:
             self._skip(path, f"the file holds model {model.model_id}, not {model_id} as its path says")
