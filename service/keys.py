@@ -19,6 +19,11 @@ buckets follow Python's keyed hash of it, not its bytes. The key itself is never
 echoed: a ``key`` parameter is removed from the request's query string before anything
 (uvicorn's access log included) sees it.
 
+A key file is a regular file of at most ``MAX_KEY_FILE_BYTES``, opened without blocking (a FIFO
+or a device is refused at once). Keys are off only when no key setting is present, or with
+``IIK_API_KEYS=off``: a key file variable set empty, or a misspelt one, stops the start with
+one line instead of serving open (see :func:`check_key_settings`).
+
 Which key opens what (see :meth:`Keys.wanted`): ``/healthz`` and ``/readyz`` (probes) and the
 static pages (the viewer's page and files, the API documentation pages and their files) need
 none; ``/metrics`` needs a metrics key when ``IIK_METRICS_KEYS_FILE`` is set, else an API key
@@ -42,7 +47,9 @@ spread them. What keeps a key from being guessed is its length: the documented r
 """
 from __future__ import annotations
 
+import os
 import re
+import stat
 import time
 from pathlib import Path
 from base64 import urlsafe_b64decode
@@ -60,7 +67,10 @@ FREE_FAILURES = 10
 REFILL_SECONDS = 6.0  # so 10 failures a minute are answered at once
 FAILURE_DELAY = 1.0
 MAX_DELAYED = 4
-MAX_ADDRESSES = 4096  # addresses remembered (the oldest forgotten first)
+MAX_ADDRESSES = 4096
+MAX_KEY_FILE_BYTES = 8 * 1024 * 1024  # about 129,000 hashes of 64 digits and a newline
+OFF_SWITCH = "IIK_API_KEYS"
+KEY_FILE_SETTINGS = ("IIK_API_KEYS_FILE", "IIK_METRICS_KEYS_FILE")  # addresses remembered (the oldest forgotten first)
 
 
 class KeyFileError(ValueError):
@@ -70,7 +80,7 @@ class KeyFileError(ValueError):
 def read_key_file(path: Path, setting: str) -> frozenset[bytes]:
     """The SHA-256 digests a key file holds (see the module's notes)."""
     try:
-        text = Path(path).read_bytes().decode("utf-8")
+        text = _read_bounded(Path(path), setting).decode("utf-8")
     except OSError as err:
         raise KeyFileError(f"{setting}: cannot read {path}: {err.strerror or err}") from None
     except UnicodeDecodeError:
@@ -91,6 +101,49 @@ def read_key_file(path: Path, setting: str) -> frozenset[bytes]:
     return frozenset(digests)
 
 
+def _read_bounded(path: Path, setting: str) -> bytes:
+    """The file's bytes: a regular file of at most MAX_KEY_FILE_BYTES. Opened without blocking
+    and checked on the open file: a FIFO once hung the start with no line, and /dev/zero was
+    read for 2.48 GB."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise KeyFileError(f"{setting}: {path} is not a regular file (a FIFO or a device is never read)")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(MAX_KEY_FILE_BYTES + 1)
+    finally:
+        os.close(fd)
+    if len(data) > MAX_KEY_FILE_BYTES:
+        raise KeyFileError(f"{setting}: {path} is over {MAX_KEY_FILE_BYTES:,} bytes (about "
+                           f"{MAX_KEY_FILE_BYTES // 65:,} hashes), more than a key file holds")
+    return data
+
+
+def check_key_settings(environ, settings) -> None:
+    """Refuse to serve open by mistake: once any key setting is present (a key file variable
+    set empty, a misspelt one such as IIK_API_KEY_FILE), keys off takes IIK_API_KEYS=off.
+    Before, such a server served with keys off, and only "API keys off" in its log said so."""
+    switch = environ.get(OFF_SWITCH)
+    if switch is not None and switch.strip().lower() != "off":
+        raise KeyFileError(f"{OFF_SWITCH}={switch!r}: the only value is off (to serve without keys); "
+                           f"keys are read from {' or '.join(KEY_FILE_SETTINGS)}")
+    given = settings.api_keys_file or settings.metrics_keys_file
+    if switch is not None:
+        if given:
+            raise KeyFileError(f"{OFF_SWITCH}=off and a key file are both set: unset one of them")
+        return
+    if given:
+        return
+    for name in sorted(environ):
+        if name in KEY_FILE_SETTINGS:
+            raise KeyFileError(f"{name} is set but empty, so no key would be read: name the key file, or set "
+                               f"{OFF_SWITCH}=off to serve without keys")
+        if name.startswith("IIK_") and "KEY" in name.upper() and name != OFF_SWITCH:
+            raise KeyFileError(f"{name} is not a setting of the service (the key files are "
+                               f"{' and '.join(KEY_FILE_SETTINGS)}): fix its name, or set {OFF_SWITCH}=off "
+                               f"to serve without keys")
+
+
 class Keys:
     """The keys this server was started with: API keys, metrics keys, or both."""
 
@@ -100,8 +153,10 @@ class Keys:
         self.failures = Failures()
 
     @classmethod
-    def from_settings(cls, settings) -> "Keys | None":
-        """None when no key file is set (keys are off); raises KeyFileError for a bad file."""
+    def from_settings(cls, settings, environ=None) -> "Keys | None":
+        """None when no key file is set (keys are off); raises KeyFileError for a bad file, or
+        for key settings that leave keys off without IIK_API_KEYS=off (:func:`check_key_settings`)."""
+        check_key_settings(os.environ if environ is None else environ, settings)
         api = read_key_file(settings.api_keys_file, "IIK_API_KEYS_FILE") if settings.api_keys_file else None
         metrics = (read_key_file(settings.metrics_keys_file, "IIK_METRICS_KEYS_FILE")
                    if settings.metrics_keys_file else None)

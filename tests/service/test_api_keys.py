@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import threading
 
 import httpx
@@ -20,7 +21,7 @@ from websockets.sync.client import connect
 
 import wire
 
-from service.keys import FREE_FAILURES, MAX_DELAYED
+from service.keys import FREE_FAILURES, MAX_DELAYED, MAX_KEY_FILE_BYTES
 
 LEG = "cmu/right_leg"
 TARGET = [1.5, -14.0, 2.0]
@@ -273,3 +274,46 @@ def test_a_right_key_is_never_slowed_by_others_failures(tmp_path, test_models_di
     assert right == [200] * 60
     assert streams == [True] * 10
     assert 429 in attacker_statuses  # the attacker itself was slowed down all along
+
+
+# --- key-setting mistakes ----------------------------------------------------------------------
+
+def _refused_at_start(done, *words: str) -> None:
+    assert done.returncode != 0
+    assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr, done.stderr
+    for word in words:
+        assert word in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize("env, words", [
+    ({"IIK_API_KEYS_FILE": ""}, ("IIK_API_KEYS_FILE is set but empty", "IIK_API_KEYS=off")),
+    ({"IIK_API_KEY_FILE": "/etc/iik/keys"}, ("IIK_API_KEY_FILE is not a setting", "IIK_API_KEYS=off")),
+    ({"IIK_METRICS_KEYS_FILE": " "}, ("IIK_METRICS_KEYS_FILE is set but empty",)),
+    ({"IIK_API_KEYS": "no"}, ("IIK_API_KEYS='no'", "only value is off")),
+])
+def test_a_key_setting_that_would_leave_keys_off_stops_the_start(test_models_dir, run_iik, env, words):
+    done = run_iik("serve", "--models-dir", str(test_models_dir), "--port", "0", env=env)
+    _refused_at_start(done, *words)
+
+
+def test_keys_off_said_explicitly_serves_open(test_models_dir, launch):
+    started = launch(test_models_dir, env={"IIK_API_KEYS_FILE": "", "IIK_API_KEYS": "off"})
+    assert solve(started).status_code == 200
+
+
+def test_a_fifo_or_a_device_as_key_file_is_refused_at_once(tmp_path, test_models_dir, run_iik):
+    fifo = tmp_path / "keys.fifo"
+    os.mkfifo(fifo)
+    for path in (fifo, "/dev/zero"):
+        done = run_iik("serve", "--models-dir", str(test_models_dir), "--port", "0",
+                       env={"IIK_API_KEYS_FILE": str(path)}, timeout=60)
+        _refused_at_start(done, str(path), "not a regular file")
+
+
+def test_a_key_file_over_the_size_bound_is_refused(tmp_path, test_models_dir, run_iik):
+    line = (sha256(API_KEY) + "\n").encode()
+    big = tmp_path / "keys"
+    big.write_bytes(line * (MAX_KEY_FILE_BYTES // len(line) + 1))
+    done = run_iik("serve", "--models-dir", str(test_models_dir), "--port", "0",
+                   env={"IIK_API_KEYS_FILE": str(big)}, timeout=60)
+    _refused_at_start(done, str(big), "bytes")
