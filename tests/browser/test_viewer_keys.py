@@ -1,7 +1,9 @@
 """The viewer against a server with API keys, in headless Chromium: without a key the page says
 the server needs one; with the key typed into its field, it reads the models over HTTP with
-``Authorization: Bearer`` and solves over a WebSocket opened with ``?key=``; a wrong key is
-refused with the server's message. The key never appears in the page's address or text.
+``Authorization: Bearer`` and solves over a WebSocket that offers the key as a subprotocol (never
+in its URL, which proxies log); a wrong key is refused with the server's message. The key never
+appears in the page's address or text, and the page logs no error (a Content-Security-Policy
+violation included) beyond the refusals before it had the key.
 """
 from __future__ import annotations
 
@@ -102,8 +104,9 @@ def test_the_viewer_asks_for_the_key_then_works_with_it(page, keyed_server):
 
     models = [r for r in page.seen["requests"] if urlsplit(r.url).path == "/v1/models"]
     assert models and models[-1].headers.get("authorization") == f"Bearer {KEY}"
-    keyed_sockets = [url for url in page.seen["sockets"] if parse_qs(urlsplit(url).query).get("key") == [KEY]]
-    assert keyed_sockets, page.seen["sockets"]
+    # The stream that solved carried the key as a subprotocol: no socket's URL holds it.
+    assert page.seen["sockets"], "no WebSocket opened"
+    assert not any("key" in parse_qs(urlsplit(url).query) for url in page.seen["sockets"]), page.seen["sockets"]
     assert KEY not in page.url and KEY not in page.locator("body").inner_text()
     assert page.input_value("#api-key") == ""  # not left on screen
     assert not page.seen["external"]
