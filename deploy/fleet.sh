@@ -3,8 +3,10 @@
 # behind HAProxy running deploy/haproxy.cfg. Rigs are told only HAProxy's address.
 #
 #   deploy/fleet.sh up N       N replicas behind HAProxy on 127.0.0.1:${IIK_FLEET_PORT:-8080};
-#                              returns once every replica is ready and in HAProxy's rotation
-#   deploy/fleet.sh status     one line per replica: INDEX PORT PID STATE (ready | draining | down)
+#                              returns once every replica is ready and in HAProxy's rotation. On a
+#                              fleet of N whose HAProxy has died, starts HAProxy again
+#   deploy/fleet.sh status     one line per replica: INDEX PORT PID STATE (ready | draining | down);
+#                              exits 1, saying so, when HAProxy is not running
 #   deploy/fleet.sh kill I     SIGKILL replica I (a crash); it stays down
 #   deploy/fleet.sh restart I  SIGTERM replica I, wait for its exit, start it again, wait until ready
 #   deploy/fleet.sh down       stop everything it started (idempotent)
@@ -49,15 +51,22 @@ say() { echo "$prog: $*"; }
 warn() { echo "$prog: warning: $*" >&2; }
 usage() {
   echo "usage:" >&2
-  sed -n '5,10p' "${BASH_SOURCE[0]}" | sed 's/^#//' >&2
+  sed -n '5,12p' "${BASH_SOURCE[0]}" | sed 's/^#//' >&2
   exit 2
 }
 
-is_uint() { [[ "$1" =~ ^[0-9]+$ ]]; }
+# A whole number of at most 9 digits, read as decimal whatever its leading zeros: bash's
+# arithmetic reads 010 as octal (8) and fails on 08, so every number is passed through
+# decimal() before any arithmetic.
+is_uint() { [[ "$1" =~ ^[0-9]{1,9}$ ]]; }
+decimal() { echo $(( 10#$1 )); }
 for name in IIK_FLEET_READY_TIMEOUT IIK_FLEET_STOP_TIMEOUT IIK_FLEET_PORT IIK_FLEET_BASE_PORT; do
   value="${!name-}"
   [ -z "$value" ] || is_uint "$value" || die "$name must be a whole number, got '$value'"
+  [ -z "$value" ] || printf -v "$name" '%s' "$(decimal "$value")"
 done
+ready_timeout="$(decimal "${IIK_FLEET_READY_TIMEOUT:-300}")"
+stop_timeout="$(decimal "${IIK_FLEET_STOP_TIMEOUT:-30}")"
 
 iik_command() {
   if [ -n "${IIK_FLEET_IIK:-}" ]; then
@@ -158,41 +167,61 @@ log_file() { echo "$run_dir/replica-$1.log"; }
 # Markers: replica-I.draining while `restart` stops it; replica-I.served once it has been ready.
 marker() { echo "$run_dir/replica-$1.$2"; }
 
+# fleet.env is read as data, never run as shell: only the lines replicas=, base_port= and
+# lb_port= with a number are taken; any other line makes it damaged.
 load_fleet() {
   [ -f "$fleet_env" ] || die "no fleet in $run_dir ($prog up N starts one; IIK_FLEET_DIR names another run directory)"
-  # shellcheck disable=SC1090
-  source "$fleet_env"
-  is_uint "${replicas:-}" && is_uint "${base_port:-}" && is_uint "${lb_port:-}" \
+  local line key value damaged=""
+  replicas="" base_port="" lb_port=""
+  while IFS= read -r line || [ -n "$line" ]; do
+    key="${line%%=*}" value="${line#*=}"
+    if [[ "$line" == *=* ]] && is_uint "$value" && [[ "$key" =~ ^(replicas|base_port|lb_port)$ ]]; then
+      printf -v "$key" '%s' "$(decimal "$value")"
+    else
+      damaged=1
+    fi
+  done < "$fleet_env"
+  [ -z "$damaged" ] && [ -n "$replicas" ] && [ -n "$base_port" ] && [ -n "$lb_port" ] \
     || die "$fleet_env is damaged (expected replicas=, base_port=, lb_port=); $prog down, then up again"
 }
 
 replica_port() { echo $(( base_port + $1 - 1 )); }
 
 check_index() {
-  is_uint "$1" && [ "$1" -ge 1 ] && [ "$1" -le "$replicas" ] \
+  is_uint "$1" && [ "$(decimal "$1")" -ge 1 ] && [ "$(decimal "$1")" -le "$replicas" ] \
     || die "no replica '$1': the fleet in $run_dir has replicas 1 to $replicas"
 }
 
 # The process behind a pid file, if it is still the one we started (pids are reused): its
 # command line must be ours. A zombie has an empty command line and counts as gone.
 cmdline() { { tr '\0' ' ' < "/proc/$1/cmdline"; } 2>/dev/null || true; }
-replica_pid() {
-  local file pid
-  file="$(pid_file "$1")"
-  [ -f "$file" ] || return 1
-  pid="$(cat "$file")"
-  is_uint "$pid" || return 1
-  [[ "$(cmdline "$pid")" == *" serve "*"--port $(replica_port "$1") "* ]] || return 1
-  echo "$pid"
+is_replica() { [[ "$(cmdline "$1")" == *" serve "*"--port $(replica_port "$2") "* ]] \
+               && [ "$(readlink "/proc/$1/cwd" 2>/dev/null)" = "$run_dir" ]; }
+is_haproxy() { [[ "$(cmdline "$1")" == *"-f $run_dir/haproxy.cfg"* ]]; }
+# With its pid file lost (deleted, or the run directory cleaned), a live process would be
+# orphaned: running, holding its port, invisible to status and down. So it is looked for
+# among the live processes (a replica runs in the run directory on its port; HAProxy on the
+# run directory's configuration), and its pid file written again.
+#   find_pid TEST PIDFILE WORD [ARG]: the pid in PIDFILE if TEST PID [ARG] holds, else the first
+#   live process with WORD as one of its arguments for which it holds.
+find_pid() {
+  local test="$1" file="$2" word="$3" arg="${4-}" pid entry
+  if [ -f "$file" ]; then
+    pid="$(cat "$file")"
+    if is_uint "$pid" && "$test" "$pid" $arg; then echo "$pid"; return 0; fi
+  fi
+  for entry in $(grep -lzxF -- "$word" /proc/[0-9]*/cmdline 2>/dev/null); do
+    pid="${entry#/proc/}" pid="${pid%/cmdline}"
+    if "$test" "$pid" $arg; then
+      echo "$pid" > "$file" 2>/dev/null || true
+      echo "$pid"
+      return 0
+    fi
+  done
+  return 1
 }
-haproxy_pid() {
-  local pid
-  [ -f "$run_dir/haproxy.pid" ] || return 1
-  pid="$(cat "$run_dir/haproxy.pid")"
-  is_uint "$pid" || return 1
-  [[ "$(cmdline "$pid")" == *"$run_dir/haproxy.cfg"* ]] || return 1
-  echo "$pid"
-}
+replica_pid() { find_pid is_replica "$(pid_file "$1")" "$(replica_port "$1")" "$1"; }
+haproxy_pid() { find_pid is_haproxy "$run_dir/haproxy.pid" "$run_dir/haproxy.cfg"; }
 
 # HAProxy's view of replica I: UP, DOWN, DRAIN, MAINT, UP_1/2 (going down), DOWN_1/2 (coming
 # up), ...; empty when HAProxy does not answer.
@@ -302,21 +331,54 @@ lock() {
   flock -w 600 9 || die "another $prog command has held $run_dir/lock for 10 minutes"
 }
 
+# HAProxy on the run directory's configuration, until its admin socket answers; false (its log
+# shown) when it exits or does not answer within 10 s. The log is appended to, so that a
+# restart keeps what the HAProxy before it said.
+start_haproxy() {
+  export IIK_LB_BIND="127.0.0.1:$lb_port" IIK_LB_STATS_SOCKET="$sock"
+  ( exec setsid "$haproxy_bin" -f "$run_dir/haproxy.cfg" </dev/null >>"$run_dir/haproxy.log" 2>&1 9>&- ) &
+  echo "$!" > "$run_dir/haproxy.pid"
+  local deadline=$(( SECONDS + 10 ))
+  until py servers "$sock" >/dev/null 2>&1; do
+    if ! haproxy_pid >/dev/null; then
+      echo "$prog: error: HAProxy exited at start; its log, $run_dir/haproxy.log:" >&2
+      sed 's/^/    /' "$run_dir/haproxy.log" >&2
+      return 1
+    fi
+    if [ "$SECONDS" -ge "$deadline" ]; then
+      echo "$prog: error: HAProxy's admin socket $sock did not answer within 10 s (log: $run_dir/haproxy.log)" >&2
+      return 1
+    fi
+    sleep 0.1
+  done
+}
+
 # --- commands -------------------------------------------------------------------------------------
 cmd_up() {
   [ "$#" -eq 1 ] || usage
   local n="$1" i ports=() line started
-  is_uint "$n" && [ "$n" -ge 1 ] && [ "$n" -le "$max_replicas" ] || die "N must be a number of replicas from 1 to $max_replicas, got '$n'"
+  is_uint "$n" && [ "$(decimal "$n")" -ge 1 ] && [ "$(decimal "$n")" -le "$max_replicas" ] \
+    || die "N must be a number of replicas from 1 to $max_replicas, got '$n'"
+  n="$(decimal "$n")"
   command -v "$haproxy_bin" >/dev/null \
     || die "haproxy not found (Debian: apt-get install -y haproxy; or set IIK_FLEET_HAPROXY to its path)"
   iik="$(iik_command)"
   [ -f "$template" ] || die "the HAProxy configuration $template is missing"
   lock
   if [ -f "$fleet_env" ]; then
-    (load_fleet
-     for (( i = 1; i <= replicas; i++ )); do replica_pid "$i" >/dev/null && exit 1; done
-     haproxy_pid >/dev/null && exit 1
-     exit 0) || die "a fleet is already running from $run_dir ($prog status shows it, $prog down stops it)"
+    local alive
+    alive="$(load_fleet
+             count=0
+             for (( i = 1; i <= replicas; i++ )); do replica_pid "$i" >/dev/null && count=$(( count + 1 )); done
+             haproxy_pid >/dev/null && count=$(( count + 1000 ))
+             echo "$count $replicas")"
+    if [ "${alive% *}" -ge 1000 ] || { [ "${alive% *}" -gt 0 ] && [ "${alive#* }" != "$n" ]; }; then
+      die "a fleet is already running from $run_dir ($prog status shows it, $prog down stops it)"
+    fi
+    if [ "${alive% *}" -gt 0 ]; then  # replicas up and HAProxy gone: bring HAProxy back
+      restart_haproxy
+      return
+    fi
   fi
   lb_port="${IIK_FLEET_PORT:-8080}"
   base_port="${IIK_FLEET_BASE_PORT:-$(( lb_port + 1 ))}"
@@ -347,21 +409,7 @@ cmd_up() {
 
   # Whatever fails from here on stops what was started; the logs stay.
   trap 'echo "$prog: stopping what was started (logs stay in $run_dir)" >&2; stop_all >/dev/null 2>&1 || true' ERR
-  ( exec setsid "$haproxy_bin" -f "$run_dir/haproxy.cfg" </dev/null >"$run_dir/haproxy.log" 2>&1 9>&- ) &
-  echo "$!" > "$run_dir/haproxy.pid"
-  local deadline=$(( SECONDS + 10 ))
-  until py servers "$sock" >/dev/null 2>&1; do
-    if ! haproxy_pid >/dev/null; then
-      echo "$prog: error: HAProxy exited at start; its log, $run_dir/haproxy.log:" >&2
-      sed 's/^/    /' "$run_dir/haproxy.log" >&2
-      false
-    fi
-    if [ "$SECONDS" -ge "$deadline" ]; then
-      echo "$prog: error: HAProxy's admin socket $sock did not answer within 10 s (log: $run_dir/haproxy.log)" >&2
-      false
-    fi
-    sleep 0.1
-  done
+  start_haproxy
 
   # Replica 1 first, the others once it is warm: a first start compiles the numerical
   # kernels into numba's cache (half a minute of CPU), and the later replicas then read them
@@ -396,15 +444,34 @@ state_of() {
   fi
 }
 
+# `up N` on a fleet of N replicas whose HAProxy has died (killed, or crashed): HAProxy again,
+# on the same configuration, and the running replicas back in its rotation.
+restart_haproxy() {
+  load_fleet
+  local started=$SECONDS i
+  [ -f "$run_dir/haproxy.cfg" ] || render_config
+  rm -f "$sock"
+  echo "--- $prog: HAProxy restarted at $(date -u +%FT%TZ)" >> "$run_dir/haproxy.log"
+  start_haproxy || die "HAProxy did not start again (its log: $run_dir/haproxy.log)"
+  local running=()
+  for (( i = 1; i <= replicas; i++ )); do replica_pid "$i" >/dev/null && running+=("$i"); done
+  wait_ready "${running[@]}"
+  say "HAProxy was not running: restarted on http://127.0.0.1:$lb_port in front of replica(s) ${running[*]} in $(( SECONDS - started )) s"
+}
+
 cmd_status() {
   [ "$#" -eq 0 ] || usage
   load_fleet
   local i pid
-  haproxy_pid >/dev/null || warn "HAProxy is not running (nothing reaches the replicas through 127.0.0.1:$lb_port)"
   for (( i = 1; i <= replicas; i++ )); do
     pid="$(replica_pid "$i" || echo -)"
     echo "$i $(replica_port "$i") $pid $(state_of "$i")"
   done
+  # A fleet whose HAProxy is gone serves nobody, whatever its replicas say: status fails.
+  if ! haproxy_pid >/dev/null; then
+    warn "HAProxy is not running: nothing reaches the replicas through 127.0.0.1:$lb_port ($prog up $replicas starts it again)"
+    return 1
+  fi
 }
 
 cmd_kill() {
@@ -412,6 +479,7 @@ cmd_kill() {
   lock
   load_fleet
   check_index "$1"
+  set -- "$(decimal "$1")"
   local pid
   if ! pid="$(replica_pid "$1")"; then
     say "replica $1 is already down"
@@ -429,6 +497,7 @@ cmd_restart() {
   lock
   load_fleet
   check_index "$1"
+  set -- "$(decimal "$1")"
   local i="$1" pid started=$SECONDS
   haproxy_pid >/dev/null || warn "HAProxy is not running; restarting replica $i anyway"
   if pid="$(replica_pid "$i")"; then
