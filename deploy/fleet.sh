@@ -6,7 +6,7 @@
 #                              returns once every replica is ready and in HAProxy's rotation. On a
 #                              fleet of N whose HAProxy has died, starts HAProxy again
 #   deploy/fleet.sh status     one line per replica: INDEX PORT PID STATE (ready | draining | down);
-#                              exits 1, saying so, when HAProxy is not running
+#                              exits 1, saying so, when replicas run and HAProxy does not
 #   deploy/fleet.sh kill I     SIGKILL replica I (a crash); it stays down
 #   deploy/fleet.sh restart I  SIGTERM replica I, wait for its exit, start it again, wait until ready
 #   deploy/fleet.sh down       stop everything it started (idempotent)
@@ -463,14 +463,17 @@ cmd_status() {
   [ "$#" -eq 0 ] || usage
   load_fleet
   local i pid
+  local running=0
   for (( i = 1; i <= replicas; i++ )); do
     pid="$(replica_pid "$i" || echo -)"
+    [ "$pid" = - ] || running=1
     echo "$i $(replica_port "$i") $pid $(state_of "$i")"
   done
-  # A fleet whose HAProxy is gone serves nobody, whatever its replicas say: status fails.
   if ! haproxy_pid >/dev/null; then
     warn "HAProxy is not running: nothing reaches the replicas through 127.0.0.1:$lb_port ($prog up $replicas starts it again)"
-    return 1
+    # Replicas running behind no HAProxy serve nobody, whatever their own state: status fails.
+    # (A fleet stopped by `down` is only down.)
+    [ "$running" -eq 0 ] || return 1
   fi
 }
 

@@ -294,6 +294,7 @@ def error_responses(*statuses: int) -> dict:
     described = {
         404: "unknown model",
         413: "body or batch over the limit",
+        415: "the body is not declared JSON (Content-Type: application/json)",
         422: "malformed body: invalid JSON, a non-finite number, a wrong vector length, an unknown field",
     }
     return {status: {"model": ErrorBody, "description": described[status]} for status in statuses}

@@ -23,7 +23,7 @@ from ..schemas import (
 )
 
 router = APIRouter(prefix="/v1/models/{skeleton}/{limb}", tags=["solve"])
-_ERRORS = error_responses(404, 413, 422)
+_ERRORS = error_responses(404, 413, 415, 422)
 
 
 def timed_json(body: bytes, seconds: float) -> Response:
