@@ -128,7 +128,10 @@ def watch_frames(ws, opened: Page) -> None:
 
 @pytest.fixture
 def browser_page(browser, server, tmp_path):
-    context = browser.new_context(viewport=VIEWPORT)
+    # bypass_csp: Playwright's wait_for_function evaluates its predicate with eval in the page,
+    # which the server's Content-Security-Policy refuses. The page under its real policy is
+    # tested by tests/browser/test_viewer_keys.py::test_the_viewer_works_under_its_own_policy.
+    context = browser.new_context(viewport=VIEWPORT, bypass_csp=True)
     own_host = urlsplit(server.url).netloc
     opened = Page(context.new_page(), server.url)
 

@@ -55,3 +55,24 @@ def test_redoc_renders_every_operation_offline(browser_page, http):
     for _, _, summary in ops:
         assert summary in text, f"ReDoc does not show the operation {summary!r}"
     browser_page.assert_clean()
+
+
+def test_both_pages_render_under_their_own_policy(browser, server, http):
+    """With the server's Content-Security-Policy applied (nothing bypassed, unlike the fixture's
+    pages), Swagger UI and ReDoc render every operation and the console shows no violation."""
+    ops = operations(http)
+    context = browser.new_context()
+    errors: list[str] = []
+    try:
+        page = context.new_page()
+        page.on("console", lambda msg: msg.type == "error" and errors.append(msg.text))
+        page.on("pageerror", lambda exc: errors.append(f"uncaught: {exc}"))
+        for path, selector in (("/docs", ".opblock"), ("/redoc", '[data-section-id*="operation/"]')):
+            answer = page.goto(server.url + path)
+            assert "frame-ancestors 'none'" in answer.headers["content-security-policy"]
+            page.wait_for_selector(selector, timeout=30_000)
+            page.locator(selector).nth(len(ops) - 1).wait_for(state="attached", timeout=30_000)
+            assert page.locator(selector).count() >= len(ops)
+    finally:
+        context.close()
+    assert not errors, errors

@@ -54,10 +54,11 @@ def keyed_server(tmp_path_factory):
         helpers.stop_server(server)
 
 
-@pytest.fixture
-def page(browser, keyed_server):
-    """A page that may reach only the keyed server; what it requested and logged is recorded."""
-    context = browser.new_context(viewport=VIEWPORT)
+def open_page(browser, keyed_server, bypass_csp: bool):
+    """A page that may reach only the keyed server; what it requested and logged is recorded.
+    ``bypass_csp`` for the tests that wait with wait_for_function (Playwright evaluates its
+    predicate with eval, which the server's policy refuses)."""
+    context = browser.new_context(viewport=VIEWPORT, bypass_csp=bypass_csp)
     own = urlsplit(keyed_server.url).netloc
     seen = {"external": [], "requests": [], "sockets": [], "errors": []}
 
@@ -75,10 +76,35 @@ def page(browser, keyed_server):
     opened.on("console", lambda msg: msg.type == "error" and seen["errors"].append(msg.text))
     opened.on("pageerror", lambda exc: seen["errors"].append(f"uncaught: {exc}"))
     opened.seen = seen
+    return context, opened
+
+
+@pytest.fixture
+def page(browser, keyed_server):
+    context, opened = open_page(browser, keyed_server, bypass_csp=True)
     try:
         yield opened
     finally:
         context.close()
+
+
+@pytest.fixture
+def strict_page(browser, keyed_server):
+    context, opened = open_page(browser, keyed_server, bypass_csp=False)
+    try:
+        yield opened
+    finally:
+        context.close()
+
+
+def poll(page, expression: str, tries: int = 600) -> None:
+    """Until ``expression`` is true in the page, asked through the DevTools protocol (which the
+    page's policy does not govern), at most ``tries`` times 0.1 s apart (a bound, not a speed check)."""
+    for _ in range(tries):
+        if page.evaluate(f"() => Boolean({expression})"):
+            return
+        page.wait_for_timeout(100)
+    pytest.fail(f"not true in the page: {expression}; status: {status(page)}")
 
 
 def status(page) -> str:
@@ -122,3 +148,15 @@ def test_a_wrong_key_is_refused_with_the_servers_message(page, keyed_server):
     assert "the API key is not valid" in status(page) and "not-the-key" not in status(page)
     assert page.locator("#model option").count() == 0
     assert only_refusals(page.seen["errors"]), page.seen["errors"]
+
+
+def test_the_viewer_works_under_its_own_policy(strict_page, keyed_server):
+    """Under the server's Content-Security-Policy (nothing bypassed), the viewer loads, takes the
+    key and solves over its stream, and the console shows no violation."""
+    strict_page.goto(keyed_server.url + "/viewer")
+    poll(strict_page, "document.querySelector('#status').textContent.includes('API key')")
+    use_key(strict_page, KEY)
+    poll(strict_page, f"{READY} && {SOLVED}")
+    assert strict_page.locator("#model option").count() == 3
+    assert not strict_page.seen["external"]
+    assert only_refusals(strict_page.seen["errors"]), strict_page.seen["errors"]
