@@ -19,7 +19,8 @@ service/lane.py), so nothing is answered before it has looked at the request:
 - a WebSocket upgrade from a page of another origin than this server's own and those of
   ``IIK_CORS_ORIGINS`` is refused, 403 ``forbidden_origin`` (a browser sends the page's
   ``Origin``; other clients send none and are not concerned); a POST whose body is not
-  declared JSON is refused, 415 ``unsupported_media_type``, before its body is read;
+  declared JSON to a compute route is refused, 415 ``unsupported_media_type``, before its
+  body is read;
 - every HTTP answer gets the security headers of service/headers.py;
 - a graceful shutdown whose grace (``IIK_SHUTDOWN_TIMEOUT``) ends before a request's work does
   cancels that request's task. uvicorn would log the cancellation with a traceback and answer
@@ -52,6 +53,8 @@ _TOO_MANY = _error("too_many_attempts", "too many requests with a missing or wro
                                         "wait and send a valid key")
 _FORBIDDEN_ORIGIN = _error("forbidden_origin", "a page of this origin may not open a stream here: only this "
                                                 "server's own pages and the origins of IIK_CORS_ORIGINS may")
+# The routes that take a body (a POST anywhere else is answered 405 by the application).
+_COMPUTE_ROUTES = ("/solve", "/solve/batch", "/candidates", "/refine")
 _NOT_JSON = _error("unsupported_media_type", "the body must be JSON, sent with Content-Type: application/json")
 _VALID_REMEMBERED = 256  # valid keys whose hash is remembered (all forgotten past this many)
 _SHUTTING_DOWN = _error("shutting_down", "the server stopped before this request was answered; send it again")
@@ -98,7 +101,7 @@ class Edge:
                 metrics.refused_connection("forbidden_origin")
                 await _refuse(scope, send, 403, _FORBIDDEN_ORIGIN, [])
                 return
-        elif scope["method"] == "POST" and not _json_body(scope):
+        elif scope["method"] == "POST" and scope["path"].endswith(_COMPUTE_ROUTES) and not _json_body(scope):
             await _refuse(scope, send, 415, _NOT_JSON, [(b"connection", b"close")])
             return
         keys = self.keys
