@@ -79,22 +79,17 @@ def open_page(browser, keyed_server, bypass_csp: bool):
     return context, opened
 
 
-@pytest.fixture
-def page(browser, keyed_server):
-    context, opened = open_page(browser, keyed_server, bypass_csp=True)
+@pytest.fixture(params=[True], ids=["bypass_csp"])
+def page(request, browser, keyed_server):
+    """The recorded page; ``bypass_csp`` False under ``strict_page``."""
+    context, opened = open_page(browser, keyed_server, bypass_csp=request.param)
     try:
         yield opened
     finally:
         context.close()
 
 
-@pytest.fixture
-def strict_page(browser, keyed_server):
-    context, opened = open_page(browser, keyed_server, bypass_csp=False)
-    try:
-        yield opened
-    finally:
-        context.close()
+strict_page = pytest.mark.parametrize("page", [False], ids=["own_policy"], indirect=True)
 
 
 def poll(page, expression: str, tries: int = 600) -> None:
@@ -150,13 +145,14 @@ def test_a_wrong_key_is_refused_with_the_servers_message(page, keyed_server):
     assert only_refusals(page.seen["errors"]), page.seen["errors"]
 
 
-def test_the_viewer_works_under_its_own_policy(strict_page, keyed_server):
+@strict_page
+def test_the_viewer_works_under_its_own_policy(page, keyed_server):
     """Under the server's Content-Security-Policy (nothing bypassed), the viewer loads, takes the
     key and solves over its stream, and the console shows no violation."""
-    strict_page.goto(keyed_server.url + "/viewer")
-    poll(strict_page, "document.querySelector('#status').textContent.includes('API key')")
-    use_key(strict_page, KEY)
-    poll(strict_page, f"{READY} && {SOLVED}")
-    assert strict_page.locator("#model option").count() == 3
-    assert not strict_page.seen["external"]
-    assert only_refusals(strict_page.seen["errors"]), strict_page.seen["errors"]
+    page.goto(keyed_server.url + "/viewer")
+    poll(page, "document.querySelector('#status').textContent.includes('API key')")
+    use_key(page, KEY)
+    poll(page, f"{READY} && {SOLVED}")
+    assert page.locator("#model option").count() == 3
+    assert not page.seen["external"]
+    assert only_refusals(page.seen["errors"]), page.seen["errors"]
