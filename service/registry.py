@@ -3,8 +3,9 @@ whenever their files change, without a restart.
 
 The models folders are searched in order (:mod:`iik_core.folders`): every ``SKELETON/LIMB.iikm``
 file is tried, the first folder winning on equal model ids. A file that cannot be used (corrupt,
-truncated, an unsupported version, a name that is not a valid ``SKELETON/LIMB`` id) is logged
-with its path and the reason, once, and skipped; the others serve.
+truncated, an unsupported version, a name that is not a valid ``SKELETON/LIMB`` id, a field
+service/model_check.py refuses, a header the reader cannot take) is logged with its path and the
+reason, once, and skipped; the others serve.
 
 **Reload** (:meth:`ModelRegistry.reload`, driven by service/reload.py: watching the folders,
 SIGHUP, ``POST /v1/admin/reload``) looks at the folders again and loads only what changed: a new
@@ -56,6 +57,7 @@ from iik_core.serialize import batch_to_dicts, limb_space, model_detail, model_s
 from iik_core.solver import BatchSolution, Solver
 
 from . import codec, metrics, process
+from .model_check import ModelCheckError, check_model
 from .target_warnings import far_squared
 
 log = logging.getLogger("iik.service")
@@ -356,11 +358,19 @@ class ModelRegistry:
         path = found.path
         try:
             model = load_model(path, self.max_bytes)
+            check_model(model)
             digest = _sha256(path)
         except ModelFileError as err:
             raise Unusable(str(err).removeprefix(f"{path}: ")) from None
+        except ModelCheckError as err:
+            raise Unusable(str(err)) from None
         except OSError as err:
             raise Unusable(f"cannot read ({err.strerror or err})") from None
+        except (RecursionError, MemoryError, ArithmeticError, AttributeError, LookupError, TypeError,
+                ValueError) as err:
+            # A file crafted past the reader's own checks (a header nested 100,000 deep, arrays of
+            # another type): skipped like any other, never the end of the whole server.
+            raise Unusable(f"unreadable model contents ({type(err).__name__}: {str(err)[:200]})") from None
         if file_signature(path) != signature:
             raise Changing()
         if model.model_id != found.model_id:

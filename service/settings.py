@@ -9,6 +9,7 @@ per field and it keeps the package's dependencies to what it already needs.
 """
 from __future__ import annotations
 
+import ipaddress
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -70,13 +71,22 @@ class Settings(BaseModel):
     compute_threads: Annotated[int, Field(ge=1, le=64)] = Field(2, description="threads per worker for heavy work")
     # Connections (see service/connections.py).
     max_connections: Annotated[int, Field(ge=16)] = Field(
-        4096, description="open connections per worker; past it idle ones are closed, then requests get 503")
+        4096, description="open connections per worker, WebSocket streams included; past it idle ones are "
+                          "closed, then requests get 503")
+    max_streams_per_address: Annotated[int, Field(ge=1)] = Field(
+        256, description="open WebSocket streams per client address, per worker; past it an upgrade gets 429")
+    stream_idle_timeout: Seconds = Field(60.0, description="seconds a WebSocket stream may stay open without "
+                                                           "sending a message")
     idle_timeout: Seconds = Field(5.0, description="seconds a kept-alive connection may wait for its next request")
     header_timeout: Seconds = Field(10.0, description="seconds a connection may take to send a request's headers")
     body_timeout: Seconds = Field(30.0, description="seconds a request may take to send its whole body")
     shutdown_timeout: Seconds = Field(10.0, description="seconds a graceful shutdown waits for requests in flight")
     max_header_bytes: Annotated[int, Field(ge=1024, le=1024 * 1024)] = Field(
         16 * 1024, description="largest request header block (request line and headers); over it, 431")
+    # The client's address (see docs/service.md, "Running it in public").
+    forwarded_allow_ips: tuple[str, ...] = Field(
+        (), description="addresses or networks of the proxies whose X-Forwarded-For names the client "
+                        "(empty: none is trusted, the peer's address is the client's; '*': any peer)")
     # API keys (see service/keys.py): off unless a file is named.
     api_keys_file: Path | None = Field(None, description="file of SHA-256 hashes of the API keys (one per line)")
     metrics_keys_file: Path | None = Field(None, description="file of SHA-256 hashes of the keys that open /metrics")
@@ -100,6 +110,20 @@ class Settings(BaseModel):
         # One folder or several: "models:../my-models" (os.pathsep), a path, or a sequence of them.
         if isinstance(value, (str, Path)):
             return tuple(folders.split(str(value), ""))
+        return value
+
+    @field_validator("forwarded_allow_ips", mode="before")
+    @classmethod
+    def _split_proxies(cls, value):
+        if isinstance(value, str):
+            value = tuple(part.strip() for part in value.split(",") if part.strip())
+        for entry in value:
+            if entry == "*":
+                continue
+            try:
+                ipaddress.ip_network(entry, strict=False)
+            except ValueError:
+                raise ValueError(f"{entry!r} is not an IP address or network (e.g. 10.0.0.5, 10.0.0.0/24, or *)") from None
         return value
 
     @field_validator("log_level", "log_format", mode="before")

@@ -1,7 +1,9 @@
 """The viewer against a server with API keys, in headless Chromium: without a key the page says
 the server needs one; with the key typed into its field, it reads the models over HTTP with
-``Authorization: Bearer`` and solves over a WebSocket opened with ``?key=``; a wrong key is
-refused with the server's message. The key never appears in the page's address or text.
+``Authorization: Bearer`` and solves over a WebSocket that offers the key as a subprotocol (never
+in its URL, which proxies log); a wrong key is refused with the server's message. The key never
+appears in the page's address or text, and the page logs no error (a Content-Security-Policy
+violation included) beyond the refusals before it had the key.
 """
 from __future__ import annotations
 
@@ -52,10 +54,11 @@ def keyed_server(tmp_path_factory):
         helpers.stop_server(server)
 
 
-@pytest.fixture
-def page(browser, keyed_server):
-    """A page that may reach only the keyed server; what it requested and logged is recorded."""
-    context = browser.new_context(viewport=VIEWPORT)
+def open_page(browser, keyed_server, bypass_csp: bool):
+    """A page that may reach only the keyed server; what it requested and logged is recorded.
+    ``bypass_csp`` for the tests that wait with wait_for_function (Playwright evaluates its
+    predicate with eval, which the server's policy refuses)."""
+    context = browser.new_context(viewport=VIEWPORT, bypass_csp=bypass_csp)
     own = urlsplit(keyed_server.url).netloc
     seen = {"external": [], "requests": [], "sockets": [], "errors": []}
 
@@ -73,10 +76,30 @@ def page(browser, keyed_server):
     opened.on("console", lambda msg: msg.type == "error" and seen["errors"].append(msg.text))
     opened.on("pageerror", lambda exc: seen["errors"].append(f"uncaught: {exc}"))
     opened.seen = seen
+    return context, opened
+
+
+@pytest.fixture(params=[True], ids=["bypass_csp"])
+def page(request, browser, keyed_server):
+    """The recorded page; ``bypass_csp`` False under ``strict_page``."""
+    context, opened = open_page(browser, keyed_server, bypass_csp=request.param)
     try:
         yield opened
     finally:
         context.close()
+
+
+strict_page = pytest.mark.parametrize("page", [False], ids=["own_policy"], indirect=True)
+
+
+def poll(page, expression: str, tries: int = 600) -> None:
+    """Until ``expression`` is true in the page, asked through the DevTools protocol (which the
+    page's policy does not govern), at most ``tries`` times 0.1 s apart (a bound, not a speed check)."""
+    for _ in range(tries):
+        if page.evaluate(f"() => Boolean({expression})"):
+            return
+        page.wait_for_timeout(100)
+    pytest.fail(f"not true in the page: {expression}; status: {status(page)}")
 
 
 def status(page) -> str:
@@ -102,8 +125,9 @@ def test_the_viewer_asks_for_the_key_then_works_with_it(page, keyed_server):
 
     models = [r for r in page.seen["requests"] if urlsplit(r.url).path == "/v1/models"]
     assert models and models[-1].headers.get("authorization") == f"Bearer {KEY}"
-    keyed_sockets = [url for url in page.seen["sockets"] if parse_qs(urlsplit(url).query).get("key") == [KEY]]
-    assert keyed_sockets, page.seen["sockets"]
+    # The stream that solved carried the key as a subprotocol: no socket's URL holds it.
+    assert page.seen["sockets"], "no WebSocket opened"
+    assert not any("key" in parse_qs(urlsplit(url).query) for url in page.seen["sockets"]), page.seen["sockets"]
     assert KEY not in page.url and KEY not in page.locator("body").inner_text()
     assert page.input_value("#api-key") == ""  # not left on screen
     assert not page.seen["external"]
@@ -118,4 +142,17 @@ def test_a_wrong_key_is_refused_with_the_servers_message(page, keyed_server):
     page.wait_for_function("document.querySelector('#status').textContent.includes('not valid')", timeout=60_000)
     assert "the API key is not valid" in status(page) and "not-the-key" not in status(page)
     assert page.locator("#model option").count() == 0
+    assert only_refusals(page.seen["errors"]), page.seen["errors"]
+
+
+@strict_page
+def test_the_viewer_works_under_its_own_policy(page, keyed_server):
+    """Under the server's Content-Security-Policy (nothing bypassed), the viewer loads, takes the
+    key and solves over its stream, and the console shows no violation."""
+    page.goto(keyed_server.url + "/viewer")
+    poll(page, "document.querySelector('#status').textContent.includes('API key')")
+    use_key(page, KEY)
+    poll(page, f"{READY} && {SOLVED}")
+    assert page.locator("#model option").count() == 3
+    assert not page.seen["external"]
     assert only_refusals(page.seen["errors"]), page.seen["errors"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import threading
 
 import httpx
@@ -20,7 +21,7 @@ from websockets.sync.client import connect
 
 import wire
 
-from service.keys import FREE_FAILURES, MAX_DELAYED
+from service.keys import FREE_FAILURES, MAX_DELAYED, MAX_KEY_FILE_BYTES
 
 LEG = "cmu/right_leg"
 TARGET = [1.5, -14.0, 2.0]
@@ -235,3 +236,84 @@ def test_repeated_failures_from_one_address_are_slowed_down(tmp_path, test_model
     assert statuses.count(401) >= 1 and statuses.count(429) >= 1
     # Once the slowed answers are out, a right key is served.
     assert solve(started, bearer(API_KEY)).status_code == 200
+
+
+def test_a_right_key_is_never_slowed_by_others_failures(tmp_path, test_models_dir, launch):
+    """An attacker failing keys as fast as it can, from the same address as a rig (loopback here,
+    as every client is behind a balancer), never turns the rig's right key into a refusal."""
+    api = write_keys(tmp_path / "keys", sha256(API_KEY))
+    started = launch(test_models_dir, env={"IIK_API_KEYS_FILE": str(api)})
+    stop = threading.Event()
+    attacker_statuses: list[int] = []
+
+    def attack(headers) -> None:
+        with httpx.Client(timeout=30) as client:
+            while not stop.is_set():
+                attacker_statuses.append(
+                    client.post(f"{started.url}/v1/models/{LEG}/solve", json={"target": TARGET},
+                                headers=headers).status_code)
+
+    attackers = [threading.Thread(target=attack, args=(bearer("guess") if n % 2 else None,))
+                 for n in range(2 * MAX_DELAYED)]
+    for thread in attackers:
+        thread.start()
+    try:
+        for _ in range(600):  # until the address is saturated (bounded, should the attack stall)
+            if attacker_statuses.count(429) >= MAX_DELAYED:
+                break
+            stop.wait(0.05)
+        right = [solve(started, bearer(API_KEY)).status_code for _ in range(60)]
+        streams = []
+        for _ in range(10):
+            with connect(started.ws_url, additional_headers=bearer(API_KEY), open_timeout=30) as ws:
+                streams.append("result" in frame_answer(ws))
+    finally:
+        stop.set()
+        for thread in attackers:
+            thread.join(timeout=60)
+    assert right == [200] * 60
+    assert streams == [True] * 10
+    assert 429 in attacker_statuses  # the attacker itself was slowed down all along
+
+
+# --- key-setting mistakes ----------------------------------------------------------------------
+
+def _refused_at_start(done, *words: str) -> None:
+    assert done.returncode != 0
+    assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr, done.stderr
+    for word in words:
+        assert word in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize("env, words", [
+    ({"IIK_API_KEYS_FILE": ""}, ("IIK_API_KEYS_FILE is set but empty", "IIK_API_KEYS=off")),
+    ({"IIK_API_KEY_FILE": "/etc/iik/keys"}, ("IIK_API_KEY_FILE is not a setting", "IIK_API_KEYS=off")),
+    ({"IIK_METRICS_KEYS_FILE": " "}, ("IIK_METRICS_KEYS_FILE is set but empty",)),
+    ({"IIK_API_KEYS": "no"}, ("IIK_API_KEYS='no'", "only value is off")),
+])
+def test_a_key_setting_that_would_leave_keys_off_stops_the_start(test_models_dir, run_iik, env, words):
+    done = run_iik("serve", "--models-dir", str(test_models_dir), "--port", "0", env=env)
+    _refused_at_start(done, *words)
+
+
+def test_keys_off_said_explicitly_serves_open(test_models_dir, launch):
+    started = launch(test_models_dir, env={"IIK_API_KEYS_FILE": "", "IIK_API_KEYS": "off"})
+    assert solve(started).status_code == 200
+
+
+def test_a_fifo_or_a_device_as_key_file_is_refused_at_once(tmp_path, test_models_dir, run_iik):
+    fifo = tmp_path / "keys.fifo"
+    os.mkfifo(fifo)
+    for path in (fifo, "/dev/zero"):
+        done = run_iik("serve", "--models-dir", str(test_models_dir), "--port", "0",
+                       env={"IIK_API_KEYS_FILE": str(path)}, timeout=60)
+        _refused_at_start(done, str(path), "not a regular file")
+
+
+def test_a_key_file_over_the_size_bound_is_refused(tmp_path, test_models_dir, run_iik):
+    line = (sha256(API_KEY) + "\n").encode()
+    big = tmp_path / "keys"
+    big.write_bytes(line * (MAX_KEY_FILE_BYTES // len(line) + 1))
+    done = run_iik("serve", "--models-dir", str(test_models_dir), "--port", "0",
+                   env={"IIK_API_KEYS_FILE": str(big)}, timeout=60)
+    _refused_at_start(done, str(big), "bytes")
