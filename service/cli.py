@@ -28,6 +28,7 @@ import socket
 import sys
 
 import uvicorn
+from uvicorn.server import STARTUP_FAILURE
 from uvicorn.supervisors import Multiprocess
 
 from . import process, stack
@@ -302,10 +303,14 @@ def _run_workers(settings: Settings, sock: socket.socket) -> int:
     process.mark_master()
     config = uvicorn_config(settings, APP_FACTORY)
     if "target" in inspect.signature(Multiprocess).parameters:  # older uvicorn releases
-        Supervisor(config, target=uvicorn.Server(config).run, sockets=[sock]).run()
+        supervisor = Supervisor(config, target=uvicorn.Server(config).run, sockets=[sock])
     else:
-        Supervisor(config, sockets=[sock]).run()
-    return 0
+        supervisor = Supervisor(config, sockets=[sock])
+    supervisor.run()
+    # A worker that could not start (a key file gone or unreadable, say) ends the supervisor; that
+    # must be a failure, or a service manager's Restart=on-failure would leave it down.
+    failed = [p for p in getattr(supervisor, "processes", []) if getattr(p, "exitcode", None) == STARTUP_FAILURE]
+    return STARTUP_FAILURE if failed else 0
 
 
 def _host_text(host: str) -> str:
