@@ -745,6 +745,8 @@ def excess(q, kinds, cstart, chstart, axes, lkinds, lstart, ldata, out):
     for j in range(kinds.shape[0]):
         out[j] = joint_angle(q, inside, j, kinds, cstart) if project_joint(inside, j, kinds, cstart, chstart, axes,
                                                                          lkinds, lstart, ldata) else 0.0
+        if out[j] <= TOLERANCE_DEG:  # on the boundary, to rounding: inside, as containment says
+            out[j] = 0.0
         if out[j] > worst:
             worst, joint = out[j], j
     return joint

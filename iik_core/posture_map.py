@@ -305,10 +305,13 @@ def _nearest_distances(points, data, kinds, cstart, out):
         out[i] = nearest_row(points[i], data, data.shape[0], kinds, cstart, d2)[1]
 
 
+LINE_EVERY_S = 5.0
+
+
 class _Progress:
     """Training progress on stderr: a one-line bar on a terminal; with ``enabled`` True and no
-    terminal (a log, CI), one plain line per pass; silent for ``enabled`` None off a terminal
-    and for False."""
+    terminal (a log, CI), a plain line after a pass at most every ``LINE_EVERY_S`` seconds (a
+    short training says nothing); silent for ``enabled`` None off a terminal and for False."""
 
     def __init__(self, total: int, enabled: bool | None) -> None:
         self.total, self.done = total, 0
@@ -316,6 +319,7 @@ class _Progress:
         self.bar = bool(enabled is not False and terminal)
         self.lines = bool(enabled and not terminal)
         self.start = time.perf_counter()
+        self.printed = 0.0
 
     def step(self, neurons: int) -> None:
         self.done += 1
@@ -325,7 +329,8 @@ class _Progress:
             sys.stderr.write(f"\rtraining [{'#' * filled}{'.' * (30 - filled)}] pass {self.done}/{self.total}"
                              f"  {neurons} neurons  {seconds:.1f}s")
             sys.stderr.flush()
-        elif self.lines:
+        elif self.lines and seconds - self.printed >= LINE_EVERY_S:
+            self.printed = seconds
             print(f"training: pass {self.done}/{self.total}, {neurons} neurons, {seconds:.1f} s", file=sys.stderr,
                   flush=True)
 

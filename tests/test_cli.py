@@ -18,8 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from iik_core.posture_map import UPMParams
-
 from iik_core.model import load_training_data, train_model
 from iik_core.model_file import encode_model, load_model
 from iik_core.solver import Solver
@@ -111,10 +109,8 @@ def test_train_prints_the_summary_and_writes_the_model(cli, model):
     proc = cli.train
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
-    # Off a terminal, progress is one plain line per training pass (a bar needs a terminal).
-    passes = len(UPMParams().schedule())
-    assert err_lines(proc) == [line for line in err_lines(proc) if line.startswith("training: pass ")]
-    assert len(err_lines(proc)) == passes and err_lines(proc)[-1].startswith(f"training: pass {passes}/{passes}, ")
+    # Off a terminal, no bar; plain progress lines come only for a training of over 5 s.
+    assert err_lines(proc) == []
     declared_frames = int(re.search(r"Frames:\s*(\d+)", cli.clip.read_text()).group(1))
     summary = proc.stdout.strip()
     assert len(summary.splitlines()) == 1

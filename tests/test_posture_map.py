@@ -273,3 +273,19 @@ def test_graph_links_similar_postures(cmu_model):
     rng = np.random.default_rng(0)
     a, b = rng.integers(0, len(w), 2000), rng.integers(0, len(w), 2000)
     assert link_length < 0.5 * np.median(space.distance(w[a], w[b]))
+
+
+def test_progress_off_a_terminal_is_plain_lines_at_most_every_few_seconds(monkeypatch, capsys):
+    import iik_core.posture_map as posture_map
+
+    samples, _, _ = clusters()
+    train_upm(samples, hinges(samples.shape[1]), UPMParams(), progress=True)
+    assert capsys.readouterr().err == ""  # a short training off a terminal says nothing
+    monkeypatch.setattr(posture_map, "LINE_EVERY_S", 0.0)
+    train_upm(samples, hinges(samples.shape[1]), UPMParams(), progress=True)
+    lines = capsys.readouterr().err.splitlines()
+    passes = len(UPMParams().schedule())
+    assert len(lines) == passes and all(line.startswith("training: pass ") for line in lines)
+    assert lines[-1].startswith(f"training: pass {passes}/{passes}, ")
+    train_upm(samples, hinges(samples.shape[1]), UPMParams(), progress=None)
+    assert capsys.readouterr().err == ""
