@@ -129,6 +129,7 @@ class PlainSolve:
     hint = None
     hint_weight = 1.0
     limb_length = None
+    limits = "soft"
 
     def __init__(self, target: list[float]) -> None:
         self.target = target

@@ -23,7 +23,7 @@ NPY = "application/x-npy"
 NPY_TYPES = {
     "dofs": "<f8", "positions": "<f8", "end_effector": "<f8", "error": "<f8", "reachable": "?",
     "neuron": "<i8", "refined": "?", "iterations": "<i8", "end_effector_orientation_wxyz": "<f8",
-    "orientation_error_deg": "<f8", "tracked": "?",
+    "orientation_error_deg": "<f8", "tracked": "?", "limit_excess_deg": "<f8",
 }
 
 
@@ -66,6 +66,8 @@ def columns(batches: list, scale, first_untracked: bool) -> dict[str, np.ndarray
         "orientation_error_deg": np.concatenate(
             [np.full(len(b), np.nan) if b.orientation_errors is None else b.orientation_errors for b in batches]),
         "tracked": tracked,
+        "limit_excess_deg": np.concatenate(
+            [np.zeros(len(b)) if b.limit_excesses is None else b.limit_excesses for b in batches]),
     } if n else {}
 
 

@@ -22,7 +22,7 @@ from collections.abc import Callable
 from itertools import chain
 
 import numpy as np
-from iik_core.serialize import batch_to_dicts, solution_to_dict
+from iik_core.serialize import batch_to_dicts, limit_warning, solution_to_dict
 from iik_core.solver import DEFAULT_MAX_ITERATIONS
 
 from . import codec, columns, target_warnings
@@ -43,12 +43,12 @@ CHUNK_WORK = 20_000
 
 def solve(entry: ModelEntry, req: SolveRequest) -> dict:
     """A Solution; tracked from ``req.previous`` when it is given."""
-    if type(req) is PlainSolve:  # the hot path: the neuron's answer is encoded already
-        return _neuron_answer(entry, req.target)
+    if type(req) is PlainSolve:  # the hot path: a plain target, nothing to scale or weigh
+        return _plain_answer(entry, req.target)
     previous = None if req.previous is None else _posture(entry, "previous", req.previous)
     refined = req.refine or previous is not None
     if not refined and req.orientation is None and req.hint is None and req.limb_length is None:
-        return _neuron_answer(entry, req.target)
+        return _plain_answer(entry, req.target)
     return _solved(entry, req, refined, previous)[0]
 
 
@@ -59,7 +59,7 @@ def solve_tracked(entry: ModelEntry, req: SolveRequest, previous) -> tuple[dict,
     answer and the dofs to keep for the next frame."""
     if type(req) is PlainSolve and previous is not None:  # a rig's every frame: nothing to scale or weigh
         solution = entry.solver.track(req.target, previous)
-        return _warn_if_off(entry, IDENTITY, req.target, req.target, solution_to_dict(entry.limb, solution),
+        return _warn_if_off(entry, IDENTITY, req.target, req.target, _answer(entry, solution),
                             solution.reachable), solution.dofs
     if req.previous is not None:  # the request's own previous wins over the track's
         previous = _posture(entry, "previous", req.previous)
@@ -72,20 +72,28 @@ def _solved(entry: ModelEntry, req, refined: bool, previous) -> tuple[dict, obje
     solution = entry.solver.solve(
         target, refined, scale.distance(req.tolerance), req.max_iterations,
         orientation=req.orientation, orientation_weight=req.orientation_weight,
-        hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight, previous=previous,
+        hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight, previous=previous, limits=req.limits,
     )
-    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution), solution.reachable), \
-        solution.dofs
+    return _finish(entry, scale, target, req.target, _answer(entry, solution), solution.reachable), solution.dofs
 
 
-def _neuron_answer(entry: ModelEntry, target) -> dict:
-    neuron, distance, reachable = entry.solver.lookup(target)
-    answer = entry.neuron_answer(neuron, distance, reachable)
+def _plain_answer(entry: ModelEntry, target) -> dict:
+    """An unrefined answer to a plain target: its expected posture (the core's plain solve)."""
+    solution = entry.solver.solve(target)
+    answer = solution_to_dict(entry.limb, solution)
     x, y, z = target
-    if not reachable or x * x + y * y + z * z > entry.far_squared:  # a reachable target costs two compares
-        warning = target_warning(entry, target, target, IDENTITY, reachable)
+    if not solution.reachable or x * x + y * y + z * z > entry.far_squared:  # a reachable target: two compares
+        warning = target_warning(entry, target, target, IDENTITY, solution.reachable)
         if warning is not None:
             answer["warnings"] = [warning]
+    return answer
+
+
+def _answer(entry: ModelEntry, solution) -> dict:
+    """A Solution dict; an answer that soft limits let leave a joint's region says so."""
+    answer = solution_to_dict(entry.limb, solution)
+    if solution.outside_joint >= 0:
+        answer["warnings"] = [limit_warning(entry.limb, solution.outside_joint, solution.limit_excess_deg)]
     return answer
 
 
@@ -111,7 +119,7 @@ def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = No
     targets = scale.points(_stack(req.targets), "targets")
     if (npy_fields is None and req.fields is None and not req.refine and not req.sequence and scale is IDENTITY
             and orientations is None and hints is None):
-        return _neuron_answers(entry, req.targets, targets)
+        return _plain_answers(entry, req.targets, targets)
     if hints is not None:
         hints = [scale.point(h, f"hints[{i}]") for i, h in enumerate(hints)]
     first_untracked = req.sequence and previous is None
@@ -125,7 +133,7 @@ def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = No
             targets[part], req.refine, scale.distance(req.tolerance), req.max_iterations,
             orientations=orientations and orientations[part], hints=hints and hints[part],
             orientation_weight=req.orientation_weight, hint_weight=req.hint_weight,
-            sequence=req.sequence, previous=previous,
+            sequence=req.sequence, previous=previous, limits=req.limits,
         )
         batches.append(batch)
         if req.sequence:  # the next chunk moves on from this one's last frame, as one track
@@ -145,17 +153,28 @@ def solve_batch(entry: ModelEntry, req: BatchRequest, ticket: Ticket | None = No
             keep = list(dict.fromkeys(req.fields))
             solutions = [{k: s[k] for k in keep} for s in solutions]
     reachable = np.concatenate([batch.reachable for batch in batches])
+    _warn_outside(entry, solutions, batches)
     _warn_each(entry, solutions, req.targets, targets, scale, reachable)
     return {"solutions": solutions}
 
 
-def _neuron_answers(entry: ModelEntry, caller_targets, targets: np.ndarray) -> dict:
-    """An unrefined batch from the neurons' ready-encoded answers, as a single solve is: most of
-    a 1,000-target answer is then spliced in rather than built float by float."""
-    neurons, distances, reachable = entry.solver.lookup_batch(targets)
-    answer = entry.neuron_answer
-    solutions = [answer(n, d, r) for n, d, r in zip(neurons.tolist(), distances.tolist(), reachable.tolist())]
-    _warn_each(entry, solutions, caller_targets, targets, IDENTITY, reachable)
+def _warn_outside(entry: ModelEntry, solutions: list, batches: list) -> None:
+    """The limit warning of every answer soft limits let leave a region (see :func:`_answer`)."""
+    joints = [b.outside_joints for b in batches if b.outside_joints is not None]
+    if not joints:
+        return
+    excesses = np.concatenate([b.limit_excesses for b in batches if b.limit_excesses is not None])
+    outside = np.concatenate(joints)
+    for i in np.flatnonzero(outside >= 0).tolist():
+        solutions[i].setdefault("warnings", []).append(
+            limit_warning(entry.limb, int(outside[i]), float(excesses[i])))
+
+
+def _plain_answers(entry: ModelEntry, caller_targets, targets: np.ndarray) -> dict:
+    """An unrefined batch of plain targets: their expected postures, in one compiled call."""
+    batch = entry.solver.solve_batch(targets)
+    solutions = batch_to_dicts(entry.limb, batch)
+    _warn_each(entry, solutions, caller_targets, targets, IDENTITY, batch.reachable)
     return {"solutions": solutions}
 
 
@@ -173,26 +192,9 @@ def candidates(entry: ModelEntry, req: CandidatesRequest) -> dict:
         orientation=req.orientation, orientation_weight=req.orientation_weight,
         hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight,
     )
-    if scale.to_caller is None:  # nothing to scale back: the neurons' ready-encoded postures serve
-        answers = [_candidate(entry, s) for s in found]
-    else:
-        answers = scale.answers([solution_to_dict(entry.limb, s) for s in found])
+    answers = scale.answers([solution_to_dict(entry.limb, s) for s in found])
     return _warn_if_off(entry, scale, target, req.target, {"candidates": answers},
                         any(answer["reachable"] for answer in answers))
-
-
-def _candidate(entry: ModelEntry, solution) -> dict:
-    """One candidate, as ``solution_to_dict`` gives it (the same keys in the same order, the same
-    JSON). The core's candidates are neurons' postures, unrefined: their dofs, joints, positions
-    and orientation come from the neuron's ready-encoded fields (see ModelEntry.neuron_answer),
-    which saves building and formatting some 60 floats per candidate, eight a request."""
-    if solution.refined or solution.neuron is None:
-        return solution_to_dict(entry.limb, solution)
-    dofs, joints, positions, end_effector, orientation = entry.neuron_json[solution.neuron]
-    return {"dofs": dofs, "joints": joints, "positions": positions, "end_effector": end_effector,
-            "error": float(solution.error), "reachable": bool(solution.reachable), "neuron": solution.neuron,
-            "refined": False, "iterations": int(solution.iterations), "end_effector_orientation_wxyz": orientation,
-            "orientation_error_deg": solution.orientation_error_deg, "tracked": solution.tracked}
 
 
 def refine(entry: ModelEntry, req: RefineRequest) -> dict:
@@ -202,9 +204,9 @@ def refine(entry: ModelEntry, req: RefineRequest) -> dict:
     solution = entry.solver.refine(
         target, dofs, scale.distance(req.tolerance), req.max_iterations,
         orientation=req.orientation, orientation_weight=req.orientation_weight,
-        hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight,
+        hint=scale.point(req.hint, "hint"), hint_weight=req.hint_weight, limits=req.limits,
     )
-    return _finish(entry, scale, target, req.target, solution_to_dict(entry.limb, solution), solution.reachable)
+    return _finish(entry, scale, target, req.target, _answer(entry, solution), solution.reachable)
 
 
 OPERATIONS: dict[str, tuple[type, Callable[[ModelEntry, object], dict]]] = {
@@ -296,7 +298,7 @@ def _finish(entry: ModelEntry, scale: Scale, model_target, caller_target, soluti
 def _warn_if_off(entry: ModelEntry, scale: Scale, model_target, caller_target, answer: dict, reachable: bool) -> dict:
     warning = target_warning(entry, model_target, caller_target, scale, reachable)
     if warning is not None:
-        answer["warnings"] = [warning]
+        answer.setdefault("warnings", []).append(warning)
     return answer
 
 
@@ -307,7 +309,7 @@ def _warn_each(entry: ModelEntry, solutions: list, caller_targets, targets: np.n
     for i in np.flatnonzero(suspect).tolist():
         warning = target_warning(entry, targets[i].tolist(), caller_targets[i], scale, bool(reachable[i]))
         if warning is not None:
-            solutions[i]["warnings"] = [warning]
+            solutions[i].setdefault("warnings", []).append(warning)
 
 
 # --- checks that need the model or the whole body -----------------------------------------------

@@ -3,8 +3,8 @@ small, valid body, answered before the web framework's routing.
 
 These are what a game engine sends every frame: a bare target, or a target with the options of
 its foot or hand IK (``refine``, ``orientation``, ``hint``, ``previous``, ``limb_length``, ...).
-Their answers take from a few microseconds (a neuron's ready-encoded posture, see
-:meth:`~.registry.ModelEntry.neuron_answer`) to a few tens (a refinement), while FastAPI's
+Their answers take from a few tens of microseconds (a plain target's expected posture) to a few
+hundred (a refinement), while FastAPI's
 middleware, routing, dependency and response machinery around them take about a hundred on the
 reference machine. The lane reads such a request straight from the ASGI messages, validates its
 body as the route does (:func:`~.bodies.validate`: the same schema, the same request object),

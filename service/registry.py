@@ -53,8 +53,8 @@ import numpy as np
 from iik_core import folders as model_folders
 from iik_core.model import IKModel
 from iik_core.model_file import ModelFileError, load_model
-from iik_core.serialize import batch_to_dicts, limb_space, model_detail, model_summary
-from iik_core.solver import BatchSolution, Solver
+from iik_core.serialize import limb_space, model_detail, model_summary
+from iik_core.solver import Solver
 
 from . import codec, metrics, process
 from .model_check import ModelCheckError, check_model
@@ -84,7 +84,6 @@ class ModelEntry:
     solver: Solver
     summary: dict
     detail_json: bytes  # the detail answer never changes: encoded once
-    neuron_json: list[tuple] = field(repr=False, default_factory=list)
     far_squared: float = math.inf  # (target_warnings.FAR_FACTOR × limb length)², compared with a target's squared norm
     folder: Path | None = None  # the models folder the file is in, as configured
     sha256: str = ""  # of the whole file, as ``sha256sum`` prints it
@@ -100,15 +99,6 @@ class ModelEntry:
     @property
     def dof(self) -> int:
         return self.model.limb.dof
-
-    def neuron_answer(self, neuron: int, error: float, reachable: bool) -> dict:
-        """An unrefined Solution from the neuron's ready-encoded posture fields (same JSON as
-        ``solution_to_dict``): answering costs no per-request list building or float formatting."""
-        dofs, joints, positions, end_effector, orientation = self.neuron_json[neuron]
-        return {"dofs": dofs, "joints": joints, "positions": positions, "end_effector": end_effector,
-                "end_effector_orientation_wxyz": orientation, "error": error, "reachable": reachable,
-                "neuron": neuron, "refined": False, "iterations": 0, "orientation_error_deg": None,
-                "tracked": False}
 
 
 @dataclass(frozen=True)
@@ -385,7 +375,7 @@ class ModelRegistry:
         summary = {**model_summary(model), **served}
         return ModelEntry(
             found.model_id, path, model, solver, summary, codec.dumps({**summary, **model_detail(model)}),
-            _encoded_neurons(model), far_squared(model.limb.limb_length), found.folder, digest, loaded_at,
+            far_squared(model.limb.limb_length), found.folder, digest, loaded_at,
             next(_GENERATIONS), signature, codec.dumps(limb_space(model)),
         )
 
@@ -542,20 +532,6 @@ def _sha256(path: Path) -> str:
 
 def _utc(seconds: float) -> str:
     return datetime.fromtimestamp(seconds, timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
-def _encoded_neurons(model: IKModel) -> list[tuple]:
-    """Per neuron, its Solution's posture fields as pre-encoded JSON fragments."""
-    table, dofs = model.fk_table, model.neuron_dofs
-    n = len(dofs)
-    every = BatchSolution(
-        dofs=dofs, positions=table.positions, quaternions=table.quaternions, errors=np.zeros(n),
-        reachable=np.zeros(n, dtype=bool), neurons=np.arange(n), refined=False,
-        iterations=np.zeros(n, dtype=np.int64), orientations=table.orientations,
-        orientation_errors=np.full(n, np.nan), tracked=False,
-    )
-    keys = ("dofs", "joints", "positions", "end_effector", "end_effector_orientation_wxyz")
-    return [tuple(codec.fragment(row[key]) for key in keys) for row in batch_to_dicts(model.limb, every)]
 
 
 @dataclass(frozen=True)

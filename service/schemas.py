@@ -80,6 +80,11 @@ _HINT_WEIGHT = Field(1.0, description="how much the hint counts, 0 to 1", exampl
 _LIMB_LENGTH = Field(None, description="the caller's own limb length: targets, hints and distances are then in the "
                                        "caller's units and every length in the answer is scaled back to them",
                      examples=[0.92])
+Limits = Literal["soft", "strict"]
+_LIMITS = Field("soft", description='the joint regions learned from the data: "soft" (the default) meets a target '
+                                    'the limb can reach, leaving a region by as little as it must where no posture '
+                                    'inside meets it (limit_excess_deg says by how much); "strict" stays inside and '
+                                    'answers reachable: false instead', examples=["strict"])
 _PREVIOUS = Field(None, description="the dofs of the caller's last answer for this limb (one per DOF of the "
                                     "model): the answer is then tracked, moving smoothly from it",
                   examples=[PREVIOUS_EXAMPLE])
@@ -104,11 +109,13 @@ class SolveRequest(BaseModel):
     hint: Vector3 | None = _HINT
     hint_weight: Weight = _HINT_WEIGHT
     limb_length: LimbLength | None = _LIMB_LENGTH
+    limits: Limits = _LIMITS
 
 
 # A Solution's fields, as a batch's "fields" may name them (warnings come whenever present).
 SolutionField = Literal["dofs", "joints", "positions", "end_effector", "error", "reachable", "neuron", "refined",
-                        "iterations", "end_effector_orientation_wxyz", "orientation_error_deg", "tracked"]
+                        "iterations", "end_effector_orientation_wxyz", "orientation_error_deg", "tracked",
+                        "limit_excess_deg"]
 
 
 class BatchRequest(BaseModel):
@@ -137,6 +144,7 @@ class BatchRequest(BaseModel):
         None, description="one per target (null where none is wanted)", examples=[[None, HINT_EXAMPLE]])
     hint_weight: Weight = _HINT_WEIGHT
     limb_length: LimbLength | None = _LIMB_LENGTH
+    limits: Limits = _LIMITS
     fields: list[SolutionField] | None = Field(
         None, min_length=1, description="only these fields of each Solution in the answer (default: all); "
                                         "with Accept: application/x-npy, the columns of the array",
@@ -157,6 +165,7 @@ class CandidatesRequest(BaseModel):
     hint: Vector3 | None = _HINT
     hint_weight: Weight = _HINT_WEIGHT
     limb_length: LimbLength | None = _LIMB_LENGTH
+    limits: Limits = _LIMITS
 
 
 class RefineRequest(BaseModel):
@@ -174,6 +183,7 @@ class RefineRequest(BaseModel):
     hint: Vector3 | None = _HINT
     hint_weight: Weight = _HINT_WEIGHT
     limb_length: LimbLength | None = _LIMB_LENGTH
+    limits: Limits = _LIMITS
 
 
 # --- answers (documentation) -------------------------------------------------------------------
@@ -199,6 +209,8 @@ class Solution(BaseModel):
         description="limb-space rotation of the end-effector frame (the last chain joint), w, x, y, z")
     orientation_error_deg: float | None = Field(description="angle to the asked orientation; null when none was asked")
     tracked: bool = Field(False, description="answered as a track (from previous, or a WebSocket track)")
+    limit_excess_deg: float = Field(0.0, description="the largest angle by which a joint's rotation lies outside its "
+                                                     "learned region (0 when inside; see limits)")
     warnings: list[str] | None = Field(None, description="present when the request looks wrong, e.g. a target far "
                                                          "outside the limb's reach (another space or unit?)")
 
