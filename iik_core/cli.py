@@ -280,6 +280,9 @@ def _add_solve(sub) -> None:
                    help="wanted limb-space rotation of the end-effector frame (unit quaternion)")
     p.add_argument("--hint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="limb-space point toward which the knee or elbow should lie")
+    p.add_argument("--limits", choices=("soft", "strict"), default="soft",
+                   help="refined and tracked answers: soft (default) meets a reachable target just beyond the "
+                        "learned joint regions where no posture inside does; strict stays inside")
     add_models_dir(p)
     p.set_defaults(handler=_solve)
 
@@ -304,7 +307,7 @@ def _solve(args) -> int:
         raise UsageError(f"--track {args.track[:80]!r}: a track name holds 1 to 64 characters of A-Z a-z 0-9 _ . : -")
     model = open_model(models_dir_of(args), args.model, args)
     solver = Solver(model)
-    goal = {}
+    goal = {"limits": args.limits}
     if args.orientation is not None:
         goal["orientation"] = args.orientation
     if args.hint is not None:
@@ -317,12 +320,12 @@ def _solve(args) -> int:
             # As the stream's tracked frames: the first refined, each later one from the last answer.
             solution = solver.solve(target, True, args.tolerance, args.max_iterations, previous=track["previous"], **goal)
             track["previous"] = solution.dofs  # only once answered: a bad line leaves the track as it was
-            return solution_to_dict(model.limb, solution)
+            return _with_limit_warning(model, solution)
         if args.candidates is not None:
             found = solver.candidates(target, args.candidates, args.max_distance, **goal)
             return {"candidates": [solution_to_dict(model.limb, s) for s in found]}
         solution = solver.solve(target, args.refine, args.tolerance, args.max_iterations, **goal)
-        return solution_to_dict(model.limb, solution)
+        return _with_limit_warning(model, solution)
 
     warn = _target_warner(model)
     if not args.stdin:
@@ -331,6 +334,17 @@ def _solve(args) -> int:
         print(json.dumps(out))
         return 0
     return _solve_lines(answer, warn)
+
+
+def _with_limit_warning(model, solution) -> dict:
+    """A Solution dict; one that soft limits let leave a joint's region carries the warning HTTP
+    gives it."""
+    from .serialize import limit_warning, solution_to_dict
+
+    out = solution_to_dict(model.limb, solution)
+    if solution.outside_joint >= 0:
+        out["warnings"] = [limit_warning(model.limb, solution.outside_joint, solution.limit_excess_deg)]
+    return out
 
 
 def _target_warner(model):
@@ -344,12 +358,14 @@ def _target_warner(model):
         warnings_of = None
 
     def warn(target, out: dict, line: int | None = None) -> None:
-        if warnings_of is None:
-            return
         solution = out["candidates"][0] if out.get("candidates") else out
         if "reachable" not in solution:
             return
         at = f"line {line}: " if line is not None else ""
+        for warning in solution.get("warnings", []):  # the answer's own (soft limits)
+            print(f"iik solve: warning: {at}{warning}", file=sys.stderr)
+        if warnings_of is None:
+            return
         for warning in warnings_of(model, target, solution):
             print(f"iik solve: warning: {at}{warning}", file=sys.stderr)
     return warn

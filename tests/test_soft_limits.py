@@ -109,3 +109,29 @@ def test_limits_must_be_soft_or_strict(arm, bad):
         solver.solve(clip.targets[0], refine=True, limits=bad)
     with pytest.raises(ValueError, match="limits"):
         solver.solve_batch(clip.targets[:2], refine=True, limits=bad)
+
+
+def test_the_command_line_takes_limits_and_prints_the_warning(arm, both, tmp_path):
+    """``iik solve --limits``: the same answers as the library, the warning on standard error."""
+    import json
+    import subprocess
+    import sys
+
+    from iik_core.model_file import save_model
+
+    solver, _ = arm
+    targets, strict, soft = both
+    i = next(k for k, a in enumerate(strict) if not a.reachable and soft[k].reachable)
+    save_model(solver.model, tmp_path / "cmu" / "right_arm.iikm")
+    base = [sys.executable, "-m", "iik_core.cli", "solve", "cmu/right_arm", *map(repr, targets[i].tolist()),
+            "--refine", "--models-dir", str(tmp_path)]
+    done = subprocess.run(base, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    answer = json.loads(done.stdout)
+    assert answer["reachable"] and answer["limit_excess_deg"] == pytest.approx(soft[i].limit_excess_deg)
+    name = solver.limb.joint_names[soft[i].outside_joint]
+    assert name in answer["warnings"][0] and name in done.stderr
+    walls = subprocess.run(base + ["--limits", "strict"], capture_output=True, text=True, timeout=120)
+    assert walls.returncode == 0 and json.loads(walls.stdout)["limit_excess_deg"] == 0.0
+    wrong = subprocess.run(base + ["--limits", "hard"], capture_output=True, text=True, timeout=120)
+    assert wrong.returncode != 0 and "--limits" in wrong.stderr and "Traceback" not in wrong.stderr
