@@ -13,7 +13,7 @@ LEG = "cmu/right_leg"
 ARM = "cmu/left_arm"
 NPY = "application/x-npy"
 ALL = ["dofs", "joints", "positions", "end_effector", "error", "reachable", "neuron", "refined", "iterations",
-       "end_effector_orientation_wxyz", "orientation_error_deg", "tracked"]
+       "end_effector_orientation_wxyz", "orientation_error_deg", "tracked", "limit_excess_deg"]
 UNIT = [0.9681, 0.0357, -0.0811, 0.2343]
 
 

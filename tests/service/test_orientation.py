@@ -74,23 +74,30 @@ def test_a_captured_6dof_target_is_met(http, solvers, poses, model_id):
 
 
 @pytest.mark.parametrize("model_id", MODELS)
-def test_a_neuron_pose_is_answered_with_that_neuron(http, solvers, model_id):
-    table = solvers[model_id].model.fk_table
+def test_a_neuron_pose_is_answered_as_the_core_answers_it(http, solvers, assert_same, model_id):
+    """A neuron's own end effector and orientation: the answer is the core's expected posture for
+    them, nearer the asked orientation than the plain answer, and refined it meets both."""
+    solver = solvers[model_id]
+    table = solver.model.fk_table
     for neuron in (0, 17, len(table.end_effectors) - 1):
-        body = {"target": table.end_effectors[neuron].tolist(), "orientation": table.orientations[neuron].tolist()}
-        answer = solve(http, model_id, **body)
-        assert answer["error"] <= 1e-9 and answer["orientation_error_deg"] <= 1e-3
-        assert answer["end_effector_orientation_wxyz"] == pytest.approx(table.orientations[neuron].tolist(), abs=1e-9)
+        target, wanted = table.end_effectors[neuron].tolist(), table.orientations[neuron].tolist()
+        answer = solve(http, model_id, target=target, orientation=wanted)
+        assert_same(answer, solution_to_dict(solver.limb, solver.solve(target, orientation=wanted)))
+        plain = solve(http, model_id, target=target)
+        assert answer["orientation_error_deg"] <= angle_deg(plain["end_effector_orientation_wxyz"], wanted) + 1e-9
+        refined = solve(http, model_id, target=target, orientation=wanted, refine=True)
+        assert refined["reachable"] and refined["orientation_error_deg"] <= 1.0
 
 
 def test_answers_without_an_orientation_report_theirs_and_no_error(http, solvers):
-    table = solvers[LEG].model.fk_table
     for refine in (False, True):
         answer = solve(http, LEG, target=TARGET, refine=refine)
         assert answer["orientation_error_deg"] is None and answer["tracked"] is False
         assert len(answer["end_effector_orientation_wxyz"]) == 4
-        if not refine:  # the ready-encoded neuron answer carries the FK table's orientation
-            assert answer["end_effector_orientation_wxyz"] == table.orientations[answer["neuron"]].tolist()
+        # the orientation reported is the answer's own end-effector frame
+        limb = solvers[LEG].model.limb
+        own = matrix_to_quaternion_wxyz(limb.end_frames(np.array(answer["dofs"])[None]))[0]
+        assert angle_deg(answer["end_effector_orientation_wxyz"], own) < 1e-6
 
 
 def test_orientation_answers_match_the_core(http, solvers, poses, assert_same):

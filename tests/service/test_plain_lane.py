@@ -164,7 +164,8 @@ def test_the_lane_answers_a_plain_solve_itself(registry):
     assert inner.bodies == []  # the application never saw it
     assert sent[0]["status"] == 200
     answer = json.loads(sent[1]["body"])
-    assert answer["neuron"] == registry.get(LEG).solver.lookup([1.5, -14.0, 2.0])[0]
+    expected = registry.get(LEG).solver.solve([1.5, -14.0, 2.0])
+    assert answer["neuron"] == expected.neuron and answer["dofs"] == expected.dofs.tolist()
 
 
 @pytest.mark.parametrize("body, kwargs", [

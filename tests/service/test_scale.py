@@ -182,13 +182,20 @@ def test_a_target_nearer_than_the_limb_reaches_gets_a_warning(http, solvers, mod
     reachable = solver.model.fk_table.end_effectors[0].tolist()
     assert "warnings" not in post(http, model_id, "solve", {"target": reachable})
     hollow = [0.0, -0.5 * nearest, 0.0]
-    for options in ({}, {"refine": True}):
+    for options in ({}, {"refine": True, "limits": "strict"}):
         answer = post(http, model_id, "solve", {"target": hollow, **options})
         assert answer["reachable"] is False
         (warning,) = answer["warnings"]
         assert "nearer than any posture" in warning and f"{nearest:.4g}" in warning
         # Asked about units only where a unit factor fits (tests/service/test_target_warnings.py).
         assert ("units" in warning) == ("Scaled by" in warning), warning
+    # Soft limits (the default) fold the limb beyond its regions where the free limb reaches the
+    # target, and the warning says which joint left its region instead.
+    soft = post(http, model_id, "solve", {"target": hollow, "refine": True})
+    if soft["reachable"]:
+        assert soft["limit_excess_deg"] > 0 and any("outside the rotations" in w for w in soft["warnings"])
+    else:
+        assert any("nearer than any posture" in w for w in soft["warnings"])
     assert "warnings" in post(http, model_id, "candidates", {"target": hollow})
     hundredth = [v / 100 for v in reachable]
     (warning,) = post(http, model_id, "solve", {"target": hundredth})["warnings"]
