@@ -155,7 +155,7 @@ def _plain_solve(data) -> PlainSolve | None:
 def plain_solve(target) -> PlainSolve | None:
     """``{"target": target}`` checked by hand: the PlainSolve, or ``None`` when ``target`` is
     not a list of 3 finite JSON numbers within MAX_MAGNITUDE (pydantic then words the error).
-    Also what the stream's plain frames are checked with (see ``routes/stream.py``)."""
+    Also what the stream's plain frames are checked with (see ``stream_protocol.py``)."""
     if type(target) is list and len(target) == 3:
         x, y, z = target
         # Three floats, the parser's usual output: the bounds compare also refuses NaN and

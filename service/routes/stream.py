@@ -1,26 +1,14 @@
 """``/v1/stream``: the WebSocket for targets at frame rate.
 
-A message is one request object or an array of them; the answer is one answer object or an
-array in the same order. Each connection is served by its own task and answers its messages
-one after another, so answers come back in the order they were sent while other connections
-go on independently. A message asking for more work than the budget gets ``too_much_work``
-answers; heavy messages (large arrays, long refinements) and large ones (parsing) are handled
-on the heavy-work threads (see :mod:`..work`) so they do not hold up other connections, and
-their work stops if the client disconnects meanwhile.
+The route only moves frames: it accepts the connection, hands each message's text to the
+connection's :class:`~..stream_protocol.Session` (which reads, validates and answers it: the
+protocol's one home) and sends the answer back, counting messages and tracks for ``/metrics``.
 
-A ``solve`` request may name a ``"track"`` (see :mod:`..tracks`): the connection keeps each
-track's last answer and answers its next frame as tracked from it.
-
-A bad message, or a bad request inside an array, gets an error answer (``id`` null when no id
-could be read or echoed) and the connection stays open. During the start-up's background
-warm-up a request that needs its kernels waits for them within its deadline, else gets a
-``warming`` error answer (service/warmup.py); the messages after it wait their turn.
-
-When the server shuts down, the connection answers the messages it has read and closes with
-1012 (service/websocket.py). If the shutdown's grace ends first, the message being computed is
-answered with ``shutting_down`` errors (one per request, with their ids) before the close. Messages larger than the configured
-limit (in UTF-8 bytes) are answered with a ``message_too_large`` error without being parsed;
-frames above the transport's hard limit (4× that) close the connection with code 1009.
+A binary frame holding UTF-8 JSON is read as a text frame (some engines' sockets only send
+binary). When the server shuts down, the connection answers the messages it has read and closes
+with 1012 (service/websocket.py). If the shutdown's grace ends first, the message being computed
+is answered with ``shutting_down`` errors (one per request, with their ids) before the close.
+Frames above the transport's hard limit (4× the message limit) close the connection with 1009.
 """
 from __future__ import annotations
 
@@ -31,274 +19,14 @@ import time
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect
 
-from .. import codec, compute, metrics
-from ..bodies import check_batch_size, decode, plain_solve, validate
-from ..deps import OFFLOAD_BYTES, RegistryDep, SettingsDep
-from ..errors import ApiError, describe, unknown_model
-from ..registry import ModelRegistry
-from ..settings import Settings
-from ..tracks import TrackTable, parse_track, valid_track_name
-from ..warmup import after_warm_up, needs_kernels
-from ..work import ClientGone, Ticket, submit, too_much_work
+from .. import metrics
+from ..deps import RegistryDep, SettingsDep
+from ..errors import ApiError
+from ..stream_protocol import Session, error_answer
+from ..work import ClientGone
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("iik.service")
-
-_ENVELOPE = ("id", "op", "model")
-# A track's frame is always refined: its work is that of a refinement, whatever its request says.
-TRACKED_WORK = compute.DEFAULT_MAX_ITERATIONS
-_, SOLVE = compute.OPERATIONS["solve"]  # what the general path answers an untracked solve with
-# An id is echoed in its answer: one that could not be (nested past the encoder's depth), or
-# that would make every answer huge, is refused (the answer's id is then null).
-MAX_ID_CHARACTERS = 256
-MAX_ID_BYTES = 1024
-
-
-class Job:
-    """One readable request: its id and the operation that answers it, or the error it got.
-
-    A plain slotted class (not a frozen dataclass): one is built per request on the hot path.
-    """
-
-    __slots__ = ("id", "operation", "entry", "req", "work", "error")
-
-    def __init__(self, request_id, operation=None, entry=None, req=None, work: int = 0,
-                 error: ApiError | None = None) -> None:
-        self.id = request_id
-        self.operation = operation
-        self.entry = entry
-        self.req = req
-        self.work = work
-        self.error = error
-
-    def answer(self) -> dict:
-        if self.error is None:
-            try:
-                return {"id": self.id, "result": compute.guarded(self.operation, self.entry, self.req)}
-            except ApiError as err:
-                self.error = err
-            except Exception:  # a bug, not the client's fault: logged, answered, connection kept
-                log.exception("internal error answering a stream request (model %s)", self.entry.id)
-                self.error = ApiError(500, "internal_error", "the service failed to answer; the error has been logged")
-        metrics.ws_error(self.error.code)
-        return {"id": self.id, "error": self.error.detail()}
-
-
-class Session:
-    """Turns one connection's messages into answers (encoded JSON text).
-
-    With a ``websocket``, heavy work watches it: a message that arrives meanwhile waits in
-    :attr:`incoming` for its turn, a disconnect stops the work.
-    """
-
-    def __init__(self, registry: ModelRegistry, settings: Settings, pool=None, websocket: WebSocket | None = None):
-        self.registry = registry
-        self.settings = settings
-        self.tracks = TrackTable()
-        self.pool = pool
-        self.websocket = websocket
-        self.incoming: asyncio.Future | None = None
-        self.current: Job | list[Job] | None = None  # the message being answered, once parsed
-
-    async def receive(self) -> dict:
-        if self.incoming is not None:
-            incoming, self.incoming = self.incoming, None
-            return await incoming
-        return await self.websocket.receive()
-
-    async def reply(self, text: str) -> bytes:
-        limit = self.settings.ws_max_message_bytes
-        # Characters first (bytes are at least as many); UTF-8 bytes only when they could differ.
-        size = len(text) if len(text) > limit or 4 * len(text) <= limit else len(text.encode("utf-8", "replace"))
-        if size > limit:
-            return _error(None, ApiError(
-                413, "message_too_large", f"the message has {size} bytes or more; the limit is {limit}"))
-        self.current = None
-        if size > OFFLOAD_BYTES and self.pool is not None:
-            parsed = await self._offload(lambda ticket: self._parse_offloaded(text, ticket))
-        else:
-            parsed = self.parse(text)
-        if isinstance(parsed, bytes):  # an error answer already
-            return parsed
-        self.current = parsed
-        if not self.registry.warming.done:
-            await self._after_warm_up(parsed)
-        if type(parsed) is list:
-            return await self._answer_all(parsed)
-        if parsed.work <= compute.INLINE_WORK:  # the common case: answer right here
-            return codec.dumps(parsed.answer())
-        return await self._offload(lambda ticket: codec.dumps(parsed.answer()))
-
-    def _parse_offloaded(self, text: str, ticket: Ticket):
-        """:meth:`parse` on a heavy-work thread. A client that left while its message was parsed
-        (a large one takes a second or more) stopped that work: counted as heavy work is, where
-        it stops."""
-        parsed = self.parse(text)
-        if ticket.cancelled:
-            metrics.refused("client_gone")
-        return parsed
-
-    async def _after_warm_up(self, parsed: Job | list[Job]) -> None:
-        """Wait for the background warm-up if a request of the message needs it; those requests
-        get ``warming`` error answers if it does not end within the deadline."""
-        jobs = parsed if type(parsed) is list else [parsed]
-        needing = [job for job in jobs if job.error is None and (job.operation is not SOLVE or needs_kernels(job.req))]
-        if not needing:
-            return
-        try:
-            await after_warm_up(self.registry.warming, self.settings.request_timeout)
-        except ApiError as err:
-            for job in needing:
-                job.error = err
-
-    def interrupted(self) -> bytes:
-        """The answer to the message being computed when the server's shutdown grace ran out:
-        ``shutting_down`` for each of its requests, with their ids."""
-        err = ApiError(503, "shutting_down", "the server stopped before this request was answered; send it again")
-        current = self.current
-        if current is None:
-            return _error(None, err)
-        if type(current) is list:
-            return codec.dumps([{"id": job.id, "error": err.detail()} for job in current])
-        return codec.dumps({"id": current.id, "error": err.detail()})
-
-    def parse(self, text: str) -> Job | list[Job] | bytes:
-        """The message's jobs, or the encoded error answer of a message that has none."""
-        try:
-            data = decode(text, "the message")
-        except ApiError as err:
-            return _error(None, err)
-        if type(data) is not list:
-            job = self.prepare(data)
-            if job.work > self.settings.work_budget:
-                job = Job(job.id, error=too_much_work(job.work, self.settings.work_budget))
-            return job
-        try:
-            check_batch_size(data, self.settings.batch_limit, "message")
-        except ApiError as err:
-            return _error(None, err)
-        jobs = [self.prepare(item) for item in data]
-        total = sum(job.work for job in jobs)
-        if total > self.settings.work_budget:
-            refused = too_much_work(total, self.settings.work_budget, f"the message's {len(jobs)} requests")
-            jobs = [Job(job.id, error=job.error or refused) for job in jobs]
-        return jobs
-
-    def prepare(self, item) -> Job:
-        """Validate one request object; problems become an error job with whatever id it has."""
-        job = self._plain_frame(item)
-        if job is not None:
-            return job
-        if not isinstance(item, dict):
-            return Job(None, error=ApiError(
-                422, "invalid_request", "a request must be a JSON object with id, op and model"))
-        request_id = item.get("id")
-        if type(request_id) is not int and (type(request_id) is not str or len(request_id) > MAX_ID_CHARACTERS):
-            problem = _id_problem(request_id)
-            if problem is not None:
-                return Job(None, error=ApiError(422, "invalid_request", f"id: {problem}",
-                                                [{"field": "id", "message": problem}]))
-        op, model_id = item.get("op"), item.get("model")
-        if type(op) is not str or op not in compute.OPERATIONS:  # a list or object is not hashable
-            known = ", ".join(compute.OPERATIONS)
-            return Job(request_id, error=ApiError(422, "unknown_op", f"op must be one of {known}, got {describe(op)}"))
-        if not isinstance(model_id, str):
-            return Job(request_id, error=ApiError(422, "invalid_request", "model must be a string SKELETON/LIMB"))
-        entry = self.registry.get(model_id)
-        if entry is None:
-            return Job(request_id, error=unknown_model(model_id, self.registry.ids))
-        schema, operation = compute.OPERATIONS[op]
-        fields = {k: v for k, v in item.items() if k not in _ENVELOPE}
-        try:
-            track = parse_track(fields) if op == "solve" else _no_track(op, fields)
-            req = validate(schema, fields)
-        except ApiError as err:
-            return Job(request_id, error=err)
-        work = compute.work_of(req)
-        if track is not None:
-            operation = self.tracks.frame(*track)
-            work = max(work, TRACKED_WORK)
-        metrics.ws_request(op, model_id)
-        return Job(request_id, operation, entry, req, work)
-
-    def _plain_frame(self, item) -> Job | None:
-        """A rig's every frame, exactly ``{"id", "op": "solve", "model", "target": [x, y, z]}``
-        plus, for a tracked one, ``"track"`` (keys in any order), with an int or short string id,
-        a served model, a valid track name and a plain target, checked by hand: the job
-        :meth:`prepare` would build for it.
-
-        ``None`` for anything else (another key, ``reset``, a bad or missing value): the
-        general path then answers it, its errors worded as ever. Skipping the generic checks
-        and the copy of the request's fields took a tracked frame's preparation from ~4.1 µs
-        to ~2.3 µs (in process, request counting included).
-        """
-        if type(item) is not dict or not 4 <= len(item) <= 5:
-            return None
-        request_id, model_id, name = item.get("id"), item.get("model"), item.get("track")
-        if (item.get("op") != "solve" or type(model_id) is not str
-                or type(request_id) is not int and (type(request_id) is not str or len(request_id) > MAX_ID_CHARACTERS)):
-            return None
-        if len(item) == 4:
-            if name is not None:
-                return None
-            operation, work = SOLVE, 1
-        else:  # the fifth key must be the track
-            if type(name) is not str:
-                return None
-            operation, work = self.tracks.next_frame(model_id, name), TRACKED_WORK
-            if operation is None:
-                if not valid_track_name(name):
-                    return None
-                operation = self.tracks.frame(name, False)
-        entry = self.registry.get(model_id)
-        if entry is None:
-            return None
-        req = plain_solve(item.get("target"))  # with the other keys present, the last is this one or none
-        if req is None:
-            return None
-        metrics.ws_request("solve", model_id)
-        return Job(request_id, operation, entry, req, max(compute.work_of(req), work))
-
-    async def _answer_all(self, jobs: list[Job]) -> bytes:
-        """The array's answers, encoded (on the heavy-work threads, with the computing, when heavy)."""
-        if sum(job.work for job in jobs) <= compute.INLINE_WORK or self.pool is None:
-            return codec.dumps([job.answer() for job in jobs])
-
-        def answer_all(ticket: Ticket) -> bytes:
-            answers = []
-            for job in jobs:
-                try:
-                    ticket.check()
-                except ApiError as err:  # the deadline: the rest are answered with it
-                    job.error = job.error or err
-                answers.append(job.answer())
-            return codec.dumps(answers)
-
-        return await self._offload(answer_all)
-
-    async def _offload(self, fn):
-        """``fn(ticket)`` on the heavy-work threads, stopped if the client disconnects meanwhile."""
-        ticket = Ticket(self.settings.request_timeout)
-        future = submit(self.pool, fn, ticket)
-        if self.websocket is None:
-            return await future
-        if self.incoming is None:
-            self.incoming = asyncio.ensure_future(self.websocket.receive())
-        try:
-            done, _ = await asyncio.wait((future, self.incoming), return_when=asyncio.FIRST_COMPLETED)
-            if future not in done and self.incoming.result()["type"] == "websocket.disconnect":
-                raise ClientGone()
-            return await future  # a message that came meanwhile waits in self.incoming
-        except BaseException:
-            ticket.cancel()
-            raise
-
-
-def _no_track(op: str, fields: dict) -> None:
-    if "track" in fields or "reset" in fields:
-        field = "track" if "track" in fields else "reset"
-        raise ApiError(422, "invalid_request", f"{field}: only a solve request can name a track, not {op}",
-                       [{"field": field, "message": f"only a solve request can name a track, not {op}"}])
 
 
 @router.websocket("/v1/stream")
@@ -316,7 +44,7 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
             started = time.perf_counter()
             text = _text_of(message)
             if text is None:
-                reply = _error(None, ApiError(422, "invalid_message", "binary frames must hold UTF-8 JSON text"))
+                reply = error_answer(None, ApiError(422, "invalid_message", "binary frames must hold UTF-8 JSON text"))
             else:
                 # Inline rather than in a helper coroutine: one frame less on every message.
                 try:
@@ -328,7 +56,7 @@ async def stream(websocket: WebSocket, registry: RegistryDep, settings: Settings
                     raise
                 except Exception:  # a bug answers an internal error and keeps the connection
                     log.exception("internal error answering a stream message")
-                    reply = _error(None, ApiError(
+                    reply = error_answer(None, ApiError(
                         500, "internal_error", "the service failed to answer; the error has been logged"))
             metrics.ws_message(time.perf_counter() - started)
             held = len(session.tracks)
@@ -362,22 +90,3 @@ def _text_of(message: dict) -> str | None:
         return (message.get("bytes") or b"").decode("utf-8")
     except UnicodeDecodeError:
         return None
-
-
-def _id_problem(value) -> str | None:
-    """Why an id cannot be echoed, or None (only for ids other than ints and short strings)."""
-    try:
-        # Encoded where it will be: inside an answer object, inside an array answer.
-        size = len(codec.dumps([{"id": value}])) - 9
-    except TypeError:  # orjson's JSONEncodeError: nested deeper than it encodes
-        return "is nested too deeply to be echoed; use a number or a short string"
-    if size > MAX_ID_BYTES:
-        return f"is {size} bytes of JSON, over the {MAX_ID_BYTES} an id may have; use a number or a short string"
-    return None
-
-
-def _error(request_id, err: ApiError) -> bytes:
-    metrics.ws_error(err.code)
-    return codec.dumps({"id": request_id, "error": err.detail()})
-
-

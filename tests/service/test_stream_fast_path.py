@@ -25,7 +25,7 @@ from websockets.sync.client import connect
 from iik_core.bvh import read_bvh
 from service import compute
 from service.registry import ModelRegistry
-from service.routes.stream import Session
+from service.stream_protocol import Session
 from service.settings import Settings
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models"
