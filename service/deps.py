@@ -18,7 +18,7 @@ from .errors import unknown_model
 from .registry import ModelEntry, ModelRegistry
 from .schemas import BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
 from .settings import Settings
-from .warmup import after_warm_up, needs_kernels
+from .warmup import after_warm_up, needs
 from .work import Ticket, offload, too_much_work
 
 Body = TypeVar("Body", bound=BaseModel)
@@ -97,8 +97,8 @@ def compute_call(schema: type[BaseModel]):
         if work > settings.work_budget:
             raise too_much_work(work, settings.work_budget)
         warming = request.app.state.registry.warming
-        if not warming.done and needs_kernels(req):
-            await after_warm_up(warming, settings.request_timeout)
+        if not warming.done:
+            await after_warm_up(warming, needs(req), settings.request_timeout)
         return Call(entry, req, work, request)
 
     resolve.__name__ = f"resolve_{schema.__name__}"

@@ -23,8 +23,8 @@ ever, in its own words:
   threads, with its deadline and disconnect watch) or over the work budget (the route's 413);
 * a request the compute function refuses (a ``previous`` of the wrong length, a ``limb_length``
   scaling a target out of bounds): the route computes it again and answers the same refusal;
-* while the background warm-up runs, everything but a bare target (``{"target": [x, y, z]}``,
-  served by kernels compiled before serving), so that the warm-up gate holds what needs the rest.
+* while the background warm-up runs, a request needing an entry point still compiling
+  (service/warmup.py), so that the warm-up gate holds it.
 
 The body the lane read is replayed to the application. With CORS configured the lane is not
 installed: the CORS middleware must see every request.
@@ -36,6 +36,7 @@ import re
 from . import codec, compute, metrics
 from .bodies import _plain_solve, declared_length, validate
 from .schemas import CandidatesRequest, RefineRequest, SolveRequest
+from .warmup import needs
 
 # A plain solve's body is about 40 bytes, an engine's refined 6-DOF frame with its last posture
 # about 400; anything much larger is a batch sent to the wrong route, or not worth the lane.
@@ -100,9 +101,10 @@ class ComputeLane:
         req = _plain_solve(data) if route == "solve" else None  # the most frequent body first
         try:
             if req is None:
-                if not self.registry.warming.done:  # the warm-up gate decides: it may hold the request
-                    return False
                 req = validate(schema, data)
+                warming = self.registry.warming
+                if not warming.done and not warming.ready(needs(req)):  # the warm-up gate holds it
+                    return False
                 if compute.work_of(req) > self.max_work:
                     return False
             body, seconds = compute.encoded_timed(operation, entry, req)

@@ -28,17 +28,21 @@ import asyncio
 import json
 import logging
 
+from typing import Annotated
+
 import orjson
+from pydantic import Field, TypeAdapter, ValidationError
 from starlette.websockets import WebSocket
 
 from . import codec, compute, metrics
 from .bodies import check_batch_size, decode, plain_solve, validate
 from .deps import OFFLOAD_BYTES
-from .errors import ApiError, describe, unknown_model
+from .errors import ApiError, describe, from_validation, unknown_model
+from .schemas import SolutionField
 from .registry import ModelRegistry
 from .settings import Settings
-from .tracks import TrackTable, parse_track, valid_track_name
-from .warmup import after_warm_up, needs_kernels
+from .tracks import TrackedSolve, TrackTable, parse_track, valid_track_name
+from .warmup import after_warm_up, needs, still_warming
 from .work import ClientGone, Ticket, submit, too_much_work
 
 log = logging.getLogger("iik.service")
@@ -51,31 +55,35 @@ _, SOLVE = compute.OPERATIONS["solve"]  # what the general path answers an untra
 # that would make every answer huge, is refused (the answer's id is then null).
 MAX_ID_CHARACTERS = 256
 MAX_ID_BYTES = 1024
+MAX_FIELDS_SEEN = 16
 # Integers the parser keeps exact: beyond them it gives the nearest float.
 _EXACT_INTS = (-(2 ** 63), 2 ** 64 - 1)
 
 
 class Job:
-    """One readable request: its id and the operation that answers it, or the error it got.
+    """One readable request: its id, the operation that answers it and the answer's ``fields``
+    (None: all), or the error it got.
 
     A plain slotted class (not a frozen dataclass): one is built per request on the hot path.
     """
 
-    __slots__ = ("id", "operation", "entry", "req", "work", "error")
+    __slots__ = ("id", "operation", "entry", "req", "work", "error", "fields")
 
     def __init__(self, request_id, operation=None, entry=None, req=None, work: int = 0,
-                 error: ApiError | None = None) -> None:
+                 error: ApiError | None = None, fields: tuple[str, ...] | None = None) -> None:
         self.id = request_id
         self.operation = operation
         self.entry = entry
         self.req = req
         self.work = work
         self.error = error
+        self.fields = fields
 
     def answer(self) -> dict:
         if self.error is None:
             try:
-                return {"id": self.id, "result": compute.guarded(self.operation, self.entry, self.req)}
+                result = compute.guarded(self.operation, self.entry, self.req)
+                return {"id": self.id, "result": result if self.fields is None else only(result, self.fields)}
             except ApiError as err:
                 self.error = err
             except Exception:  # a bug, not the client's fault: logged, answered, connection kept
@@ -100,6 +108,8 @@ class Session:
         self.websocket = websocket
         self.incoming: asyncio.Future | None = None
         self.current: Job | list[Job] | None = None  # the message being answered, once parsed
+        # The answer fields this connection has asked for (checked once), for its plain frames.
+        self._fields_seen: dict[tuple, tuple[str, ...]] = {}
 
     async def receive(self) -> dict:
         if self.incoming is not None:
@@ -140,17 +150,26 @@ class Session:
         return parsed
 
     async def _after_warm_up(self, parsed: Job | list[Job]) -> None:
-        """Wait for the background warm-up if a request of the message needs it; those requests
-        get ``warming`` error answers if it does not end within the deadline."""
+        """Wait for the entry points the message's requests need that are still compiling; a
+        request whose entry points are not ready within the deadline gets a ``warming`` error
+        answer naming them (the others are answered)."""
+        warming = self.registry.warming
         jobs = parsed if type(parsed) is list else [parsed]
-        needing = [job for job in jobs if job.error is None and (job.operation is not SOLVE or needs_kernels(job.req))]
-        if not needing:
+        wanted = {}
+        for job in jobs:
+            if job.error is None:
+                names = needs(job.req, tracked=type(job.operation) is TrackedSolve)
+                if not warming.ready(names):
+                    wanted[job] = names
+        if not wanted:
             return
+        every = tuple(dict.fromkeys(name for names in wanted.values() for name in names))
         try:
-            await after_warm_up(self.registry.warming, self.settings.request_timeout)
-        except ApiError as err:
-            for job in needing:
-                job.error = err
+            await after_warm_up(warming, every, self.settings.request_timeout)
+        except ApiError:
+            for job, names in wanted.items():
+                if not warming.ready(names):
+                    job.error = still_warming(warming, names)
 
     def interrupted(self) -> bytes:
         """The answer to the message being computed when the server's shutdown grace ran out:
@@ -214,10 +233,11 @@ class Session:
         if entry is None:
             return Job(request_id, error=unknown_model(model_id, self.registry.ids))
         schema, operation = compute.OPERATIONS[op]
-        fields = {k: v for k, v in item.items() if k not in _ENVELOPE}
+        body = {k: v for k, v in item.items() if k not in _ENVELOPE}
         try:
-            track = parse_track(fields) if op == "solve" else _no_track(op, fields)
-            req = validate(schema, fields)
+            track = parse_track(body) if op == "solve" else _no_track(op, body)
+            fields = self._fields(body.pop("fields")) if "fields" in body else None
+            req = validate(schema, body)
         except ApiError as err:
             return Job(request_id, error=err)
         work = compute.work_of(req)
@@ -225,30 +245,37 @@ class Session:
             operation = self.tracks.frame(*track)
             work = max(work, TRACKED_WORK)
         metrics.ws_request(op, model_id)
-        return Job(request_id, operation, entry, req, work)
+        return Job(request_id, operation, entry, req, work, fields=fields)
 
     def _plain_frame(self, item) -> Job | None:
         """A rig's every frame, exactly ``{"id", "op": "solve", "model", "target": [x, y, z]}``
-        plus, for a tracked one, ``"track"`` (keys in any order), with an int or short string id,
-        a served model, a valid track name and a plain target, checked by hand: the job
-        :meth:`prepare` would build for it.
+        plus, for a tracked one, ``"track"``, and optionally ``"fields"`` (keys in any order),
+        with an int or short string id, a served model, a valid track name, a plain target and
+        fields the connection has already seen, checked by hand: the job :meth:`prepare` would
+        build for it.
 
         ``None`` for anything else (another key, ``reset``, a bad or missing value): the
         general path then answers it, its errors worded as ever. Skipping the generic checks
         and the copy of the request's fields took a tracked frame's preparation from ~4.1 µs
         to ~2.3 µs (in process, request counting included).
         """
-        if type(item) is not dict or not 4 <= len(item) <= 5:
+        if type(item) is not dict or not 4 <= len(item) <= 6:
             return None
         request_id, model_id, name = item.get("id"), item.get("model"), item.get("track")
         if (item.get("op") != "solve" or type(model_id) is not str
                 or type(request_id) is not int and (type(request_id) is not str or len(request_id) > MAX_ID_CHARACTERS)):
             return None
-        if len(item) == 4:
+        extra, fields = len(item) - 4, None  # keys besides id, op, model and target
+        if "fields" in item:
+            fields = self._fields_seen.get(_key(item["fields"]))
+            if fields is None:
+                return None
+            extra -= 1
+        if extra == 0:
             if name is not None:
                 return None
             operation, work = SOLVE, 1
-        else:  # the fifth key must be the track
+        elif extra == 1:  # it must be the track
             if type(name) is not str:
                 return None
             operation, work = self.tracks.next_frame(model_id, name), TRACKED_WORK
@@ -256,6 +283,8 @@ class Session:
                 if not valid_track_name(name):
                     return None
                 operation = self.tracks.frame(name, False)
+        else:
+            return None
         entry = self.registry.get(model_id)
         if entry is None:
             return None
@@ -263,7 +292,16 @@ class Session:
         if req is None:
             return None
         metrics.ws_request("solve", model_id)
-        return Job(request_id, operation, entry, req, max(compute.work_of(req), work))
+        return Job(request_id, operation, entry, req, max(compute.work_of(req), work), fields=fields)
+
+    def _fields(self, value) -> tuple[str, ...]:
+        """The answer fields a request asks for, checked; remembered for the connection's next
+        plain frames (a few kinds at most: a rig asks for the same ones every frame)."""
+        fields = answer_fields(value)
+        key = _key(value)
+        if key is not None and len(self._fields_seen) < MAX_FIELDS_SEEN:
+            self._fields_seen[key] = fields
+        return fields
 
     # --- answering -------------------------------------------------------------------------------
 
@@ -306,6 +344,48 @@ def error_answer(request_id, err: ApiError) -> bytes:
     """The encoded answer of a message (or a request) that got ``err``."""
     metrics.ws_error(err.code)
     return codec.dumps({"id": request_id, "error": err.detail()})
+
+
+# --- answer fields ---------------------------------------------------------------------------------
+
+_FIELD_LIST = TypeAdapter(Annotated[list[SolutionField], Field(min_length=1)])
+
+
+def answer_fields(value) -> tuple[str, ...]:
+    """``fields`` checked as a batch's are (Solution field names, at least one), each once, in
+    the order asked; 422 naming the entry that is not one."""
+    try:
+        names = _FIELD_LIST.validate_python(value)
+    except ValidationError as err:
+        raise from_validation(err, ("fields",)) from None
+    return tuple(dict.fromkeys(names))
+
+
+def only(result: dict, fields: tuple[str, ...]) -> dict:
+    """An answer holding only ``fields`` of each Solution in it (plus ``warnings`` where there
+    are some): a Solution itself, or each of a candidates answer."""
+    found = result.get("candidates")
+    if type(found) is list:
+        return {"candidates": [_only(solution, fields) for solution in found]}
+    return _only(result, fields)
+
+
+def _only(solution: dict, fields: tuple[str, ...]) -> dict:
+    kept = {name: solution[name] for name in fields}
+    warnings = solution.get("warnings")
+    if warnings:
+        kept["warnings"] = warnings
+    return kept
+
+
+def _key(value) -> tuple | None:
+    """``fields`` as a dictionary key, or None when it is not a short list of strings."""
+    if type(value) is not list or not 0 < len(value) <= 2 * len(SolutionField.__args__):
+        return None
+    for name in value:
+        if type(name) is not str:
+            return None
+    return tuple(value)
 
 
 def _no_track(op: str, fields: dict) -> None:

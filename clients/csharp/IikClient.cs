@@ -105,36 +105,44 @@ namespace Iik
         public string[] Warnings = new string[0];
         public Dictionary<string, object> Raw;
 
+        /// <summary>A Solution from its JSON object. A compact stream answer (asked with fields) holds only
+        /// some fields: the others keep their defaults (null arrays, zeros, false).</summary>
         public static Solution FromJson(object value)
         {
             var d = value as Dictionary<string, object>;
             if (d == null) throw new IikJsonException("a Solution must be a JSON object");
             var s = new Solution { Raw = d };
-            s.Dofs = Numbers(d["dofs"]);
-            var joints = (List<object>)d["joints"];
-            s.Joints = new JointAnswer[joints.Count];
-            for (int i = 0; i < joints.Count; i++)
-            {
-                var j = (Dictionary<string, object>)joints[i];
-                var channels = (List<object>)j["channels"];
-                s.Joints[i] = new JointAnswer
-                {
-                    Name = (string)j["name"],
-                    Channels = channels.ConvertAll(c => (string)c).ToArray(),
-                    RotationDeg = Numbers(j["rotation_deg"]),
-                    Rotation = ToQuat(j["quaternion_wxyz"]),
-                };
-            }
-            var positions = (List<object>)d["positions"];
-            s.Positions = new Vec3[positions.Count];
-            for (int i = 0; i < positions.Count; i++) s.Positions[i] = ToVec3(positions[i]);
-            s.EndEffector = ToVec3(d["end_effector"]);
-            s.Error = (double)d["error"];
-            s.Reachable = (bool)d["reachable"];
-            s.Neuron = d["neuron"] == null ? (int?)null : (int)(double)d["neuron"];
-            s.Refined = (bool)d["refined"];
-            s.Iterations = (int)(double)d["iterations"];
             object v;
+            if (d.TryGetValue("dofs", out v)) s.Dofs = Numbers(v);
+            if (d.TryGetValue("joints", out v))
+            {
+                var joints = (List<object>)v;
+                s.Joints = new JointAnswer[joints.Count];
+                for (int i = 0; i < joints.Count; i++)
+                {
+                    var j = (Dictionary<string, object>)joints[i];
+                    var channels = (List<object>)j["channels"];
+                    s.Joints[i] = new JointAnswer
+                    {
+                        Name = (string)j["name"],
+                        Channels = channels.ConvertAll(c => (string)c).ToArray(),
+                        RotationDeg = Numbers(j["rotation_deg"]),
+                        Rotation = ToQuat(j["quaternion_wxyz"]),
+                    };
+                }
+            }
+            if (d.TryGetValue("positions", out v))
+            {
+                var positions = (List<object>)v;
+                s.Positions = new Vec3[positions.Count];
+                for (int i = 0; i < positions.Count; i++) s.Positions[i] = ToVec3(positions[i]);
+            }
+            if (d.TryGetValue("end_effector", out v)) s.EndEffector = ToVec3(v);
+            if (d.TryGetValue("error", out v)) s.Error = (double)v;
+            if (d.TryGetValue("reachable", out v)) s.Reachable = (bool)v;
+            if (d.TryGetValue("neuron", out v)) s.Neuron = v == null ? (int?)null : (int)(double)v;
+            if (d.TryGetValue("refined", out v)) s.Refined = (bool)v;
+            if (d.TryGetValue("iterations", out v)) s.Iterations = (int)(double)v;
             if (d.TryGetValue("end_effector_orientation_wxyz", out v) && v != null) s.EndEffectorOrientation = ToQuat(v);
             if (d.TryGetValue("orientation_error_deg", out v) && v != null) s.OrientationErrorDeg = (double)v;
             if (d.TryGetValue("tracked", out v) && v is bool) s.Tracked = (bool)v;

@@ -33,6 +33,9 @@ namespace Iik
         public double[] Dofs;            // refine
         public int? MaxCandidates;       // candidates
         public double? MaxDistance;      // candidates
+        /// <summary>Only these Solution fields in the answer (e.g. { "dofs" }: about 200 bytes a leg instead of 1.5 kB); null: all.
+        /// The fields not asked stay at their defaults in the <see cref="Solution"/>.</summary>
+        public string[] Fields;
 
         internal Dictionary<string, object> ToJson(long id)
         {
@@ -47,6 +50,11 @@ namespace Iik
             if (Dofs != null) body["dofs"] = Dofs;
             if (MaxCandidates.HasValue) body["max_candidates"] = (double)MaxCandidates.Value;
             if (MaxDistance.HasValue) body["max_distance"] = MaxDistance.Value;
+            if (Fields != null)
+            {
+                if (Fields.Length == 0) throw new ArgumentException("fields must name at least one Solution field (null: all)");
+                body["fields"] = Fields;
+            }
             return body;
         }
     }
@@ -177,9 +185,11 @@ namespace Iik
         /// <summary>A named track of one model on this stream (a foot, a hand).</summary>
         public IikTrack Track(string model, string name) { return new IikTrack(this, model, name); }
 
-        public async Task<Solution> SolveAsync(string model, Vec3 target, SolveOptions options = null, string track = null, bool reset = false)
+        /// <param name="fields">only these Solution fields in the answer (see <see cref="StreamRequest.Fields"/>); null: all</param>
+        public async Task<Solution> SolveAsync(string model, Vec3 target, SolveOptions options = null, string track = null, bool reset = false,
+                                               string[] fields = null)
         {
-            var result = await RequestAsync(new StreamRequest { Model = model, Target = target, Options = options, Track = track, Reset = reset }).ConfigureAwait(false);
+            var result = await RequestAsync(new StreamRequest { Model = model, Target = target, Options = options, Track = track, Reset = reset, Fields = fields }).ConfigureAwait(false);
             return Solution.FromJson(result);
         }
 
@@ -516,6 +526,9 @@ namespace Iik
     {
         readonly IikStream stream;
         public readonly string Model, Name;
+        /// <summary>Only these Solution fields in each frame's answer, e.g. { "dofs" } (see <see cref="StreamRequest.Fields"/>);
+        /// null (the default): all. The track moves on from its full answers either way.</summary>
+        public string[] Fields;
         bool resetNext;
 
         internal IikTrack(IikStream stream, string model, string name)
@@ -540,7 +553,7 @@ namespace Iik
         {
             bool reset = resetNext;
             resetNext = false;
-            return stream.SolveAsync(Model, target, options, Name, reset);
+            return stream.SolveAsync(Model, target, options, Name, reset, Fields);
         }
 
         /// <summary>This frame as a request of an array message (<see cref="IikStream.ManyAsync"/>).</summary>
@@ -548,7 +561,7 @@ namespace Iik
         {
             bool reset = resetNext;
             resetNext = false;
-            return new StreamRequest { Model = Model, Target = target, Options = options, Track = Name, Reset = reset };
+            return new StreamRequest { Model = Model, Target = target, Options = options, Track = Name, Reset = reset, Fields = Fields };
         }
     }
 }

@@ -105,6 +105,28 @@ def check_tracks(lines, plan, http) -> None:
     same(_without_tracked(reset["answer"]), _without_tracked(first), "track after reset")
 
 
+def check_fields(lines, plan, http) -> None:
+    """With fields: a track's compact answers are its full answers' dofs (the same path, so the
+    same postures, float for float); an array's answers hold the three fields asked, in order, as
+    the server answers them in full; an unknown field is the server's invalid_request."""
+    base = f"/v1/models/{plan['model']}"
+    full = [d["answer"] for d in sorted(lines["ws_track"], key=lambda d: d["i"])]
+    compact = sorted(lines["ws_track_fields"], key=lambda d: d["i"])
+    assert len(compact) == len(full) == len(plan["track_path"])
+    for line, whole in zip(compact, full):
+        same(line["answer"], {"dofs": whole["dofs"]}, f"compact track frame {line['i']}")
+        if "typed_dofs" in line:  # the client's own typed field (C#)
+            same(line["typed_dofs"], whole["dofs"], f"typed dofs {line['i']}")
+    [many] = lines["ws_many_fields"]
+    for got, target in zip(many["answers"], plan["targets"]):
+        expected = post(http, base + "/solve", {"target": target, "refine": True})
+        kept = ["dofs", "error", "reachable"] + (["warnings"] if "warnings" in expected else [])  # as asked, then warnings
+        assert list(got) == kept, got
+        same(got, {k: expected[k] for k in kept}, f"array with fields {target}")
+    error = next(e for e in lines["error"] if e["what"] == "ws_unknown_field")
+    assert error["code"] == "invalid_request" and "fields[1]" in error["message"], error
+
+
 def _without_tracked(answer: dict) -> dict:
     return {k: v for k, v in answer.items() if k != "tracked"}
 

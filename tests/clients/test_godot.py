@@ -41,6 +41,10 @@ def test_tracks_answer_from_the_previous_frame(lines, plan, http):
     checks.check_tracks(lines, plan, http)
 
 
+def test_compact_stream_answers(lines, plan, http):
+    checks.check_fields(lines, plan, http)
+
+
 def test_orientation_target(lines, plan, http):
     checks.check_orientation(lines, plan, http)
 

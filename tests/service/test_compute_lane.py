@@ -313,38 +313,52 @@ def test_a_body_over_a_small_body_limit_is_left_to_the_route(registry):
     assert inner.bodies == [raw]
 
 
-def test_during_the_warm_up_only_a_bare_target_is_answered_before_the_gate(registry):
-    """While the warm-up runs, the lane answers only ``{"target": [x, y, z]}``; every other body
-    goes to the application, whose warm-up gate holds it until the warm-up is over."""
-    from service.registry import ModelRegistry, Warming
+def test_during_the_warm_up_the_lane_answers_only_what_is_compiled(registry):
+    """While the warm-up runs, the lane answers a request only when every entry point it needs is
+    compiled; every other body goes to the application, whose warm-up gate holds it until those
+    entry points are ready (and only those)."""
+    from service.bodies import validate
+    from service.registry import ModelRegistry
     from service.settings import default_models_dir
+    from service.warmup import BACKGROUND, Warming, needs
 
     warming = ModelRegistry(default_models_dir(), entries=registry.entries)
-    warming.warming = Warming(("refine",))
-    warming.warming.started = True  # nothing warms it in the background: the test ends it
+    warming.warming = Warming(BACKGROUND)
+    warming.warming.started = True  # nothing warms it in the background: the test does
     inner = wire.Recorder()
     lane = _lane(inner, warming)
     # A deadline past the warm-up's estimate, so that the gate holds the request rather than refusing it.
-    app = _application(warming, request_timeout=120.0)
+    app = _application(warming, request_timeout=600.0)
+
+    async def left_to_the_application(route, body) -> bool:
+        before = len(inner.bodies)
+        await _post(lane, route, _encoded(body))
+        return len(inner.bodies) > before
 
     async def run():
-        plain = await _post(lane, "solve", _encoded({"target": TARGET}))
-        assert plain[0] == 200 and inner.bodies == []
+        assert not await left_to_the_application("solve", {"target": TARGET})
         for route, body in ENGINE_BODIES:
-            await _post(lane, route, _encoded(body))
-            assert inner.bodies[-1] == _encoded(body), body
-        # Through the whole application: the bare target is answered, a refined one waits.
+            waits = bool(needs(validate(SCHEMAS[route], body)))
+            assert await left_to_the_application(route, body) == waits, body
+        # Through the whole application: the bare target is answered, a refined one waits for
+        # refine alone, a hinted one for hints.
         assert (await _post(app, "solve", _encoded({"target": TARGET})))[0] == 200
-        held = asyncio.ensure_future(_post(app, "solve", _encoded({"target": TARGET, "refine": True})))
+        refined = asyncio.ensure_future(_post(app, "solve", _encoded({"target": TARGET, "refine": True})))
+        hinted = asyncio.ensure_future(_post(app, "solve", _encoded({"target": TARGET, "refine": True, "hint": HINT})))
         await asyncio.sleep(0.5)
-        assert not held.done()
-        warming.warming.finish()
-        status, _, body = await asyncio.wait_for(held, 30)
+        assert not refined.done() and not hinted.done()
+        warming.warming.step_done("refine", 1.0)
+        status, _, body = await asyncio.wait_for(refined, 30)
         assert status == 200 and json.loads(body)["refined"] is True
-        # Once the warm-up is over the lane takes it.
-        before = len(inner.bodies)
-        assert (await _post(lane, "solve", _encoded({"target": TARGET, "refine": True})))[0] == 200
-        assert len(inner.bodies) == before
+        await asyncio.sleep(0.2)
+        assert not hinted.done()
+        # Now the lane takes a refined solve, not yet a hinted one.
+        assert not await left_to_the_application("solve", {"target": TARGET, "refine": True})
+        assert await left_to_the_application("solve", {"target": TARGET, "refine": True, "hint": HINT})
+        warming.warming.finish()
+        status, _, body = await asyncio.wait_for(hinted, 30)
+        assert status == 200 and json.loads(body)["refined"] is True
+        assert not await left_to_the_application("solve", {"target": TARGET, "refine": True, "hint": HINT})
 
     asyncio.run(run())
 

@@ -27,7 +27,9 @@ from websockets.sync.client import connect
 from iik_core.bvh import read_bvh
 
 LEG = "cmu/right_leg"
-STEPS = ["refine", "6-DOF", "tracking", "candidates"]  # service/registry.py's WARM_UP_STEPS, in order
+from service.warmup import BACKGROUND
+
+STEPS = list(BACKGROUND)  # the entry points compiled in the background, in their order
 BOUND = 300.0  # seconds any wait here may take at most (a cold compile on a busy machine)
 
 
@@ -152,6 +154,15 @@ def test_requests_sent_during_the_warm_up_wait_and_get_the_warm_answers(test_mod
     warming = during.json()["warming"]
     assert warming and warming == [step for step in STEPS if step in warming], during.json()
 
+    # A refined solve waits only for refine's kernels: it is answered while the other entry
+    # points still compile, and /readyz no longer lists refine.
+    first = httpx.post(f"{server.url}/v1/models/{LEG}/solve", json={"target": path[0].tolist(), "refine": True},
+                       timeout=BOUND)
+    log_then, after_first = server.log(), readyz(server).json()
+    assert first.status_code == 200 and first.json()["refined"], first.text
+    assert "warm-up: refine ready in" in log_then and "warm-up done" not in log_then, log_then
+    assert "refine" not in after_first.get("warming", []) and after_first.get("warming"), after_first
+
     heavy, early = {}, {}
 
     def send_heavy() -> None:
@@ -173,7 +184,7 @@ def test_requests_sent_during_the_warm_up_wait_and_get_the_warm_answers(test_mod
     assert stream_all(server, tracked_messages(path)) == heavy["stream"]
     assert all("result" in answer for answer in heavy["stream"]) and heavy["stream"][-1]["result"]["tracked"]
     log = server.log()
-    assert "plain solves warm, warming refine, 6-DOF, tracking, candidates" in log
+    assert f"plain solves warm, warming {', '.join(STEPS)}" in log
     assert "warm-up done: every entry point of 3 model(s) ready in" in log
     assert "Traceback" not in log
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 
 import httpx
 import pytest
@@ -45,6 +46,10 @@ def still_warming(server) -> bool:
     return "warming" in httpx.get(f"{server.url}/readyz", timeout=30).json()
 
 
+def warming_now(server) -> list[str]:
+    return httpx.get(f"{server.url}/readyz", timeout=30).json().get("warming", [])
+
+
 def post(server, route: str, content: bytes) -> httpx.Response:
     return httpx.post(f"{server.url}/v1/models/{LEG}/{route}", content=content,
                       headers={"Content-Type": "application/json"}, timeout=120)
@@ -74,21 +79,26 @@ def test_a_large_bad_body_is_answered_during_the_warm_up(cold, content, code):
     assert still_warming(cold)
 
 
-@pytest.mark.parametrize("route, body", [
-    ("solve/batch", {"targets": targets(5000), "refine": True}),
-    ("solve", {"target": [1.5, -14.0, 2.0], "refine": True}),
-    ("candidates", {"target": [1.5, -14.0, 2.0]}),
+@pytest.mark.parametrize("route, body, waits_for", [
+    ("solve/batch", {"targets": targets(5000), "refine": True}, "refine"),
+    ("solve", {"target": [1.5, -14.0, 2.0], "refine": True}, "refine"),
+    ("solve", {"target": [1.5, -14.0, 2.0], "previous": [0.0] * 9}, "refine, tracking"),
+    ("solve", {"target": [1.5, -14.0, 2.0], "hint": [0.0, -5.0, 8.0]}, "hints"),
+    ("candidates", {"target": [1.5, -14.0, 2.0]}, "candidates"),
 ])
-def test_a_request_needing_the_warm_up_past_its_deadline_gets_503_warming(cold, route, body):
+def test_a_request_needing_the_warm_up_past_its_deadline_gets_503_warming(cold, route, body, waits_for):
     response = post(cold, route, json.dumps(body).encode())
-    if response.status_code == 200:  # the warm-up ended within the deadline: the warm answer
-        assert not still_warming(cold)
+    if response.status_code == 200:  # the entry points it needs were ready within the deadline
+        assert not set(waits_for.split(", ")) & set(warming_now(cold))
         return
     assert response.status_code == 503, response.text
     error = response.json()["error"]
     assert error["code"] == "warming" and "/readyz" in error["message"]
     assert int(response.headers["retry-after"]) >= 1
     assert f"about {response.headers['retry-after']} s" in error["message"]
+    # Only what this request waits for is named (what of it was still compiling then).
+    named = re.search(r"needs \(([^)]*)\)", error["message"])[1].split(", ")
+    assert named and set(named) <= set(waits_for.split(", ")), error["message"]
 
 
 def test_a_tracked_frame_during_the_warm_up_gets_an_answer_and_the_stream_stays(cold):

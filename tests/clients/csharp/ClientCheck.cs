@@ -116,6 +116,22 @@ static class ClientCheck
             track.Reset();
             var fresh = await track.SolveAsync(path[0]);
             Emit("ws_track_reset", new Dictionary<string, object> { { "answer", fresh.Raw } });
+
+            // Compact answers: the same path on a new track with only the dofs, an array message
+            // with three fields, and a field the server does not know.
+            var compact = stream.Track(model, "check-compact");
+            compact.Fields = new[] { "dofs" };
+            for (int i = 0; i < path.Count; i++)
+            {
+                var s = await compact.SolveAsync(path[i]);
+                Emit("ws_track_fields", new Dictionary<string, object> { { "i", (double)i }, { "answer", s.Raw }, { "typed_dofs", s.Dofs } });
+            }
+            var few = new List<StreamRequest>();
+            foreach (var t in targets) few.Add(new StreamRequest { Model = model, Target = t, Options = new SolveOptions { Refine = true },
+                                                                   Fields = new[] { "dofs", "error", "reachable" } });
+            Emit("ws_many_fields", new Dictionary<string, object> { { "answers", new List<object>(await stream.ManyAsync(few)) } });
+            try { await stream.SolveAsync(model, targets[0], fields: new[] { "dofs", "pose" }); }
+            catch (IikException err) { Emit("error", new Dictionary<string, object> { { "what", "ws_unknown_field" }, { "code", err.Code }, { "message", err.Message } }); }
         }
 
         await PoseCheck(url, model);

@@ -112,6 +112,22 @@ func run() -> void:
 	track.reset()
 	var fresh = yield(answer_of(stream, track.solve(path[0])), "completed")
 	emit("ws_track_reset", {"answer": fresh})
+	# Compact answers: the same path on a new track with only the dofs, an array message with
+	# three fields, and a field the server does not know.
+	var compact = stream.track(model, "check-compact")
+	compact.answer_fields = ["dofs"]
+	for i in range(path.size()):
+		var s = yield(answer_of(stream, compact.solve(path[i])), "completed")
+		emit("ws_track_fields", {"i": i, "answer": s})
+	var few = []
+	for t in targets:
+		few.append({"op": "solve", "model": model, "target": t, "refine": true, "fields": ["dofs", "error", "reachable"]})
+	var few_answers = []
+	for id in stream.send_many(few):
+		few_answers.append(yield(answer_of(stream, id), "completed"))
+	emit("ws_many_fields", {"answers": few_answers})
+	var ws_field = yield(wait(stream, stream.solve(model, targets[0], {"fields": ["dofs", "pose"]})), "completed")
+	emit("error", {"what": "ws_unknown_field", "code": ws_field[2]["code"], "message": ws_field[2]["message"]})
 	stream.close()
 
 	for k in range(plan["conversions"].size()):

@@ -10,6 +10,7 @@ extends Node
 #   stream.api_key = "..."                             # optional: Authorization: Bearer <key>
 #   stream.open("http://127.0.0.1:8000")              # signal opened() when ready
 #   var foot = stream.track("cmu/left_leg", "left_foot")
+#   foot.answer_fields = ["dofs"]                      # optional: compact answers, the dofs only
 #   foot.solve(space.to_limb(target))                  # every frame; returns the request id
 #
 # A lost connection (the server restarted, closing with 1012, or it went away) is reconnected
@@ -120,7 +121,8 @@ func poll() -> void:
 		_lost("no answer for %s s" % answer_timeout)
 
 
-# fields: the HTTP body's fields ("refine", "orientation", "hint", "limb_length", ...).
+# fields: the HTTP body's fields ("refine", "orientation", "hint", "limb_length", ...), and
+# "fields": ["dofs", ...] for an answer holding only those Solution fields (a track's answer_fields).
 func solve(model: String, target, fields: Dictionary = {}, track_name: String = "", reset: bool = false) -> int:
 	var request = fields.duplicate()
 	request["op"] = "solve"

@@ -4,6 +4,9 @@ extends Reference
 var stream
 var model: String
 var name: String
+# Only these Solution fields in each frame's answer, e.g. ["dofs"] (about 200 bytes a leg
+# instead of 1.5 kB); empty (the default): all. The track moves on from its full answers either way.
+var answer_fields := []
 var _reset_next := false
 
 
@@ -22,12 +25,12 @@ func reset() -> void:
 func solve(target, fields: Dictionary = {}) -> int:
 	var reset = _reset_next
 	_reset_next = false
-	return stream.solve(model, target, fields, name, reset)
+	return stream.solve(model, target, _with_answer_fields(fields), name, reset)
 
 
 # This frame as one request of stream.send_many() (all limbs of a frame in one message).
 func request(target, fields: Dictionary = {}) -> Dictionary:
-	var out = fields.duplicate()
+	var out = _with_answer_fields(fields)
 	out["op"] = "solve"
 	out["model"] = model
 	out["target"] = target
@@ -35,4 +38,11 @@ func request(target, fields: Dictionary = {}) -> Dictionary:
 	if _reset_next:
 		out["reset"] = true
 		_reset_next = false
+	return out
+
+
+func _with_answer_fields(fields: Dictionary) -> Dictionary:
+	var out = fields.duplicate()
+	if not answer_fields.empty() and not out.has("fields"):
+		out["fields"] = answer_fields.duplicate()
 	return out
