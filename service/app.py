@@ -20,7 +20,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
 
-from . import __version__, connections, edge, metrics, openapi, process, work
+from . import __version__, connections, edge, heavy, metrics, openapi, process, work
 from .errors import ApiError, field_path
 from .keys import KeyFileError, Keys
 from .lane import with_lane
@@ -37,8 +37,10 @@ The WebSocket `/v1/stream` takes `{"id", "op": "solve"|"candidates"|"refine", "m
 or arrays of them."""
 
 
-def create_app(settings: Settings, registry: ModelRegistry | None = None) -> FastAPI:
-    """The service for ``settings``; loads the models unless a ``registry`` is given."""
+def create_app(settings: Settings, registry: ModelRegistry | None = None, serving: bool = False) -> FastAPI:
+    """The service for ``settings``; loads the models unless a ``registry`` is given. ``serving``
+    (a server process, not an application in a test): heavy requests go to heavy-work processes
+    (service/heavy.py), forked here before any thread starts."""
     if registry is None:
         registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
     # FastAPI's own /docs and /redoc load their scripts from a CDN: ours are served offline.
@@ -61,6 +63,7 @@ def create_app(settings: Settings, registry: ModelRegistry | None = None) -> Fas
             allow_headers=["*"], expose_headers=["Server-Timing"],
         )
     _tune_garbage_collector()
+    app.state.heavy = heavy.install(app, registry, settings) if serving else None
     if registry.warm_up_in_background():
         process.skip_finalization_while(lambda: not registry.warming.done)
     return app
@@ -106,7 +109,7 @@ def app_from_env():
     except KeyFileError as err:  # the parent read the same file moments ago: changed or removed since
         log.error("%s", err)
         raise SystemExit(3) from None
-    app = create_app(settings, ModelRegistry.load(settings.models_dir, settings.max_model_bytes))
+    app = create_app(settings, ModelRegistry.load(settings.models_dir, settings.max_model_bytes), serving=True)
     return edge.wrap(with_lane(app), keys)
 
 

@@ -73,7 +73,7 @@ def serve(args: argparse.Namespace) -> int:
 
         registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
         _log_listening(settings, keys)
-        return _run_single(settings, edge.wrap(with_lane(create_app(settings, registry)), keys), sock)
+        return _run_single(settings, edge.wrap(with_lane(create_app(settings, registry, serving=True)), keys), sock)
     _log_listening(settings, keys)
     _check_model_files(settings.models_dir)
     # The workers are new interpreters: they rebuild these settings from the environment.

@@ -26,12 +26,13 @@ import numpy as np
 from iik_core.serialize import batch_to_dicts, solution_to_dict
 from iik_core.solver import DEFAULT_MAX_ITERATIONS
 
-from . import codec, columns
-from .bodies import PlainSolve
+from . import codec, columns, metrics
+from .bodies import PlainSolve, check_batch_size, decode, validate
 from .errors import ApiError
+from .heavy import NoWorker
 from .registry import FAR_FACTOR, ModelEntry
 from .schemas import MAX_MAGNITUDE, BatchRequest, CandidatesRequest, RefineRequest, SolveRequest
-from .work import Ticket, offload
+from .work import ClientGone, Ticket, disconnected, offload, too_much_work
 
 # Rough cost units (one unrefined solve or one refinement iteration ≈ 1–5 µs each). Above
 # this, the work goes to a thread. A default single refine (≤ 100 iterations) stays inline.
@@ -410,13 +411,24 @@ def encoded_timed(operation: Callable, entry: ModelEntry, req, *extra) -> tuple[
 
 
 async def run(operation: Callable, call, *extra) -> tuple[bytes, float]:
-    """Answer a compute route's ``call`` inline or, when heavy, on the heavy-work threads
-    (stopped at its deadline or when its client disconnects); returns (the encoded answer,
-    compute seconds). ``extra`` goes to a batch after its ticket (its form)."""
-    if call.work <= INLINE_WORK:
+    """Answer a compute route's ``call`` inline or, when heavy, in a heavy-work process (see
+    :mod:`.heavy`) or on the heavy-work threads (stopped at its deadline or when its client
+    disconnects); returns (the encoded answer, compute seconds). ``extra`` goes to a batch after
+    its ticket (its form). A ``call`` without a request object (``req`` None) has a body the
+    route left unread for a heavy-work process."""
+    if call.req is not None and call.work <= INLINE_WORK:
         return encoded_timed(operation, call.entry, call.req, *((None, *extra) if extra else ()))
     request = call.request
     settings = request.app.state.settings
+    heavy = request.app.state.heavy
+    if heavy is not None and heavy.serves(call.entry):
+        answered = await _in_a_process(heavy, operation, call, extra[0] if extra else "json", settings)
+        if answered is not None:
+            return answered
+    if call.req is None:  # no worker took it after all (one died, or its model changed): read it here
+        call.req = await offload(request.app.state.pool, lambda _: _parsed(operation, call.raw, settings),
+                                 Ticket(settings.request_timeout))
+        call.work = work_of(call.req)
     entry, req = call.entry, call.req
     chunked = operation is solve_batch
 
@@ -427,6 +439,42 @@ async def run(operation: Callable, call, *extra) -> tuple[bytes, float]:
         return encoded_timed(operation, entry, req)
 
     return await offload(request.app.state.pool, job, Ticket(settings.request_timeout), request.receive)
+
+
+_ROUTE_OF = {solve: "solve", solve_batch: "solve/batch", candidates: "candidates", refine: "refine"}
+_SCHEMA_OF = {solve: SolveRequest, solve_batch: BatchRequest, candidates: CandidatesRequest, refine: RefineRequest}
+
+
+async def _in_a_process(heavy, operation: Callable, call, form: str, settings) -> tuple[bytes, float] | None:
+    """The route's answer computed in a heavy-work process: its bytes and compute seconds, or
+    its error raised here as the route would raise it; None when no worker took the job (it is
+    then the threads')."""
+    head = {"route": _ROUTE_OF[operation], "model": call.entry.id, "form": form}
+    deadline = time.monotonic() + settings.request_timeout
+    try:
+        reply, body = await heavy.run(head, call.raw, deadline, disconnected(call.request.receive))
+    except NoWorker:
+        return None
+    except ClientGone:
+        metrics.refused("client_gone")
+        raise
+    if reply.get("gone"):
+        raise ClientGone()
+    if reply["status"] != 200:
+        code, message, fields, headers = reply["error"]
+        raise ApiError(reply["status"], code, message, fields, headers)
+    return body, reply["seconds"]
+
+
+def _parsed(operation: Callable, raw: bytes, settings):
+    data = decode(raw)
+    if operation is solve_batch:
+        check_batch_size(data, settings.batch_limit)
+    req = validate(_SCHEMA_OF[operation], data)
+    work = work_of(req)
+    if work > settings.work_budget:
+        raise too_much_work(work, settings.work_budget)
+    return req
 
 
 def _stack(targets: list[list[float]]) -> np.ndarray:

@@ -57,14 +57,15 @@ class Call(Generic[Body]):
     A plain slotted class rather than a dataclass: one is built per request on the hot path.
     """
 
-    __slots__ = ("entry", "req", "work", "request")
+    __slots__ = ("entry", "req", "work", "request", "raw")
 
-    def __init__(self, entry: ModelEntry, req: Body, work: int, request: Request) -> None:
-        self.entry, self.req, self.work, self.request = entry, req, work, request
+    def __init__(self, entry: ModelEntry, req: Body | None, work: int, request: Request, raw: bytes = b"") -> None:
+        self.entry, self.req, self.work, self.request, self.raw = entry, req, work, request, raw
 
 
-# Bodies larger than this are parsed and validated on a heavy-work thread: a megabyte of JSON,
-# or 200,000 keys, would otherwise hold every other connection up while it is read.
+# Bodies larger than this are read, validated and answered in a heavy-work process
+# (service/heavy.py), or parsed and validated on a heavy-work thread where there is none: a
+# megabyte of JSON, or 200,000 keys, would otherwise hold every other connection up while it is read.
 OFFLOAD_BYTES = 64 * 1024
 
 
@@ -90,6 +91,9 @@ def compute_call(schema: type[BaseModel]):
         if len(raw) <= OFFLOAD_BYTES:
             req = parse(raw, settings)
         else:
+            heavy = request.app.state.heavy
+            if heavy is not None and heavy.serves(entry):  # read, validated and answered there
+                return Call(entry, None, 0, request, raw)
             req = await offload(request.app.state.pool, lambda _: parse(raw, settings), Ticket(settings.request_timeout))
         if type(req) is PlainSolve:  # the frame-rate case: one unit of work
             return Call(entry, req, 1, request)
@@ -99,7 +103,7 @@ def compute_call(schema: type[BaseModel]):
         warming = request.app.state.registry.warming
         if not warming.done:
             await after_warm_up(warming, needs(req), settings.request_timeout)
-        return Call(entry, req, work, request)
+        return Call(entry, req, work, request, raw)
 
     resolve.__name__ = f"resolve_{schema.__name__}"
     return Depends(resolve)

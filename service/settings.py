@@ -64,6 +64,11 @@ class Settings(BaseModel):
     request_timeout: Seconds = Field(10.0, description="seconds a request's computation may take before it is "
                                                        "stopped (503 deadline_exceeded)")
     compute_threads: Annotated[int, Field(ge=1, le=64)] = Field(2, description="threads per worker for heavy work")
+    # Heavy HTTP requests in processes of their own (see service/heavy.py); 0: on the threads.
+    heavy_workers: Annotated[int, Field(ge=0, le=64)] = Field(
+        1, description="heavy-work processes per server process (0: heavy work on the threads)")
+    heavy_worker_max_mib: Annotated[int, Field(ge=16)] = Field(
+        1024, description="a heavy-work process whose own memory passes this after a request is replaced")
     # Connections (see service/connections.py).
     max_connections: Annotated[int, Field(ge=16)] = Field(
         4096, description="open connections per worker; past it idle ones are closed, then requests get 503")

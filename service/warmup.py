@@ -89,6 +89,7 @@ class Warming:
         self._pending = list(names)  # not yet compiled, the running one included, in run order
         self._running: str | None = None
         self._waiters: list[tuple[frozenset, object]] = []
+        self._extra: dict[str, object] = {}  # steps that compile nothing (see add_step)
         self.done = not names
         self.started = False
         self.seconds: dict[str, float] = {}
@@ -99,6 +100,19 @@ class Warming:
         """The entry points not yet compiled, in the order they will be."""
         with self._lock:
             return list(self._pending)
+
+    def add_step(self, name: str, run) -> None:
+        """One more step for the warm-up thread after the entry points: ``run()``, listed by
+        ``/readyz`` until it returns (the heavy-work processes starting, say). No request waits
+        for it. Only before the warm-up starts."""
+        with self._lock:
+            if not self.done and not self.started:
+                self._extra[name] = run
+                self._pending.append(name)
+
+    def extra_step(self, name: str):
+        """The function of a step added by :meth:`add_step`, or None for an entry point."""
+        return self._extra.get(name)
 
     def ready(self, names) -> bool:
         """Whether every entry point of ``names`` is compiled."""
@@ -118,9 +132,9 @@ class Warming:
         if self.done or not wanted:
             return 0.0
         last = pending.index(wanted[-1])
-        reference_done = sum(BY_NAME[name].reference_seconds for name in done)
+        reference_done = sum(_reference(name) for name in done)
         pace = sum(done.values()) / reference_done if reference_done else 1.0
-        left = pace * sum(BY_NAME[name].reference_seconds for name in pending[: last + 1])
+        left = pace * sum(_reference(name) for name in pending[: last + 1])
         if step_started is not None:
             left -= time.monotonic() - step_started
         return max(left, 1.0)
@@ -192,6 +206,14 @@ class Warming:
         return self.ready(names)
 
 
+def _reference(name: str) -> float:
+    point = BY_NAME.get(name)
+    return point.reference_seconds if point is not None else EXTRA_STEP_SECONDS
+
+
+EXTRA_STEP_SECONDS = 2.0
+
+
 def _split(waiters: list, pending: set) -> tuple[list, list]:
     ready = [w for w in waiters if not w[0] & pending]
     return ready, [w for w in waiters if w[0] & pending]
@@ -256,7 +278,10 @@ def run(registry) -> None:
     try:
         while (name := warming.next_step()) is not None:
             step_started = time.perf_counter()
-            for entry in list(registry.entries.values()):
+            extra = warming.extra_step(name)
+            if extra is not None:
+                _run_extra(name, extra)
+            for entry in list(registry.entries.values()) if extra is None else ():
                 _warm_step(entry, name)
             seconds = time.perf_counter() - step_started
             # Logged first: a request it lets through may be answered before the next line.
@@ -297,6 +322,13 @@ def _warm_step(entry, name: str) -> None:
         log.warning("warm-up: model %s does not answer its %s test target (%s)", entry.id, name, err)
     except Exception:  # a bug: logged with its traceback, the other steps still run
         log.exception("warm-up: model %s failed its %s step", entry.id, name)
+
+
+def _run_extra(name: str, run) -> None:
+    try:
+        run()
+    except Exception:  # a bug: logged, the warm-up still ends
+        log.exception("warm-up: the %s step failed", name)
 
 
 def _still(pending: list[str]) -> str:

@@ -79,7 +79,7 @@ async def offload(pool: ThreadPoolExecutor, fn, ticket: Ticket, receive=None):
     """``fn(ticket)`` on the pool; with ``receive`` (an HTTP request's ASGI channel) the work is
     stopped as soon as the client disconnects. Cancelling the awaiting task stops it too."""
     future = submit(pool, fn, ticket)
-    watch = asyncio.ensure_future(_disconnect(receive)) if receive is not None else None
+    watch = asyncio.ensure_future(disconnected(receive)) if receive is not None else None
     try:
         if watch is None:
             return await future
@@ -110,7 +110,8 @@ def _read_outcome(future: asyncio.Future) -> None:
         future.exception()
 
 
-async def _disconnect(receive) -> None:
+async def disconnected(receive) -> None:
+    """Return when the HTTP client disconnects (``receive``: its request's ASGI channel)."""
     # After the body has been read, the next ASGI message is the disconnect (or nothing).
     while (await receive())["type"] != "http.disconnect":
         pass

@@ -27,6 +27,7 @@ from websockets.sync.client import connect
 from iik_core.bvh import read_bvh
 
 LEG = "cmu/right_leg"
+from service.heavy import STEP as HEAVY_STEP
 from service.warmup import BACKGROUND
 
 STEPS = list(BACKGROUND)  # the entry points compiled in the background, in their order
@@ -152,7 +153,8 @@ def test_requests_sent_during_the_warm_up_wait_and_get_the_warm_answers(test_mod
     during = readyz(server)
     assert during.status_code == 200 and during.json()["status"] == "ready"
     warming = during.json()["warming"]
-    assert warming and warming == [step for step in STEPS if step in warming], during.json()
+    # The entry points in their order, then the heavy-work processes starting.
+    assert warming and warming == [step for step in [*STEPS, HEAVY_STEP] if step in warming], during.json()
 
     # A refined solve waits only for refine's kernels: it is answered while the other entry
     # points still compile, and /readyz no longer lists refine.
