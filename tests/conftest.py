@@ -238,3 +238,54 @@ def pytest_addoption(parser) -> None:
         help="run the service suite against IMAGE started with podman (see the README's section on the service image), "
              "and collect tests/container; e.g. --container localhost/iik:test",
     )
+    parser.addoption(
+        "--tier", choices=TIERS, default="all",
+        help="quick: the core and the service tests that fit a coffee break (the README's test command); "
+             "rest: every other test; all (the default): both",
+    )
+
+
+# --- test tiers --------------------------------------------------------------------------------
+# A test's tier follows from where it lives, so a new test needs no mark: one under tests/ or
+# tests/service/ is quick unless its module is listed below; one in another folder (browser,
+# engine clients, container, fleet: real Chromium, Godot, Mono, HAProxy) is in the rest. The
+# slow service modules are those that start many servers of their own, each warming up
+# (measured with --durations; see docs/testing.md). `--tier quick` then `--tier rest` together
+# run every test once.
+
+TIERS = ("quick", "rest", "all")
+QUICK_FOLDERS = {"", "service"}  # relative to tests/
+SLOW_MODULES = {
+    "service/test_startup.py",      # cold and warm starts, stops during the warm-up: ~5 min
+    "service/test_heavy_work.py",   # servers with and without heavy-work processes, kills: ~7 min
+    "service/test_draining.py",     # SIGTERM and grace periods, one server per case
+    "service/test_abuse_startup.py",
+    "service/test_scale.py",
+}
+TESTS = Path(__file__).resolve().parent
+
+
+def tier_of(path: Path) -> str:
+    """``quick`` or ``rest`` for a test module at ``path``."""
+    try:
+        relative = path.resolve().relative_to(TESTS)
+    except ValueError:
+        return "rest"
+    folder = relative.parent.as_posix()
+    if folder == ".":
+        folder = ""
+    if folder not in QUICK_FOLDERS or relative.as_posix() in SLOW_MODULES:
+        return "rest"
+    return "quick"
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    tier = config.getoption("--tier")
+    if tier == "all":
+        return
+    kept, dropped = [], []
+    for item in items:
+        (kept if tier_of(Path(str(item.path))) == tier else dropped).append(item)
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+        items[:] = kept
