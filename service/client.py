@@ -697,12 +697,13 @@ class Stream:
               max_iterations: int | None = None, previous=None,
               orientation=None, orientation_weight: float | None = None,
               hint=None, hint_weight: float | None = None, limb_length: float | None = None,
-              track: str | None = None, reset: bool = False) -> dict:
-        """One Solution; with ``track`` a frame of that track (see :meth:`track`)."""
+              track: str | None = None, reset: bool = False, fields: Sequence[str] | None = None) -> dict:
+        """One Solution; with ``track`` a frame of that track (see :meth:`track`); with
+        ``fields`` (e.g. ``["dofs", "error", "reachable"]``) only those keys of it are sent back."""
         body = _solve_body(target, refine, tolerance, max_iterations, previous,
                            orientation=orientation, orientation_weight=orientation_weight,
                            hint=hint, hint_weight=hint_weight, limb_length=limb_length)
-        return self.request("solve", model, **body, **_track_fields(track, reset))
+        return self.request("solve", model, **body, **_track_fields(track, reset), fields=_answer_fields(fields))
 
     def candidates(self, model: str, target, *, max_candidates: int | None = None,
                    max_distance: float | None = None, orientation=None, orientation_weight: float | None = None,
@@ -720,18 +721,19 @@ class Stream:
                             hint=hint, hint_weight=hint_weight, limb_length=limb_length)
         return self.request("refine", model, **body)
 
-    def track(self, model: str, name: str) -> "Track":
+    def track(self, model: str, name: str, *, fields: Sequence[str] | None = None) -> "Track":
         """Track ``name`` of ``model`` on this stream: each :meth:`Track.solve` is answered from
-        the track's last answer, so consecutive postures move smoothly."""
+        the track's last answer, so consecutive postures move smoothly. With ``fields`` (e.g.
+        ``["dofs"]``) each frame's answer holds only those keys (about 200 bytes a leg)."""
         _model_path(model)
-        return Track(self, model, _track_name(name))
+        return Track(self, model, _track_name(name), _answer_fields(fields))
 
 
 class Track:
     """One limb followed frame by frame on a :class:`Stream` (the server keeps its last answer)."""
 
-    def __init__(self, stream: "Stream", model: str, name: str) -> None:
-        self.stream, self.model, self.name = stream, model, name
+    def __init__(self, stream: "Stream", model: str, name: str, fields: list[str] | None = None) -> None:
+        self.stream, self.model, self.name, self.fields = stream, model, name, fields
         self._reset = False
 
     def solve(self, target, *, tolerance: float | None = None, max_iterations: int | None = None,
@@ -743,7 +745,7 @@ class Track:
             return self.stream.solve(self.model, target, tolerance=tolerance, max_iterations=max_iterations,
                                      orientation=orientation, orientation_weight=orientation_weight,
                                      hint=hint, hint_weight=hint_weight, limb_length=limb_length,
-                                     track=self.name, reset=reset)
+                                     track=self.name, reset=reset, fields=self.fields)
         except BaseException:
             self._reset = self._reset or reset  # not answered: the reset still applies to the next frame
             raise
@@ -751,6 +753,15 @@ class Track:
     def reset(self) -> None:
         """Start afresh: the next frame is answered as a new track's first frame."""
         self._reset = True
+
+
+def _answer_fields(fields) -> list[str] | None:
+    """``fields`` as the stream takes them (the server checks the names), or None for every key."""
+    if fields is None:
+        return None
+    if isinstance(fields, str) or not all(isinstance(name, str) for name in fields):
+        raise TypeError(f"fields must be a list of key names such as ['dofs', 'error'], not {fields!r}")
+    return list(fields)
 
 
 def _track_fields(track: str | None, reset: bool) -> dict:
@@ -1027,11 +1038,12 @@ class AsyncStream:
                     max_iterations: int | None = None, previous=None,
                     orientation=None, orientation_weight: float | None = None,
                     hint=None, hint_weight: float | None = None, limb_length: float | None = None,
-                    track: str | None = None, reset: bool = False) -> dict:
+                    track: str | None = None, reset: bool = False, fields: Sequence[str] | None = None) -> dict:
         body = _solve_body(target, refine, tolerance, max_iterations, previous,
                            orientation=orientation, orientation_weight=orientation_weight,
                            hint=hint, hint_weight=hint_weight, limb_length=limb_length)
-        return await self.request("solve", model, **body, **_track_fields(track, reset))
+        return await self.request("solve", model, **body, **_track_fields(track, reset),
+                                  fields=_answer_fields(fields))
 
     async def candidates(self, model: str, target, *, max_candidates: int | None = None,
                          max_distance: float | None = None, orientation=None, orientation_weight: float | None = None,
@@ -1049,17 +1061,17 @@ class AsyncStream:
                             hint=hint, hint_weight=hint_weight, limb_length=limb_length)
         return await self.request("refine", model, **body)
 
-    def track(self, model: str, name: str) -> "AsyncTrack":
+    def track(self, model: str, name: str, *, fields: Sequence[str] | None = None) -> "AsyncTrack":
         """As :meth:`Stream.track`; ``await track.solve(target)``."""
         _model_path(model)
-        return AsyncTrack(self, model, _track_name(name))
+        return AsyncTrack(self, model, _track_name(name), _answer_fields(fields))
 
 
 class AsyncTrack:
     """One limb followed frame by frame on an :class:`AsyncStream`."""
 
-    def __init__(self, stream: AsyncStream, model: str, name: str) -> None:
-        self.stream, self.model, self.name = stream, model, name
+    def __init__(self, stream: AsyncStream, model: str, name: str, fields: list[str] | None = None) -> None:
+        self.stream, self.model, self.name, self.fields = stream, model, name, fields
         self._reset = False
 
     async def solve(self, target, *, tolerance: float | None = None, max_iterations: int | None = None,
@@ -1070,7 +1082,7 @@ class AsyncTrack:
             return await self.stream.solve(self.model, target, tolerance=tolerance, max_iterations=max_iterations,
                                            orientation=orientation, orientation_weight=orientation_weight,
                                            hint=hint, hint_weight=hint_weight, limb_length=limb_length,
-                                           track=self.name, reset=reset)
+                                           track=self.name, reset=reset, fields=self.fields)
         except BaseException:
             self._reset = self._reset or reset
             raise

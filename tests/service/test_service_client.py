@@ -110,6 +110,33 @@ def test_async_client_and_stream(server, solvers, assert_same):
     asyncio.run(scenario())
 
 
+def test_stream_answers_hold_only_the_fields_asked_for(client, solvers, assert_same):
+    solver = solvers[LEG]
+    whole = solution_to_dict(solver.limb, solver.solve(TARGET, refine=True))
+    with client.stream() as stream:
+        compact = stream.solve(LEG, TARGET, refine=True, fields=["dofs", "error", "reachable"])
+        assert set(compact) == {"dofs", "error", "reachable"}
+        assert_same(compact, {key: whole[key] for key in ("dofs", "error", "reachable")})
+        track = stream.track(LEG, "right-leg", fields=["dofs"])
+        frames = [track.solve(TARGET), track.solve([1.4, -14.1, 2.1])]
+        assert all(set(frame) == {"dofs"} and len(frame["dofs"]) == solver.limb.dof for frame in frames)
+        with pytest.raises(ServiceError) as raised:
+            stream.solve(LEG, TARGET, fields=["dofs", "no_such_key"])
+        assert "no_such_key" in raised.value.message
+    with pytest.raises(TypeError, match="fields"):
+        with client.stream() as stream:
+            stream.solve(LEG, TARGET, fields="dofs")
+
+    async def scenario():
+        async with AsyncClient(client.base_url) as async_client, async_client.stream() as stream:
+            track = stream.track(LEG, "right-leg", fields=["dofs", "error"])
+            frame = await track.solve(TARGET)
+            assert set(frame) == {"dofs", "error"}
+            assert set(await stream.solve(LEG, TARGET, fields=["reachable"])) == {"reachable"}
+
+    asyncio.run(scenario())
+
+
 # --- staying connected: the policy's own rules (the reconnects themselves: tests/clients/test_reconnect.py) ---
 
 def test_backoff_grows_to_its_cap_with_jitter():
