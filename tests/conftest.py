@@ -255,12 +255,21 @@ def pytest_addoption(parser) -> None:
 
 TIERS = ("quick", "rest", "all")
 QUICK_FOLDERS = {"", "service"}  # relative to tests/
-SLOW_MODULES = {
-    "service/test_startup.py",      # cold and warm starts, stops during the warm-up: ~5 min
-    "service/test_heavy_work.py",   # servers with and without heavy-work processes, kills: ~7 min
-    "service/test_draining.py",     # SIGTERM and grace periods, one server per case
-    "service/test_abuse_startup.py",
-    "service/test_scale.py",
+SLOW_MODULES = {  # seconds: measured with --durations on 2 shared cores (docs/testing.md)
+    "service/test_startup.py",           # cold and warm starts, stops during the warm-up: ~300
+    "service/test_heavy_work.py",        # servers with and without heavy-work processes, kills: ~420
+    "service/test_draining.py",          # SIGTERM and grace periods, one server per case: ~70
+    "service/test_openapi_fuzz.py",      # schemathesis over every route: 189
+    "service/test_abuse_frames.py",      # a server per WebSocket abuse: 137
+    "service/test_api_keys.py",          # servers with key files: 114
+    "service/test_abuse_connections.py", # slow clients, descriptor limits: 92
+    "service/test_abuse_work.py",        # budgets and deadlines on servers of their own: 71
+    "service/test_abuse_headers.py",     # 32 MB headers, servers of their own: 65
+    "service/test_serving_stack.py",     # h11/asyncio fallback, workers: 55
+    "service/test_operations.py",        # workers, kills, shutdown: 53
+    "service/test_service_cli.py",       # iik serve's options, several workers: 53
+    "service/test_abuse_startup.py",     # servers that fail to start
+    "service/test_scale.py",             # many connections
 }
 TESTS = Path(__file__).resolve().parent
 
