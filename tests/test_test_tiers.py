@@ -2,6 +2,7 @@
 together collect every test exactly once, and a module's tier follows from where it lives."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -9,18 +10,22 @@ from pathlib import Path
 PROJECT = Path(__file__).resolve().parents[1]
 
 
-def collected(tier: str) -> list[str]:
+def collected(tier: str) -> tuple[list[str], int]:
+    """The test ids of ``tier`` and the number of tests in the whole suite (from pytest's
+    closing line, ``N/TOTAL tests collected (M deselected)``)."""
     done = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "--tier", tier],
                           cwd=PROJECT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    return [line for line in done.stdout.splitlines() if "::" in line]
+    closing = re.search(r"(\d+)/(\d+) tests collected", done.stdout)
+    assert closing, done.stdout[-500:]
+    return [line for line in done.stdout.splitlines() if "::" in line], int(closing.group(2))
 
 
 def test_the_quick_tier_and_the_rest_are_the_whole_suite_once():
-    quick, rest, everything = collected("quick"), collected("rest"), collected("all")
-    assert quick and rest
+    (quick, total), (rest, total_again) = collected("quick"), collected("rest")
+    assert quick and rest and total == total_again
     assert not set(quick) & set(rest)
-    assert sorted(quick + rest) == sorted(everything)
+    assert len(quick) + len(rest) == total
     quick_modules = {test.split("::")[0] for test in quick}
     rest_modules = {test.split("::")[0] for test in rest}
     # The core and the shared-server service modules are quick; servers of their own and other folders are not.
