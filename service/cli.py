@@ -85,7 +85,7 @@ def serve(args: argparse.Namespace) -> int:
         reload.catch_sighup()  # from here on SIGHUP reloads, it never ends the process
         registry = ModelRegistry.load(settings.models_dir, settings.max_model_bytes)
         _log_listening(settings, keys)
-        app = create_app(settings, registry)
+        app = create_app(settings, registry, serving=True)
         served = edge.wrap(with_lane(app), keys)
         reload.start(app, registry, settings, served)
         return _run_single(settings, served, sock)

@@ -238,3 +238,63 @@ def pytest_addoption(parser) -> None:
         help="run the service suite against IMAGE started with podman (see the README's section on the service image), "
              "and collect tests/container; e.g. --container localhost/iik:test",
     )
+    parser.addoption(
+        "--tier", choices=TIERS, default="all",
+        help="quick: the core and the service tests that fit a coffee break (the README's test command); "
+             "rest: every other test; all (the default): both",
+    )
+
+
+# --- test tiers --------------------------------------------------------------------------------
+# A test's tier follows from where it lives, so a new test needs no mark: one under tests/ or
+# tests/service/ is quick unless its module is listed below; one in another folder (browser,
+# engine clients, container, fleet: real Chromium, Godot, Mono, HAProxy) is in the rest. The
+# slow service modules are those that start many servers of their own, each warming up
+# (measured with --durations; see docs/testing.md). `--tier quick` then `--tier rest` together
+# run every test once.
+
+TIERS = ("quick", "rest", "all")
+QUICK_FOLDERS = {"", "service"}  # relative to tests/
+SLOW_MODULES = {  # seconds: measured with --durations on 2 shared cores (docs/testing.md)
+    "service/test_startup.py",           # cold and warm starts, stops during the warm-up: ~300
+    "service/test_heavy_work.py",        # servers with and without heavy-work processes, kills: ~420
+    "service/test_draining.py",          # SIGTERM and grace periods, one server per case: ~70
+    "service/test_openapi_fuzz.py",      # schemathesis over every route: 189
+    "service/test_abuse_frames.py",      # a server per WebSocket abuse: 137
+    "service/test_api_keys.py",          # servers with key files: 114
+    "service/test_abuse_connections.py", # slow clients, descriptor limits: 92
+    "service/test_abuse_work.py",        # budgets and deadlines on servers of their own: 71
+    "service/test_abuse_headers.py",     # 32 MB headers, servers of their own: 65
+    "service/test_serving_stack.py",     # h11/asyncio fallback, workers: 55
+    "service/test_operations.py",        # workers, kills, shutdown: 53
+    "service/test_service_cli.py",       # iik serve's options, several workers: 53
+    "service/test_abuse_startup.py",     # servers that fail to start
+    "service/test_scale.py",             # many connections
+}
+TESTS = Path(__file__).resolve().parent
+
+
+def tier_of(path: Path) -> str:
+    """``quick`` or ``rest`` for a test module at ``path``."""
+    try:
+        relative = path.resolve().relative_to(TESTS)
+    except ValueError:
+        return "rest"
+    folder = relative.parent.as_posix()
+    if folder == ".":
+        folder = ""
+    if folder not in QUICK_FOLDERS or relative.as_posix() in SLOW_MODULES:
+        return "rest"
+    return "quick"
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    tier = config.getoption("--tier")
+    if tier == "all":
+        return
+    kept, dropped = [], []
+    for item in items:
+        (kept if tier_of(Path(str(item.path))) == tier else dropped).append(item)
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+        items[:] = kept
