@@ -18,9 +18,11 @@ service/lane.py), so nothing is answered before it has looked at the request:
   no connection opens. Slowed and refused-at-once failures are described in service/keys.py.
 - a WebSocket upgrade from a page of another origin than this server's own and those of
   ``IIK_CORS_ORIGINS`` is refused, 403 ``forbidden_origin`` (a browser sends the page's
-  ``Origin``; other clients send none and are not concerned); a POST whose body is not
-  declared JSON to a compute route is refused, 415 ``unsupported_media_type``, before its
-  body is read;
+  ``Origin``; other clients send none and are not concerned); a POST from such a page whose
+  body is not declared JSON (``text/plain``, a form: what a page may send without a CORS
+  preflight) to a compute route is refused, 415 ``unsupported_media_type``, before its body is
+  read. A client that names no ``Origin`` (curl, an engine) is no browser page and may omit the
+  type, as ``curl -d`` does;
 - every HTTP answer gets the security headers of service/headers.py;
 - a graceful shutdown whose grace (``IIK_SHUTDOWN_TIMEOUT``) ends before a request's work does
   cancels that request's task. uvicorn would log the cancellation with a traceback and answer
@@ -101,7 +103,8 @@ class Edge:
                 metrics.refused_connection("forbidden_origin")
                 await _refuse(scope, send, 403, _FORBIDDEN_ORIGIN, [])
                 return
-        elif scope["method"] == "POST" and scope["path"].endswith(_COMPUTE_ROUTES) and not _json_body(scope):
+        elif scope["method"] == "POST" and scope["path"].endswith(_COMPUTE_ROUTES) and not _json_body(scope) \
+                and not self._origin_allowed(scope):
             await _refuse(scope, send, 415, _NOT_JSON, [(b"connection", b"close")])
             return
         keys = self.keys

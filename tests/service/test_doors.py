@@ -119,14 +119,18 @@ def test_the_allowed_origin_and_the_servers_own_pages_open_streams(doors, origin
 
 
 @pytest.mark.parametrize("content_type", ["text/plain", "application/x-www-form-urlencoded", None])
-def test_a_body_not_declared_json_is_refused_before_any_work(doors, content_type):
-    headers = {**bearer(), **({"Content-Type": content_type} if content_type else {})}
+def test_a_page_of_another_site_posting_a_body_not_declared_json_is_refused_before_any_work(doors, content_type):
+    headers = {**bearer(), "Origin": "https://elsewhere.example", **({"Content-Type": content_type} if content_type else {})}
     body = json.dumps({"target": TARGET}).encode()
     response = httpx.post(f"{doors.url}/v1/models/{LEG}/solve", content=body, headers=headers, timeout=WAIT)
     if content_type is None:
         assert "content-type" not in response.request.headers
     assert response.status_code == 415, response.text
     assert response.json()["error"]["code"] == "unsupported_media_type"
+    # No page behind it (curl -d, an engine): no Origin, served whatever the declared type.
+    del headers["Origin"]
+    served = httpx.post(f"{doors.url}/v1/models/{LEG}/solve", content=body, headers=headers, timeout=WAIT)
+    assert served.status_code == 200, served.text
 
 
 def test_a_json_body_with_parameters_is_served(doors):
