@@ -18,8 +18,11 @@ HTTP goes through httpx, the stream through the ``websockets`` package::
             foot.reset()                                          # the next frame starts afresh
 
 Every compute call also takes the 6-DOF keywords (``orientation`` [w, x, y, z], ``hint``
-[x, y, z], their weights) and ``limb_length`` (the caller's limb length: lengths in and out
-are then in the caller's units).
+[x, y, z], their weights), ``limb_length`` (the caller's limb length: lengths in and out
+are then in the caller's units) and ``limits`` (``"soft"``, the server's default: a target the
+limb can reach is met, leaving a joint's learned region as little as it must; ``"strict"``: the
+answer stays inside the regions). Left as ``None`` it is not sent; any other value is a
+``ValueError`` before anything is sent.
 
 Answers are the contract's JSON as plain dicts. A refused request raises :class:`ServiceError`
 with the HTTP status (``None`` on the WebSocket), the server's error code and its message.
@@ -71,6 +74,7 @@ except ImportError:  # websockets < 13: the legacy client names its extra header
 from . import codec
 
 DEFAULT_URL = "http://127.0.0.1:8000"
+LIMITS = ("soft", "strict")  # the joint regions as a prior (the default) or as hard bounds
 TRACK_NAME = re.compile(r"[A-Za-z0-9_.:-]{1,64}")  # as the service checks it
 WS_MAX_SIZE = 64 * 1024 * 1024  # answers to a large array can be many megabytes
 RETRY_AFTER_MAX = 2.0  # seconds: the longest Retry-After a retried request waits for
@@ -164,10 +168,20 @@ def _fields(**values) -> dict:
     return {k: v for k, v in values.items() if v is not None}
 
 
-def _goal(orientation, orientation_weight, hint, hint_weight, limb_length) -> dict:
-    """The 6-DOF and scale keywords every compute call shares."""
+def _limits(limits: str | None) -> str | None:
+    """``limits`` checked before anything is sent: a typo is said at once, not as a 422."""
+    if limits is None or (isinstance(limits, str) and limits in LIMITS):
+        return limits
+    raise ValueError(f'limits must be "soft" or "strict" (or None for the server\'s default, "soft"), '
+                     f'got {str(limits)[:100]!r}')
+
+
+def _goal(orientation, orientation_weight, hint, hint_weight, limb_length, limits=None) -> dict:
+    """The 6-DOF, scale and joint-limit keywords every compute call shares (``limits`` is sent
+    only when given: the server's default is "soft")."""
     return _fields(orientation=_vector(orientation, "orientation"), orientation_weight=orientation_weight,
-                   hint=_vector(hint, "hint"), hint_weight=hint_weight, limb_length=limb_length)
+                   hint=_vector(hint, "hint"), hint_weight=hint_weight, limb_length=limb_length,
+                   limits=_limits(limits))
 
 
 def _solve_body(target, refine, tolerance, max_iterations, previous=None, **goal) -> dict:
@@ -186,14 +200,15 @@ def _refine_body(target, dofs, tolerance, max_iterations, **goal) -> dict:
 
 
 def _batch_body(targets, refine, tolerance, max_iterations, *, sequence=False, previous=None,
-                orientations=None, orientation_weight=None, hints=None, hint_weight=None, limb_length=None) -> dict:
+                orientations=None, orientation_weight=None, hints=None, hint_weight=None, limb_length=None,
+                limits=None) -> dict:
     targets = _targets(targets)
     return _fields(targets=targets, refine=refine or None, tolerance=tolerance, max_iterations=max_iterations,
                    sequence=sequence or None, previous=_vector(previous, "previous"),
                    orientations=_per_target(orientations, "orientations", 4, len(targets)),
                    orientation_weight=orientation_weight,
                    hints=_per_target(hints, "hints", 3, len(targets)), hint_weight=hint_weight,
-                   limb_length=limb_length)
+                   limb_length=limb_length, limits=_limits(limits))
 
 
 def _track_name(name: str) -> str:
@@ -528,37 +543,41 @@ class Client:
     def solve(self, model: str, target, *, refine: bool = False, tolerance: float | None = None,
               max_iterations: int | None = None, previous=None,
               orientation=None, orientation_weight: float | None = None,
-              hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+              hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+              limits: str | None = None) -> dict:
         """One Solution; with ``previous`` (your last answer's dofs) a tracked one."""
         body = _solve_body(target, refine, tolerance, max_iterations, previous,
                            orientation=orientation, orientation_weight=orientation_weight,
-                           hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                           hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return self._post(_model_path(model) + "/solve", body)
 
     def solve_batch(self, model: str, targets, *, refine: bool = False, tolerance: float | None = None,
                     max_iterations: int | None = None, sequence: bool = False, previous=None,
                     orientations=None, orientation_weight: float | None = None, hints=None,
-                    hint_weight: float | None = None, limb_length: float | None = None) -> list[dict]:
+                    hint_weight: float | None = None, limb_length: float | None = None,
+                    limits: str | None = None) -> list[dict]:
         """Solutions in order; ``targets`` is (n, 3). ``sequence=True``: consecutive frames, one track."""
         body = _batch_body(targets, refine, tolerance, max_iterations, sequence=sequence, previous=previous,
                            orientations=orientations, orientation_weight=orientation_weight, hints=hints,
-                           hint_weight=hint_weight, limb_length=limb_length)
+                           hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return self._post(_model_path(model) + "/solve/batch", body)["solutions"]
 
     def candidates(self, model: str, target, *, max_candidates: int | None = None,
                    max_distance: float | None = None, orientation=None, orientation_weight: float | None = None,
-                   hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> list[dict]:
+                   hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                   limits: str | None = None) -> list[dict]:
         body = _candidates_body(target, max_candidates, max_distance,
                                 orientation=orientation, orientation_weight=orientation_weight,
-                                hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                                hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return self._post(_model_path(model) + "/candidates", body)["candidates"]
 
     def refine(self, model: str, target, dofs, *, tolerance: float | None = None,
                max_iterations: int | None = None, orientation=None, orientation_weight: float | None = None,
-               hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+               hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+               limits: str | None = None) -> dict:
         body = _refine_body(target, dofs, tolerance, max_iterations,
                             orientation=orientation, orientation_weight=orientation_weight,
-                            hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                            hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return self._post(_model_path(model) + "/refine", body)
 
     def stream(self, *, reconnect: "bool | Backoff | None" = None,
@@ -741,27 +760,30 @@ class Stream:
               max_iterations: int | None = None, previous=None,
               orientation=None, orientation_weight: float | None = None,
               hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+              limits: str | None = None,
               track: str | None = None, reset: bool = False) -> dict:
         """One Solution; with ``track`` a frame of that track (see :meth:`track`)."""
         body = _solve_body(target, refine, tolerance, max_iterations, previous,
                            orientation=orientation, orientation_weight=orientation_weight,
-                           hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                           hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return self.request("solve", model, **body, **_track_fields(track, reset))
 
     def candidates(self, model: str, target, *, max_candidates: int | None = None,
                    max_distance: float | None = None, orientation=None, orientation_weight: float | None = None,
-                   hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> list[dict]:
+                   hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                   limits: str | None = None) -> list[dict]:
         body = _candidates_body(target, max_candidates, max_distance,
                                 orientation=orientation, orientation_weight=orientation_weight,
-                                hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                                hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return self.request("candidates", model, **body)["candidates"]
 
     def refine(self, model: str, target, dofs, *, tolerance: float | None = None,
                max_iterations: int | None = None, orientation=None, orientation_weight: float | None = None,
-               hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+               hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+               limits: str | None = None) -> dict:
         body = _refine_body(target, dofs, tolerance, max_iterations,
                             orientation=orientation, orientation_weight=orientation_weight,
-                            hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                            hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return self.request("refine", model, **body)
 
     def track(self, model: str, name: str) -> "Track":
@@ -780,13 +802,14 @@ class _TrackFrames:
 
     def request(self, target, *, tolerance: float | None = None, max_iterations: int | None = None,
                 orientation=None, orientation_weight: float | None = None,
-                hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+                hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                limits: str | None = None) -> dict:
         """This frame as one request of an array message (``stream.many([...])``), with the
         track's pending reset. Send it: if it is answered with an error, call :meth:`reset`
         again when a reset was pending (an error answer leaves the server's track as it was)."""
         body = _solve_body(target, False, tolerance, max_iterations,
                            orientation=orientation, orientation_weight=orientation_weight,
-                           hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                           hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         reset, self._reset = self._reset, False
         return _op("solve", self.model, {**body, **_track_fields(self.name, reset)})
 
@@ -800,13 +823,14 @@ class Track(_TrackFrames):
 
     def solve(self, target, *, tolerance: float | None = None, max_iterations: int | None = None,
               orientation=None, orientation_weight: float | None = None,
-              hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+              hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+              limits: str | None = None) -> dict:
         """The next frame's Solution (refined; ``tracked`` once the track has a previous answer)."""
         reset, self._reset = self._reset, False
         try:
             return self.stream.solve(self.model, target, tolerance=tolerance, max_iterations=max_iterations,
                                      orientation=orientation, orientation_weight=orientation_weight,
-                                     hint=hint, hint_weight=hint_weight, limb_length=limb_length,
+                                     hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits,
                                      track=self.name, reset=reset)
         except BaseException:
             self._reset = self._reset or reset  # not answered: the reset still applies to the next frame
@@ -864,35 +888,39 @@ class AsyncClient:
     async def solve(self, model: str, target, *, refine: bool = False, tolerance: float | None = None,
                     max_iterations: int | None = None, previous=None,
                     orientation=None, orientation_weight: float | None = None,
-                    hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+                    hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                    limits: str | None = None) -> dict:
         body = _solve_body(target, refine, tolerance, max_iterations, previous,
                            orientation=orientation, orientation_weight=orientation_weight,
-                           hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                           hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return await self._post(_model_path(model) + "/solve", body)
 
     async def solve_batch(self, model: str, targets, *, refine: bool = False, tolerance: float | None = None,
                           max_iterations: int | None = None, sequence: bool = False, previous=None,
                           orientations=None, orientation_weight: float | None = None, hints=None,
-                          hint_weight: float | None = None, limb_length: float | None = None) -> list[dict]:
+                          hint_weight: float | None = None, limb_length: float | None = None,
+                          limits: str | None = None) -> list[dict]:
         body = _batch_body(targets, refine, tolerance, max_iterations, sequence=sequence, previous=previous,
                            orientations=orientations, orientation_weight=orientation_weight, hints=hints,
-                           hint_weight=hint_weight, limb_length=limb_length)
+                           hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return (await self._post(_model_path(model) + "/solve/batch", body))["solutions"]
 
     async def candidates(self, model: str, target, *, max_candidates: int | None = None,
                          max_distance: float | None = None, orientation=None, orientation_weight: float | None = None,
-                         hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> list[dict]:
+                         hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                         limits: str | None = None) -> list[dict]:
         body = _candidates_body(target, max_candidates, max_distance,
                                 orientation=orientation, orientation_weight=orientation_weight,
-                                hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                                hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return (await self._post(_model_path(model) + "/candidates", body))["candidates"]
 
     async def refine(self, model: str, target, dofs, *, tolerance: float | None = None,
                      max_iterations: int | None = None, orientation=None, orientation_weight: float | None = None,
-                     hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+                     hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                     limits: str | None = None) -> dict:
         body = _refine_body(target, dofs, tolerance, max_iterations,
                             orientation=orientation, orientation_weight=orientation_weight,
-                            hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                            hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return await self._post(_model_path(model) + "/refine", body)
 
     def stream(self, *, reconnect: "bool | Backoff | None" = None,
@@ -1094,26 +1122,29 @@ class AsyncStream:
                     max_iterations: int | None = None, previous=None,
                     orientation=None, orientation_weight: float | None = None,
                     hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                    limits: str | None = None,
                     track: str | None = None, reset: bool = False) -> dict:
         body = _solve_body(target, refine, tolerance, max_iterations, previous,
                            orientation=orientation, orientation_weight=orientation_weight,
-                           hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                           hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return await self.request("solve", model, **body, **_track_fields(track, reset))
 
     async def candidates(self, model: str, target, *, max_candidates: int | None = None,
                          max_distance: float | None = None, orientation=None, orientation_weight: float | None = None,
-                         hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> list[dict]:
+                         hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                         limits: str | None = None) -> list[dict]:
         body = _candidates_body(target, max_candidates, max_distance,
                                 orientation=orientation, orientation_weight=orientation_weight,
-                                hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                                hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return (await self.request("candidates", model, **body))["candidates"]
 
     async def refine(self, model: str, target, dofs, *, tolerance: float | None = None,
                      max_iterations: int | None = None, orientation=None, orientation_weight: float | None = None,
-                     hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+                     hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                     limits: str | None = None) -> dict:
         body = _refine_body(target, dofs, tolerance, max_iterations,
                             orientation=orientation, orientation_weight=orientation_weight,
-                            hint=hint, hint_weight=hint_weight, limb_length=limb_length)
+                            hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits)
         return await self.request("refine", model, **body)
 
     def track(self, model: str, name: str) -> "AsyncTrack":
@@ -1127,12 +1158,13 @@ class AsyncTrack(_TrackFrames):
 
     async def solve(self, target, *, tolerance: float | None = None, max_iterations: int | None = None,
                     orientation=None, orientation_weight: float | None = None,
-                    hint=None, hint_weight: float | None = None, limb_length: float | None = None) -> dict:
+                    hint=None, hint_weight: float | None = None, limb_length: float | None = None,
+                    limits: str | None = None) -> dict:
         reset, self._reset = self._reset, False
         try:
             return await self.stream.solve(self.model, target, tolerance=tolerance, max_iterations=max_iterations,
                                            orientation=orientation, orientation_weight=orientation_weight,
-                                           hint=hint, hint_weight=hint_weight, limb_length=limb_length,
+                                           hint=hint, hint_weight=hint_weight, limb_length=limb_length, limits=limits,
                                            track=self.name, reset=reset)
         except BaseException:
             self._reset = self._reset or reset
