@@ -61,6 +61,21 @@ namespace Iik
         public double? LimbLength;
         /// <summary>The dofs of your last answer for this limb: the answer is then tracked (smooth).</summary>
         public double[] Previous;
+        /// <summary>
+        /// The joint regions learned from the data: <see cref="SoftLimits"/> (the server's default) meets a target the
+        /// limb can reach, leaving a region as little as it must (Solution.LimitExcessDeg says how much: a VR hand stays
+        /// on the controller); <see cref="StrictLimits"/> stays inside and answers Reachable = false instead.
+        /// </summary>
+        public string Limits;
+
+        public const string SoftLimits = "soft";
+        public const string StrictLimits = "strict";
+
+        internal static string CheckLimits(string limits)
+        {
+            if (limits == null || limits == SoftLimits || limits == StrictLimits) return limits;
+            throw new ArgumentException("Limits must be \"soft\" or \"strict\" (or null for the server's default, \"soft\"), got '" + limits + "'");
+        }
 
         internal void WriteTo(Dictionary<string, object> body)
         {
@@ -73,6 +88,7 @@ namespace Iik
             if (HintWeight.HasValue) body["hint_weight"] = HintWeight.Value;
             if (LimbLength.HasValue) body["limb_length"] = LimbLength.Value;
             if (Previous != null) body["previous"] = Previous;
+            if (Limits != null) body["limits"] = CheckLimits(Limits);
         }
     }
 
@@ -102,6 +118,8 @@ namespace Iik
         public Quat? EndEffectorOrientation;
         public double? OrientationErrorDeg;
         public bool Tracked;
+        /// <summary>The largest angle by which a joint lies outside its learned region (0 inside; see SolveOptions.Limits).</summary>
+        public double LimitExcessDeg;
         public string[] Warnings = new string[0];
         public Dictionary<string, object> Raw;
 
@@ -138,6 +156,7 @@ namespace Iik
             if (d.TryGetValue("end_effector_orientation_wxyz", out v) && v != null) s.EndEffectorOrientation = ToQuat(v);
             if (d.TryGetValue("orientation_error_deg", out v) && v != null) s.OrientationErrorDeg = (double)v;
             if (d.TryGetValue("tracked", out v) && v is bool) s.Tracked = (bool)v;
+            if (d.TryGetValue("limit_excess_deg", out v) && v is double) s.LimitExcessDeg = (double)v;
             if (d.TryGetValue("warnings", out v) && v is List<object>) s.Warnings = ((List<object>)v).ConvertAll(w => Convert.ToString(w)).ToArray();
             return s;
         }

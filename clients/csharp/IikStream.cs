@@ -8,6 +8,8 @@
 //       stream.Reconnected += r => Console.WriteLine("back after " + r.Attempts + " attempt(s)");
 //       var leftFoot = stream.Track("cmu/left_leg", "left_foot");
 //       Solution s = await leftFoot.SolveAsync(target);        // every frame
+//       // Inside the captured ranges only (reachable: false where they do not reach):
+//       s = await leftFoot.SolveAsync(target, new SolveOptions { Limits = SolveOptions.StrictLimits });
 //   }
 using System;
 using System.Collections.Concurrent;
@@ -534,7 +536,8 @@ namespace Iik
         /// <summary>
         /// This frame's answer, started from the track's last one (<see cref="Solution.Tracked"/> from the
         /// second frame on). Keep one frame in flight per track. After a reconnect the stream sends the
-        /// track's next frame with reset, so it starts afresh on the new connection.
+        /// track's next frame with reset, so it starts afresh on the new connection. <c>options.Limits</c> holds
+        /// for this frame: soft (the default) keeps a hand on its controller where the data's regions would not.
         /// </summary>
         public Task<Solution> SolveAsync(Vec3 target, SolveOptions options = null)
         {

@@ -146,3 +146,30 @@ def check_conversions(lines, plan, atol: float = 1e-9, rotation_atol: float = 1e
     # One transform by hand: Unreal (forward 1, right 2, up 3) is CMU (x = -right, y = up, z = forward).
     unreal = next(k for k, c in enumerate(plan["conversions"]) if c["engine"] == "unreal")
     np.testing.assert_allclose(got[unreal]["to_limb"][1], [-2.0, 3.0, 1.0], atol=atol)
+
+
+def check_limits(lines, plan, http) -> None:
+    """For a target the limb reaches only outside the learned regions: "strict" misses it
+    inside them, "soft" meets it with the excess and a warning naming a joint, each as the
+    server's own answer; a track's first frame takes limits as a stateless solve does; a
+    value other than "soft" or "strict" is refused by the client, naming it."""
+    case = plan["limits_case"]
+    base = f"/v1/models/{case['model']}/solve"
+    answers = {d["limits"]: d["answer"] for d in lines["http_limits"]}
+    assert sorted(answers) == ["soft", "strict"], sorted(answers)
+    for limits, answer in answers.items():
+        expected = post(http, base, {"target": case["target"], "refine": True, "limits": limits})
+        same(answer, expected, f"solve with limits {limits}")
+        typed = next((d.get("typed") for d in lines["http_limits"] if d["limits"] == limits), None)
+        if typed is not None:  # the client's own typed field (C#)
+            same(typed["limit_excess_deg"], expected["limit_excess_deg"], f"typed limit_excess_deg ({limits})")
+    strict, soft = answers["strict"], answers["soft"]
+    assert not strict["reachable"] and strict["limit_excess_deg"] == 0, strict
+    assert soft["reachable"] and soft["limit_excess_deg"] > 0, soft
+    assert any(joint in warning for warning in soft.get("warnings", []) for joint in case["joints"]), soft
+    tracks = {d["limits"]: d["answer"] for d in lines["ws_limits_track"]}
+    assert sorted(tracks) == ["soft", "strict"], sorted(tracks)
+    for limits, answer in tracks.items():
+        same(_without_tracked(answer), _without_tracked(answers[limits]), f"track frame with limits {limits}")
+    [bad] = [e for e in lines["error"] if e["what"] == "bad_limits"]
+    assert "limits" in bad["message"] and "hard" in bad["message"] and "strict" in bad["message"], bad

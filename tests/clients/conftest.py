@@ -9,12 +9,12 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # support.py and checks.py
 
-from support import make_plan, service_helpers  # noqa: E402
+from support import make_plan, serve_with_the_arm  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def server(tmp_path_factory, request):
-    yield from service_helpers().serve_for_tests(tmp_path_factory.mktemp("clients"), request)
+    yield from serve_with_the_arm(tmp_path_factory.mktemp("clients"), request)
 
 
 @pytest.fixture(scope="session")

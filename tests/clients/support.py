@@ -25,6 +25,12 @@ HERE = Path(__file__).resolve().parent
 PROJECT = HERE.parents[1]
 MOCAP = PROJECT.parent / "shared" / "mocap"
 MODEL = "cmu/right_leg"
+LIMITS_MODEL = "cmu/right_arm"  # served beside the service suite's test models (see serve_with_the_arm)
+# Directions out from the shoulder (limb space), tried in order for a target that only "soft"
+# meets; the first few are where the captured arm (131_01/02: walking) never reached.
+LIMITS_DIRECTIONS = [[1, 1, 0], [0, 1, 0], [1, 0.5, -0.5], [-1, 0, -0.5], [1, 0, 0], [0, 1, 1], [-1, -1, 0],
+                     [0, 0, -1], [1, -0.5, 0.25], [-1, 1, 0]]
+LIMITS_REACH = 0.8  # × limb length: well within the free limb's reach, so "soft" must meet it
 
 
 def service_helpers():
@@ -39,6 +45,35 @@ def service_helpers():
             del sys.modules["iik_service_fixtures"]
             raise
     return module
+
+
+def serve_with_the_arm(root: Path, request):
+    """The service suite's test server (``serve_for_tests``), with ``LIMITS_MODEL`` in its models
+    folder too: the arm is where the captured regions miss targets the limb reaches."""
+    skeleton, limb = LIMITS_MODEL.split("/")
+    folder = root / "models" / skeleton
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copy(PROJECT / "models" / skeleton / f"{limb}.iikm", folder / f"{limb}.iikm")
+    yield from service_helpers().serve_for_tests(root, request)
+
+
+def limits_case(url: str) -> dict:
+    """A target of ``LIMITS_MODEL`` that the limb reaches but no posture inside the learned
+    regions does: the first of ``LIMITS_DIRECTIONS`` at ``LIMITS_REACH`` × the limb's length
+    that the server answers ``reachable: false`` with ``limits: "strict"``. The server finds
+    it (the tests then check what each client is answered for it)."""
+    import httpx
+
+    base = f"/v1/models/{LIMITS_MODEL}"
+    with httpx.Client(base_url=url, timeout=120) as http:
+        detail = http.get(base).json()
+        for direction in LIMITS_DIRECTIONS:
+            unit = np.asarray(direction, float) / np.linalg.norm(direction)
+            target = (unit * LIMITS_REACH * detail["limb_length"]).tolist()
+            strict = http.post(base + "/solve", json={"target": target, "refine": True, "limits": "strict"}).json()
+            if not strict["reachable"]:
+                return {"model": LIMITS_MODEL, "target": target, "joints": [j["name"] for j in strict["joints"]]}
+    pytest.fail(f"no direction of {LIMITS_DIRECTIONS} gives a target {LIMITS_MODEL} misses with strict limits")
 
 
 def require_tool(name: str) -> str:
@@ -131,4 +166,6 @@ def make_plan(url: str, ws_url: str) -> dict:
         "track_path": targets.tolist(),
         "orientation_case": {"target": targets[3].tolist(), "orientation": orientations[3].tolist()},
         "conversions": conversions,
+        # A target only "soft" meets (limits_case), for each client's limits option.
+        "limits_case": limits_case(url),
     }

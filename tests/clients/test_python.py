@@ -80,3 +80,36 @@ def test_batch_with_orientations_and_hints(lines, plan, http):
             "orientations": [plan["orientation_case"]["orientation"], None, None], "hints": [None, [0, -7, 5], None]}
     checks.same(line["answers"], checks.post(http, f"/v1/models/{plan['model']}/solve/batch", body)["solutions"],
                 "6-DOF batch")
+
+
+def test_limits_soft_meets_what_strict_misses(lines, plan, http):
+    checks.check_limits(lines, plan, http)
+
+
+def test_limits_on_every_call_that_refines(lines, plan, http):
+    """batch, candidates, refine, array-message track frames and the async client send limits;
+    left out, it is the server's default ("soft")."""
+    case = plan["limits_case"]
+    base = f"/v1/models/{case['model']}"
+    for line in lines["http_limits_calls"]:
+        limits, target = line["limits"], case["target"]
+        body = {"target": target, "limits": limits}
+        checks.same(line["batch"], checks.post(http, base + "/solve/batch",
+                                               {"targets": [target], "refine": True, "limits": limits})["solutions"],
+                    f"batch ({limits})")
+        checks.same(line["candidates"], checks.post(http, base + "/candidates", {**body, "max_candidates": 2})["candidates"],
+                    f"candidates ({limits})")
+        refined = checks.post(http, base + "/refine", {**body, "dofs": line["start"]})
+        checks.same(line["refine"], refined, f"refine ({limits})")
+        assert refined["reachable"] is (limits == "soft"), refined
+    soft = next(d["answer"] for d in lines["http_limits"] if d["limits"] == "soft")
+    [default] = lines["http_limits_default"]
+    checks.same(default["answer"], soft, "limits left out")
+    for line in lines["ws_limits_track_request"]:
+        first = next(d["answer"] for d in lines["ws_limits_track"] if d["limits"] == line["limits"])
+        checks.same(line["answer"], first, f"Track.request frame ({line['limits']})")
+    [strict] = lines["async_limits"]
+    checks.same(strict["answer"], checks.post(http, base + "/solve", {"target": case["target"], "refine": True,
+                                                                      "limits": "strict"}), "async strict")
+    [bad] = [e for e in lines["error"] if e["what"] == "ws_bad_limits"]
+    assert "'Soft'" in bad["message"], bad

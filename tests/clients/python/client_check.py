@@ -7,6 +7,7 @@ as a user's program does, with nothing of the test's process shared.
 """
 from __future__ import annotations
 
+import asyncio
 import json
 import sys
 from pathlib import Path
@@ -15,7 +16,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))  # the project, as an installed user has it
 
-from service.client import Client, ServiceError  # noqa: E402
+from service.client import AsyncClient, Client, ServiceError  # noqa: E402
 from service.client_space import (GODOT, UNITY, UNREAL, Axes, LimbSpace, aim_bone, quat_multiply,  # noqa: E402
                                   quat_to_matrix)
 
@@ -88,6 +89,41 @@ def stream_part(plan: dict) -> None:
         emit("ws_track_requests", answers=answers)
 
 
+def limits_part(plan: dict) -> None:
+    """The limits option on every call that takes it, for a target only "soft" meets."""
+    case = plan["limits_case"]
+    model, target = case["model"], case["target"]
+    with Client(plan["url"]) as client:
+        for limits in ("strict", "soft"):
+            emit("http_limits", limits=limits, answer=client.solve(model, target, refine=True, limits=limits))
+            start = client.solve(model, target)["dofs"]
+            emit("http_limits_calls", limits=limits, start=start,
+                 batch=client.solve_batch(model, [target], refine=True, limits=limits),
+                 candidates=client.candidates(model, target, max_candidates=2, limits=limits),
+                 refine=client.refine(model, target, start, limits=limits))
+        emit("http_limits_default", answer=client.solve(model, target, refine=True))
+        try:
+            client.solve(model, target, refine=True, limits="hard")
+        except ValueError as err:
+            emit("error", what="bad_limits", message=str(err))
+        with client.stream() as stream:
+            for limits in ("strict", "soft"):
+                track = stream.track(model, f"limits-{limits}")
+                emit("ws_limits_track", limits=limits, answer=track.solve(target, limits=limits))
+                [framed] = stream.many([stream.track(model, f"framed-{limits}").request(target, limits=limits)])
+                emit("ws_limits_track_request", limits=limits, answer=framed)
+            try:
+                stream.track(model, "limits-bad").solve(target, limits="Soft")
+            except ValueError as err:
+                emit("error", what="ws_bad_limits", message=str(err))
+    emit("async_limits", answer=asyncio.run(_async_strict(plan["url"], model, target)))
+
+
+async def _async_strict(url: str, model: str, target) -> dict:
+    async with AsyncClient(url) as client:
+        return await client.solve(model, target, refine=True, limits="strict")
+
+
 def pose_part(plan: dict) -> None:
     """The engine guide's recipe in Unity's axes, as the C# check: a turned and leaning
     character, its answer posed by aiming bones in arbitrary poses, then their forward kinematics."""
@@ -131,6 +167,7 @@ def main() -> int:
     plan = json.loads(Path(sys.argv[1]).read_text())
     http_part(plan)
     stream_part(plan)
+    limits_part(plan)
     pose_part(plan)
     conversions_part(plan)
     emit("done")

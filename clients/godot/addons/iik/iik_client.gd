@@ -10,6 +10,12 @@ extends Node
 #   iik.connect("answered", self, "_on_answer")
 #   var id = iik.solve("cmu/right_leg", space.to_limb(target), {"refine": true, "limb_length": 0.92})
 #
+# options are the HTTP body's fields. "limits": LIMITS_SOFT (the server's default: a target the
+# limb can reach is met, a joint leaving its learned region as little as it must; the answer's
+# "limit_excess_deg" says how far) or LIMITS_STRICT (the answer stays inside the regions and is
+# "reachable": false where they do not reach). Any other value is answered as an error
+# {"code": "invalid_request"} without sending anything.
+#
 # Targets may be Vector3 (32-bit floats in Godot 3) or [x, y, z] arrays (64-bit). Each request
 # uses its own HTTPRequest child, so requests run concurrently and answer in any order: match by id.
 #
@@ -28,6 +34,8 @@ var timeout_seconds := 30.0
 var api_key := ""
 var retry := true
 
+const LIMITS_SOFT = "soft"
+const LIMITS_STRICT = "strict"
 const RETRY_AFTER_MAX = 2.0  # seconds
 const RETRY_PAUSE = 0.05  # seconds before the retry when the server named no wait
 # HTTPRequest results that mean the connection failed or dropped (a timeout is not retried: it would double the wait).
@@ -84,6 +92,14 @@ func model_space(model: String) -> int:
 	return _send(path + "/space", HTTPClient.METHOD_GET, "")
 
 
+# Why the request's "limits" cannot be sent ("" when it is absent, "soft" or "strict"): a typo
+# is said at once, with the value, rather than as the server's 422.
+static func limits_problem(fields: Dictionary) -> String:
+	if not fields.has("limits") or fields["limits"] in [LIMITS_SOFT, LIMITS_STRICT]:
+		return ""
+	return "limits must be \"soft\" or \"strict\" (or left out for the server's default, \"soft\"), got %s" % Json.write(fields["limits"])
+
+
 static func model_path(model: String) -> String:
 	var parts = model.split("/")
 	if parts.size() != 2 or parts[0] == "" or parts[1] == "":
@@ -95,6 +111,9 @@ func _post(model: String, suffix: String, body: Dictionary) -> int:
 	var path = model_path(model)
 	if path == "":
 		return _refuse("model id must be SKELETON/LIMB (e.g. cmu/right_leg), got '%s'" % model)
+	var problem = limits_problem(body)
+	if problem != "":
+		return _refuse(problem)
 	return _send(path + suffix, HTTPClient.METHOD_POST, Json.write(body))
 
 

@@ -11,6 +11,10 @@ extends Node
 #   stream.open("http://127.0.0.1:8000")              # signal opened() when ready
 #   var foot = stream.track("cmu/left_leg", "left_foot")
 #   foot.solve(space.to_limb(target))                  # every frame; returns the request id
+#   foot.solve(space.to_limb(target), {"limits": "strict"})   # inside the captured ranges only
+#
+# A request whose "limits" is neither "soft" nor "strict" is not sent: it is answered with the
+# error {"code": "invalid_request"} naming the value (see iik_client.gd's limits_problem).
 #
 # A lost connection (the server restarted, closing with 1012, or it went away) is reconnected
 # with capped exponential backoff and jitter: every request sent and not answered is sent again
@@ -30,6 +34,7 @@ signal answered(id, result, error)
 
 const Json = preload("res://addons/iik/iik_json.gd")
 const Track = preload("res://addons/iik/iik_track.gd")
+const Client = preload("res://addons/iik/iik_client.gd")
 
 # Sent as "Authorization: Bearer <key>" with the upgrade request (each reconnect's too).
 var api_key := ""
@@ -120,7 +125,7 @@ func poll() -> void:
 		_lost("no answer for %s s" % answer_timeout)
 
 
-# fields: the HTTP body's fields ("refine", "orientation", "hint", "limb_length", ...).
+# fields: the HTTP body's fields ("refine", "orientation", "hint", "limb_length", "limits", ...).
 func solve(model: String, target, fields: Dictionary = {}, track_name: String = "", reset: bool = false) -> int:
 	var request = fields.duplicate()
 	request["op"] = "solve"
@@ -155,6 +160,10 @@ func refine(model: String, target, dofs: Array, fields: Dictionary = {}) -> int:
 func send(request: Dictionary) -> int:
 	_next_id += 1
 	request["id"] = _next_id
+	var problem = Client.limits_problem(request)
+	if problem != "":
+		call_deferred("_fail_one", request, problem, "invalid_request")
+		return _next_id
 	_note(request)
 	_write(request)
 	return _next_id
@@ -163,10 +172,18 @@ func send(request: Dictionary) -> int:
 # Several requests in one message (the four limbs of a VR frame): their ids, in order.
 func send_many(requests: Array) -> Array:
 	var ids = []
+	var problem = ""
 	for request in requests:
 		_next_id += 1
 		request["id"] = _next_id
 		ids.append(_next_id)
+		if problem == "":
+			problem = Client.limits_problem(request)
+	if problem != "":
+		# Not sent at all: a frame's limbs go together or not at all.
+		call_deferred("_fail_one", requests, problem, "invalid_request")
+		return ids
+	for request in requests:
 		_note(request)
 	_write(requests)
 	return ids
