@@ -62,3 +62,7 @@ def test_batch_with_orientations_and_hints(lines, plan, http):
     body = {"targets": plan["targets"], "refine": True,
             "orientations": [plan["orientation_case"]["orientation"], None, None], "hints": [None, [0, -7, 5], None]}
     checks.same(line["answers"], checks.post(http, f"/v1/models/{plan['model']}/solve/batch", body)["solutions"], "6-DOF batch")
+
+
+def test_limits_soft_meets_what_strict_misses(lines, plan, http):
+    checks.check_limits(lines, plan, http)

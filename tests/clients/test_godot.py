@@ -62,3 +62,10 @@ def test_a_skeleton_posed_from_an_answer_reaches_the_target(lines, plan):
     np.testing.assert_allclose(doc["posed"], doc["wanted"], atol=1e-3)  # every joint where the answer put it
     np.testing.assert_allclose(doc["posed"][-1], doc["target_world"], atol=1e-3 + doc["answer"]["error"])
     np.testing.assert_allclose(doc["limb_target"], plan["targets"][1], atol=1e-4)
+
+
+def test_limits_soft_meets_what_strict_misses(lines, plan, http):
+    checks.check_limits(lines, plan, http)
+    refused = {e["what"]: e for e in lines["error"]}
+    assert refused["bad_limits"]["code"] == refused["ws_bad_limits"]["code"] == "invalid_request", refused
+    assert '"Soft"' in refused["ws_bad_limits"]["message"], refused["ws_bad_limits"]

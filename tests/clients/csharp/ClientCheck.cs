@@ -45,7 +45,7 @@ static class ClientCheck
             { "dofs", s.Dofs }, { "positions", positions }, { "end_effector", s.EndEffector.ToArray() },
             { "error", s.Error }, { "reachable", s.Reachable }, { "neuron", s.Neuron.HasValue ? (object)(double)s.Neuron.Value : null },
             { "refined", s.Refined }, { "iterations", (double)s.Iterations }, { "quaternions", quats },
-            { "tracked", s.Tracked },
+            { "tracked", s.Tracked }, { "limit_excess_deg", s.LimitExcessDeg },
             { "end_effector_orientation_wxyz", s.EndEffectorOrientation.HasValue ? s.EndEffectorOrientation.Value.ToArray() : null },
             { "orientation_error_deg", s.OrientationErrorDeg.HasValue ? (object)s.OrientationErrorDeg.Value : null },
         };
@@ -118,6 +118,7 @@ static class ClientCheck
             Emit("ws_track_reset", new Dictionary<string, object> { { "answer", fresh.Raw } });
         }
 
+        await LimitsCheck(url);
         await PoseCheck(url, model);
 
         var cases = (List<object>)plan["conversions"];
@@ -141,6 +142,33 @@ static class ClientCheck
     // The engine guide's recipe in Unity's axes: a character turned 30 degrees and leaning, its
     // limb space from the pelvis, the answer posed by aiming bones whose rest rotations differ,
     // then forward kinematics of the posed bones (each bone's child along its local +Y).
+    // SolveOptions.Limits over HTTP and on a track's frame, for a target only "soft" meets.
+    static async Task LimitsCheck(string url)
+    {
+        var lc = (Dictionary<string, object>)plan["limits_case"];
+        string model = (string)lc["model"];
+        var target = V(lc["target"]);
+        var limits = new[] { SolveOptions.StrictLimits, SolveOptions.SoftLimits };
+        using (var client = new IikClient(url))
+        {
+            foreach (var l in limits)
+            {
+                var s = await client.SolveAsync(model, target, new SolveOptions { Refine = true, Limits = l });
+                Emit("http_limits", new Dictionary<string, object> { { "limits", l }, { "answer", s.Raw }, { "typed", Typed(s) } });
+            }
+            try { await client.SolveAsync(model, target, new SolveOptions { Refine = true, Limits = "hard" }); }
+            catch (ArgumentException err) { Emit("error", new Dictionary<string, object> { { "what", "bad_limits" }, { "message", err.Message } }); }
+        }
+        using (var stream = await IikStream.ConnectAsync(url))
+        {
+            foreach (var l in limits)
+            {
+                var s = await stream.Track(model, "limits-" + l).SolveAsync(target, new SolveOptions { Limits = l });
+                Emit("ws_limits_track", new Dictionary<string, object> { { "limits", l }, { "answer", s.Raw } });
+            }
+        }
+    }
+
     static async Task PoseCheck(string url, string model)
     {
         using (var client = new IikClient(url))

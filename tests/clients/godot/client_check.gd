@@ -112,6 +112,7 @@ func run() -> void:
 	track.reset()
 	var fresh = yield(answer_of(stream, track.solve(path[0])), "completed")
 	emit("ws_track_reset", {"answer": fresh})
+	yield(limits_check(), "completed")
 	stream.close()
 
 	for k in range(plan["conversions"].size()):
@@ -119,6 +120,22 @@ func run() -> void:
 	aim_check()
 	yield(skeleton_check(), "completed")
 	quit(1 if failed else 0)
+
+
+# "limits" over HTTP and on a track's frame, for a target only "soft" meets; a bad value is
+# refused by the addon itself, over HTTP and on the stream.
+func limits_check():
+	var lc = plan["limits_case"]
+	var model = lc["model"]
+	for limits in [Client.LIMITS_STRICT, Client.LIMITS_SOFT]:
+		var s = yield(answer_of(client, client.solve(model, lc["target"], {"refine": true, "limits": limits})), "completed")
+		emit("http_limits", {"limits": limits, "answer": s})
+		var t = yield(answer_of(stream, stream.track(model, "limits-" + limits).solve(lc["target"], {"limits": limits})), "completed")
+		emit("ws_limits_track", {"limits": limits, "answer": t})
+	var bad = yield(wait(client, client.solve(model, lc["target"], {"refine": true, "limits": "hard"})), "completed")
+	emit("error", {"what": "bad_limits", "code": bad[2]["code"], "message": bad[2]["message"]})
+	var ws_bad = yield(wait(stream, stream.track(model, "limits-bad").solve(lc["target"], {"limits": "Soft"})), "completed")
+	emit("error", {"what": "ws_bad_limits", "code": ws_bad[2]["code"], "message": ws_bad[2]["message"]})
 
 
 func get_tree_idle():
