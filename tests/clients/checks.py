@@ -172,4 +172,4 @@ def check_limits(lines, plan, http) -> None:
     for limits, answer in tracks.items():
         same(_without_tracked(answer), _without_tracked(answers[limits]), f"track frame with limits {limits}")
     [bad] = [e for e in lines["error"] if e["what"] == "bad_limits"]
-    assert "limits" in bad["message"] and "hard" in bad["message"] and "strict" in bad["message"], bad
+    assert "limits" in bad["message"].lower() and "hard" in bad["message"] and "strict" in bad["message"], bad
