@@ -69,3 +69,5 @@ def test_limits_soft_meets_what_strict_misses(lines, plan, http):
     refused = {e["what"]: e for e in lines["error"]}
     assert refused["bad_limits"]["code"] == refused["ws_bad_limits"]["code"] == "invalid_request", refused
     assert '"Soft"' in refused["ws_bad_limits"]["message"], refused["ws_bad_limits"]
+    [frame] = lines["ws_many_bad_limits"]
+    assert frame["codes"] == ["invalid_request", "invalid_request"], frame  # the frame's limbs go together

@@ -136,6 +136,14 @@ func limits_check():
 	emit("error", {"what": "bad_limits", "code": bad[2]["code"], "message": bad[2]["message"]})
 	var ws_bad = yield(wait(stream, stream.track(model, "limits-bad").solve(lc["target"], {"limits": "Soft"})), "completed")
 	emit("error", {"what": "ws_bad_limits", "code": ws_bad[2]["code"], "message": ws_bad[2]["message"]})
+	# One bad frame in an array message: the message is not sent, each of its requests is answered with the error.
+	var frame = stream.send_many([stream.track(model, "limits-frame").request(lc["target"]),
+		{"op": "solve", "model": model, "target": lc["target"], "limits": "x"}])
+	var codes = []
+	for id in frame:
+		var refused = yield(wait(stream, id), "completed")
+		codes.append(refused[2]["code"] if refused[2] != null else "answered")
+	emit("ws_many_bad_limits", {"codes": codes})
 
 
 func get_tree_idle():
