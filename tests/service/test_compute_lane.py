@@ -58,7 +58,7 @@ KINDS = {
     "target": VECTORS, "hint": VECTORS, "orientation": QUATERNIONS, "orientation_weight": WEIGHTS,
     "hint_weight": WEIGHTS, "refine": FLAGS, "tolerance": DISTANCES, "max_distance": DISTANCES,
     "max_iterations": ITERATIONS, "max_candidates": COUNTS, "limb_length": LENGTHS, "previous": POSTURES,
-    "dofs": POSTURES,
+    "dofs": POSTURES, "limits": ["soft", "strict", "Soft", "", None, 1, True, ["soft"]],
 }
 # Bodies an engine sends: the lane must answer every one of them itself.
 ENGINE_BODIES = [
@@ -74,11 +74,14 @@ ENGINE_BODIES = [
     ("solve", {"target": [0.083, -0.774, 0.111], "refine": True, "limb_length": 0.9, "tolerance": 0.0001}),
     ("solve", {"target": [1, -14, 2], "refine": False, "orientation": None, "hint": None, "previous": None}),
     ("solve", {"target": [400.0, 0.0, 0.0], "refine": True}),  # far out of reach: a warning
+    ("solve", {"target": TARGET, "refine": True, "limits": "strict"}),
+    ("solve", {"target": [1.6, -14.0, 2.1], "previous": DOFS, "limits": "soft"}),
     ("candidates", {"target": TARGET}),
     ("candidates", {"target": TARGET, "max_candidates": 4, "max_distance": 0.8}),
     ("candidates", {"target": TARGET, "max_candidates": 3.0, "hint": HINT, "hint_weight": 0.3}),
     ("candidates", {"target": [0.083, -0.774, 0.111], "orientation": UNIT, "limb_length": 0.9}),
     ("refine", {"target": TARGET, "dofs": DOFS}),
+    ("refine", {"target": TARGET, "dofs": DOFS, "limits": "strict"}),
     ("refine", {"target": TARGET, "dofs": [0] * 9, "max_iterations": 30, "tolerance": 0.01}),
     ("refine", {"target": TARGET, "dofs": DOFS, "orientation": UNIT, "orientation_weight": 0.5}),
     ("refine", {"target": [0.083, -0.774, 0.111], "dofs": DOFS, "hint": HINT, "limb_length": 0.9}),

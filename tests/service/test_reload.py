@@ -202,7 +202,7 @@ def test_iik_reload_asks_every_worker_and_needs_the_key(launch, folder, variants
 
 
 def test_with_keys_off_the_route_answers_only_this_machine(launch, folder):
-    server = launch(folder, env={**NO_WATCH, "FORWARDED_ALLOW_IPS": "127.0.0.1"})
+    server = launch(folder, env={**NO_WATCH, "IIK_FORWARDED_ALLOW_IPS": "127.0.0.1"})
     remote = httpx.post(server.url + "/v1/admin/reload", headers={"X-Forwarded-For": "203.0.113.9"})
     assert remote.status_code == 403 and remote.json()["error"]["code"] == "forbidden"
     here = httpx.post(server.url + "/v1/admin/reload")

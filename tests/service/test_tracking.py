@@ -125,9 +125,10 @@ def test_tracked_answers_move_much_less_than_stateless_ones(ws, solvers, paths, 
     path, space = paths[model_id], solvers[model_id].space
     tracked, fresh = steps(follow(ws, model_id, "limb", path), space), steps(stateless(ws, model_id, path), space)
     motion = space.rotation_changes(captured[model_id]).max(axis=1)
-    # Each stateless answer starts from its own nearest neuron and pops between posture
-    # families; the track moves on from its last answer, no faster than the captured motion.
-    assert tracked.sum() <= 0.5 * fresh.sum(), (tracked.sum(), fresh.sum())
+    # A stateless answer is each target's expected posture, which moves with the target but
+    # knows nothing of the last frame; the track moves on from its last answer, by less in all
+    # and no faster than the captured motion.
+    assert tracked.sum() <= 0.9 * fresh.sum(), (tracked.sum(), fresh.sum())
     assert tracked.max() < fresh.max() and tracked.max() <= 1.1 * motion.max(), (
         tracked.max(), fresh.max(), motion.max())
 

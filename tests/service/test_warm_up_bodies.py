@@ -93,6 +93,9 @@ def test_a_request_needing_the_warm_up_past_its_deadline_gets_503_warming(cold, 
         return
     assert response.status_code == 503, response.text
     error = response.json()["error"]
+    if error["code"] == "deadline_exceeded":  # it waited for its entry points, then ran out of time computing
+        assert not set(waits_for.split(", ")) & set(warming_now(cold)), error["message"]
+        return
     assert error["code"] == "warming" and "/readyz" in error["message"]
     assert int(response.headers["retry-after"]) >= 1
     assert f"about {response.headers['retry-after']} s" in error["message"]
