@@ -41,6 +41,8 @@ answers 503 on any connection still open.
 """
 from __future__ import annotations
 
+import weakref
+
 import logging
 import resource
 import time
@@ -88,13 +90,15 @@ SHED_SCAN = 64  # streams looked at, at most, per connection made on a full serv
 # every connection: one server per process), bound by the first connection made.
 _OPEN: set = set()
 _TASKS: set = set()
+# Streams shed to make room whose tasks have not ended yet (a stream object goes with its task).
+_SHED: weakref.WeakSet = weakref.WeakSet()
 
 
 def full() -> bool:
     """Whether more connections (or request tasks) are open than ``max_connections``: the
     request that asks is then refused (service/edge.py)."""
     limit = Guard.max_connections
-    return limit is not None and (len(_OPEN) > limit or len(_TASKS) > limit)
+    return limit is not None and (len(_OPEN) > limit or len(_TASKS) - len(_SHED) > limit)
 
 
 def shed_idle_streams(count: int, quiet_for: float) -> int:
@@ -111,6 +115,11 @@ def shed_idle_streams(count: int, quiet_for: float) -> int:
         del STREAMS[stream]
         if stream.quiet_for() >= quiet_for:
             stream.shed()
+            # Counted out now, as a shed kept-alive connection is: its connection_lost and the end
+            # of its task come on later turns of the loop, and the request that made room for
+            # itself would still count them.
+            _OPEN.discard(stream)
+            _SHED.add(stream)
             closed += 1
         else:
             STREAMS[stream] = None
