@@ -196,7 +196,10 @@ class Fleet:
                 line = cmdline(int(entry.name))
                 if any(mark in line for mark in marks) and ("haproxy" in line or " serve " in line):
                     found.append((int(entry.name), line.strip()))
-        return found
+        # A replica's own children (its heavy-work processes, forked with its command line) go
+        # with it: the fleet's processes are those whose parent is none of them.
+        pids = {pid for pid, _ in found}
+        return [(pid, line) for pid, line in found if parent_of(pid) not in pids]
 
     def logs(self) -> str:
         parts = []
@@ -232,3 +235,12 @@ def ready_fleet(fleet) -> Fleet:
     fleet.restore()
     yield fleet
     fleet.restore()
+
+
+def parent_of(pid: int) -> int | None:
+    """A process's parent pid (from /proc), None once it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return int(stat.rpartition(")")[2].split()[1])
