@@ -254,8 +254,9 @@ def test_the_first_target_is_within_reach(browser_page, http):
         page.wait_for_function(f"window.iikViewer.state.model.id === {model['id']!r} "
                                f"&& window.iikViewer.stats.solves > {solves} && {IDLE}")
         answer = page.evaluate("window.iikViewer.state.answer")
-        # The first target is the end effector of a neuron: reached exactly, without refinement.
-        assert answer["reachable"] is True and answer["error"] <= 1e-9 * model["limb_length"], (model["id"], answer["error"])
-        same_positions(page.evaluate("window.iikViewer.drawnLimb()")[-1], page.evaluate("window.iikViewer.view.targetPosition()"))
+        # The first target is the end effector of a posture inside the regions; unrefined, the answer
+        # is the expected posture there, its end effector near the target, and drawn as answered.
+        assert answer["reachable"] is True and answer["error"] <= 0.05 * model["limb_length"], (model["id"], answer["error"])
+        same_positions(page.evaluate("window.iikViewer.drawnLimb()")[-1], answer["end_effector"])
         assert page.locator("#n-reachable").inner_text() == "yes"
     browser_page.assert_clean()

@@ -109,13 +109,13 @@ async function chooseModel(id) {
   loadReach(id, L).catch(showError);
 }
 
-// The first target is the end effector of one of the model's own postures (the unrefined
-// answer is a neuron of its map, whose end effector is in the model's FK table), so it is
-// within reach whatever the skeleton's axes, units and rest posture. The posture is the one
-// nearest a point 70 % of the limb's length below the first joint: a bent leg or arm on a Y-up
-// skeleton.
+// The first target is the end effector of a posture inside the model's joint regions (a
+// refined answer with strict limits), so it is within reach whatever the skeleton's axes, units
+// and rest posture. The posture is the one that comes nearest a point 70 % of the limb's length
+// below the first joint: a bent leg or arm on a Y-up skeleton.
 async function firstTarget(id, L) {
-  const { answer } = await stream.send({ op: "solve", model: id, target: [0, -0.7 * L, 0.15 * L] });
+  const { answer } = await stream.send({ op: "solve", model: id, target: [0, -0.7 * L, 0.15 * L], refine: true,
+                                         limits: "strict" });
   return resultOf(answer).end_effector;
 }
 
