@@ -242,7 +242,10 @@ async def after_warm_up(warming: Warming, names, timeout: float) -> None:
     if warming.ready(names):
         return
     warming.want(names)
-    if warming.estimate(names) > timeout or not await warming.wait(names, timeout):
+    # Refused at once only when the machine's pace is known (a step has finished) and says the
+    # wait would outlast the deadline: before that the estimate assumes an empty kernel cache,
+    # while a restart with a warm one is ready in about a second.
+    if (warming.seconds and warming.estimate(names) > timeout) or not await warming.wait(names, timeout):
         raise still_warming(warming, names)
 
 
