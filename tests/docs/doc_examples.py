@@ -145,8 +145,13 @@ def run_program(program: Program, server_url: str) -> str:
 
 # --- running -----------------------------------------------------------------------------------
 
+# The environment the docs' commands name (.venv/bin/...) is the one running this: under CI it
+# has another name (.ci-venv), so the commands run with this interpreter's own bin directory.
+BIN = Path(sys.executable).parent
+
+
 def run(example: Example, server_url: str) -> str:
-    command = example.command.replace(SHOWN_HOST, server_url.split("://", 1)[1])
+    command = example.command.replace(SHOWN_HOST, server_url.split("://", 1)[1]).replace(".venv/bin/", f"{BIN}/")
     env = {k: v for k, v in os.environ.items() if k != "IIK_MODELS_DIR"}
     done = subprocess.run(["bash", "-o", "pipefail", "-c", command], cwd=PROJECT, capture_output=True, text=True,
                           timeout=300, env=env)
@@ -168,7 +173,7 @@ def start_server(log: Path) -> tuple[subprocess.Popen, str]:
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if k != "IIK_MODELS_DIR"}
     with log.open("wb") as out:
-        process = subprocess.Popen([str(PROJECT / ".venv" / "bin" / "iik"), "serve", "--models-dir",
+        process = subprocess.Popen([str(BIN / "iik"), "serve", "--models-dir",
                                     str(PROJECT / "models"), "--port", str(port)],
                                    stdout=out, stderr=subprocess.STDOUT, env=env)
     url = f"http://127.0.0.1:{port}"
