@@ -153,7 +153,8 @@ def test_runs_as_non_root(default):
     assert uids == [str(UID)] * 4
     cmdline = pod.podman("exec", default.name, "cat", "/proc/1/cmdline").stdout.split("\0")
     assert cmdline[-3:] == ["/opt/venv/bin/iik", "serve", ""]
-    assert pod.podman("top", default.name, "user").stdout.split()[1:] == ["iik"]
+    users = pod.podman("top", default.name, "user").stdout.split()[1:]  # the server and its heavy-work processes
+    assert users and set(users) == {"iik"}, users
 
 
 def test_health_check_passes(default):
