@@ -9,6 +9,8 @@ import json
 import numpy as np
 import pytest
 
+from iik_core.folders import SHIPPED_MODELS_DIR as SHIPPED
+
 LEG = "cmu/right_leg"
 
 
@@ -19,7 +21,8 @@ def http_warnings(http, target) -> list[str]:
 
 
 def cli_warnings(run_iik, server, target) -> list[str]:
-    done = run_iik("solve", LEG, *map(repr, map(float, target)), "--models-dir", str(server.models_dir))
+    # The shipped models the server loaded, read here (a container's own path is not this machine's).
+    done = run_iik("solve", LEG, *map(repr, map(float, target)), "--models-dir", str(SHIPPED))
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["dofs"]
     prefix = "iik solve: warning: "
