@@ -19,6 +19,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .workspace import contains_in
+
 _FLOAT_SLOTS = ("offsets", "end_offset", "limit_data", "end_effectors", "orientations", "inner", "weights",
                 "density", "tree_points", "tree_split", "workspace_origin", "reference", "joint_step", "centers",
                 "scalars")
@@ -127,12 +129,6 @@ def scalar(fl, it, index):
 
 @numba.njit(cache=True, nogil=True)
 def in_reach_grid(fl, it, point):
-    """Whether ``point`` lies in an occupied voxel of the reach grid (:mod:`.workspace`)."""
-    origin, occupied, cell = f1(fl, it, F_WORKSPACE_ORIGIN), i3(fl, it, I_OCCUPIED), scalar(fl, it, S_WORKSPACE_CELL)
-    index = np.empty(3, dtype=np.int64)
-    for k in range(3):
-        v = np.floor((point[k] - origin[k]) / cell)
-        if not (0 <= v < occupied.shape[k]):
-            return False
-        index[k] = np.int64(v)
-    return occupied[index[0], index[1], index[2]] != 0
+    """Whether ``point`` lies in an occupied voxel of the reach grid (:func:`~.workspace.contains_in`)."""
+    return contains_in(f1(fl, it, F_WORKSPACE_ORIGIN), scalar(fl, it, S_WORKSPACE_CELL), i3(fl, it, I_OCCUPIED),
+                       point) != 0
